@@ -1,0 +1,543 @@
+"""The DADAC learner and its three ablations, as one code path.
+
+``make_learner(config, obs_size, action_size, delay)`` returns a
+:class:`Learner` of pure functions:
+
+    state = learner.init(key)                         # LearnerState
+    state, metrics = learner.update(state, batch, key)  # one critic update
+    action = learner.act(state.params, obs, key)      # [..., O] -> [..., A]
+
+Nothing inside is jitted, vmapped or sharded: the caller decides (``update``
+and ``act`` are jittable and vmappable over seeds; ``init`` too).
+
+The four variants (DESIGN.md section 4) differ only in two switches:
+
+| algo     | critic                      | PMF in the target      | window |
+|----------|-----------------------------|------------------------|--------|
+| "sac"    | twin expected-value Q       | one-hot at 0           | 1      |
+| "sac_vc" | twin expected-value Q       | total-delay PMF        | K + 1  |
+| "dsac"   | twin Gaussian (DSAC-T loss) | one-hot at 0           | 1      |
+| "dadac"  | twin Gaussian (DSAC-T loss) | total-delay PMF        | K + 1  |
+
+One update, for a batch of windows ``t .. t+W-1`` (``W = window``):
+
+1. offset weights ``w [B, W]`` and a per-sample ``valid`` flag
+   (:func:`dadac_jax.targets.offset_weights`, episode ends and buffer mask);
+2. ``a'_k ~ pi(.|next_obs_{t+k})`` and the target twin critic at every offset,
+   all offsets at once (``jax.vmap`` over samples and offsets, so the MLPs
+   see one ``[B * W, ...]`` matmul per layer);
+3. mean targets ``y_k`` (and DSAC-T's sampled-return targets ``z_k``);
+4. the critic loss (DSAC-T or expected-value) on ``Q(obs_t, action_t)``,
+   computed once per sample, masked mean over samples with a valid offset;
+5. every ``policy_delay``-th call (``step % policy_delay == 0``, via
+   ``lax.cond``): actor and temperature steps on ``obs_t`` and a Polyak
+   update of the target critic.
+
+Hyperparameters that may change without recompiling (learning rates,
+``gamma``, ``tau``, ``tau_b``, target entropy) live in ``state.hparams`` as
+float32 scalars: replace them for a sweep, or ``vmap`` ``init`` over
+different :class:`Hyperparams`. Shapes (network sizes, window) and modes are
+static fields of :class:`LearnerConfig`.
+
+Hooks for the baselines (not implemented here): ``replay_fields`` names the
+env ``info`` fields the replay must store as ``Batch.extras``; the actor's
+input is ``policy_input(obs, info)`` (default: ``obs``) where ``info`` is the
+dict of extras of the same transition (for ``next_obs`` the learner passes
+the extras stored as ``"next_<name>"`` under ``<name>``, when present).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from dadac_jax import delays as delays_lib
+from dadac_jax import losses
+from dadac_jax import targets
+from dadac_jax.networks import (CriticOutput, TanhGaussianActor, TwinCritic, action_from_noise,
+                                deterministic_action, get_activation)
+from dadac_jax.types import Batch
+
+__all__ = [
+    "ALGOS",
+    "LearnerConfig",
+    "Hyperparams",
+    "Params",
+    "PolicyMetrics",
+    "LearnerState",
+    "Learner",
+    "make_learner",
+    "default_policy_input",
+]
+
+#: Valid ``LearnerConfig.algo`` values.
+ALGOS = ("dadac", "dsac", "sac_vc", "sac")
+_DISTRIBUTIONAL = {"dadac": True, "dsac": True, "sac_vc": False, "sac": False}
+_VALUE_CORRECTION = {"dadac": True, "dsac": False, "sac_vc": True, "sac": False}
+
+
+class Hyperparams(NamedTuple):
+    """Traced hyperparameters (float32 scalars in ``LearnerState.hparams``)."""
+
+    critic_lr: jax.Array
+    actor_lr: jax.Array
+    alpha_lr: jax.Array
+    gamma: jax.Array
+    tau: jax.Array
+    tau_b: jax.Array
+    target_entropy: jax.Array
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig:
+    """Learner configuration (defaults: the paper's hyperparameter table).
+
+    Static (fix shapes and code paths): ``algo``, ``hidden_sizes``,
+    ``activation``, ``batch_size`` (for the caller's sampler; the update
+    accepts any batch size), ``policy_delay``, ``discount_mode``,
+    ``dsac_eps``, ``clip_scale``, ``min_std``, ``adam_eps``.
+    Traced (copied into ``LearnerState.hparams`` by ``init``): ``critic_lr``,
+    ``actor_lr``, ``alpha_lr``, ``gamma``, ``tau``, ``tau_b``,
+    ``target_entropy`` (None: ``-action_size``). ``init_alpha`` sets the
+    initial temperature.
+    """
+
+    algo: str = "dadac"
+    hidden_sizes: Tuple[int, ...] = (256, 256, 256)
+    activation: str = "gelu"
+    critic_lr: float = 1e-4
+    actor_lr: float = 1e-4
+    alpha_lr: float = 3e-4
+    init_alpha: float = 0.2
+    target_entropy: Optional[float] = None
+    gamma: float = 0.99
+    tau: float = 0.005
+    tau_b: float = 0.005
+    batch_size: int = 256
+    policy_delay: int = 2
+    discount_mode: str = "offset"
+    dsac_eps: float = 0.1
+    clip_scale: float = 3.0
+    min_std: float = 1e-3
+    adam_eps: float = 1e-8
+
+    def __post_init__(self):
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        try:
+            hidden = tuple(self.hidden_sizes)
+        except TypeError as e:
+            raise ValueError(f"hidden_sizes must be a sequence of positive ints, "
+                             f"got {self.hidden_sizes!r}") from e
+        if not hidden or any(isinstance(h, bool) or not isinstance(h, (int, np.integer)) or h <= 0
+                             for h in hidden):
+            raise ValueError(f"hidden_sizes must be a non-empty sequence of positive ints, "
+                             f"got {self.hidden_sizes!r}")
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in hidden))
+        get_activation(self.activation)
+        for name in ("critic_lr", "actor_lr", "alpha_lr", "init_alpha", "dsac_eps",
+                     "clip_scale", "min_std", "adam_eps"):
+            v = getattr(self, name)
+            if not _is_number(v) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        for name in ("gamma", "tau", "tau_b"):
+            v = getattr(self, name)
+            if not _is_number(v) or not 0.0 < v <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1], got {v!r}")
+        if self.target_entropy is not None and (
+                not _is_number(self.target_entropy) or not math.isfinite(self.target_entropy)):
+            raise ValueError(f"target_entropy must be None or a finite number, "
+                             f"got {self.target_entropy!r}")
+        for name in ("batch_size", "policy_delay"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        targets.check_discount_mode(self.discount_mode)
+
+    @property
+    def distributional(self) -> bool:
+        """Gaussian twin critic with the DSAC-T loss (dadac, dsac)."""
+        return _DISTRIBUTIONAL[self.algo]
+
+    @property
+    def value_correction(self) -> bool:
+        """Targets mix offsets with the total-delay PMF (dadac, sac_vc)."""
+        return _VALUE_CORRECTION[self.algo]
+
+    def hyperparams(self, action_size: int) -> Hyperparams:
+        """The traced hyperparameters, as float32 scalars."""
+        entropy = -float(action_size) if self.target_entropy is None else self.target_entropy
+        f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+        return Hyperparams(f(self.critic_lr), f(self.actor_lr), f(self.alpha_lr), f(self.gamma),
+                           f(self.tau), f(self.tau_b), f(entropy))
+
+
+class Params(NamedTuple):
+    """Trainable parameters. ``act`` takes this (``state.params``)."""
+
+    actor: Any
+    critic: Any
+    log_alpha: jax.Array
+
+
+class PolicyMetrics(NamedTuple):
+    """Metrics of the last actor/temperature step (reported on every call)."""
+
+    actor_loss: jax.Array
+    alpha_loss: jax.Array
+    entropy: jax.Array
+
+
+class LearnerState(NamedTuple):
+    """Everything an update reads and writes (a pytree of arrays).
+
+    Attributes:
+      params: :class:`Params` (actor, twin critic, log_alpha).
+      target_critic: Polyak-averaged twin-critic parameters.
+      actor_opt, critic_opt, alpha_opt: Adam moment states.
+      b: float32 ``[2]``, per head running average of the batch-mean sigma
+        (DSAC-T clip scale; 0 for expected-value critics).
+      omega: float32 ``[2]``, per head running average of the batch-mean
+        sigma^2 (DSAC-T gradient scale; 0 for expected-value critics).
+      step: int32, critic updates done so far.
+      hparams: :class:`Hyperparams`.
+      last_policy: :class:`PolicyMetrics` of the latest policy step.
+    """
+
+    params: Params
+    target_critic: Any
+    actor_opt: Any
+    critic_opt: Any
+    alpha_opt: Any
+    b: jax.Array
+    omega: jax.Array
+    step: jax.Array
+    hparams: Hyperparams
+    last_policy: PolicyMetrics
+
+
+def default_policy_input(obs: jax.Array, info: Mapping[str, jax.Array]) -> jax.Array:
+    """The actor acts on the raw delayed observation."""
+    del info
+    return obs
+
+
+class Learner(NamedTuple):
+    """Pure learner functions plus static facts about them.
+
+    Attributes:
+      init: ``init(key, hparams=None) -> LearnerState``.
+      update: ``update(state, batch, key) -> (state, metrics)``; one critic
+        update (and every ``policy_delay``-th call an actor, temperature and
+        target update). ``batch`` is a :class:`~dadac_jax.types.Batch` with
+        window >= ``window`` (extra positions are ignored).
+      acting_params: ``acting_params(state) -> Params``, what ``act`` takes.
+      act: ``act(params, obs, key, deterministic=False) -> action`` on
+        unbatched ``[P]`` or batched ``[..., P]`` actor input (``P`` =
+        ``policy_input_size``); ``deterministic`` may be a Python or traced
+        bool.
+      config: the :class:`LearnerConfig`.
+      window: ``K + 1`` for value-correction variants, 1 for sac/dsac; the
+        replay must sample windows at least this long.
+      pmf: float32 numpy ``[window]``, the PMF used in the target.
+      delay: the total-delay distribution given.
+      obs_size, action_size, policy_input_size: ints.
+      replay_fields: info fields the replay must store (default none).
+      policy_input: ``policy_input(obs, info) -> actor input``.
+      actor, critic: the flax modules.
+    """
+
+    init: Callable
+    update: Callable
+    act: Callable
+    acting_params: Callable
+    config: LearnerConfig
+    window: int
+    pmf: np.ndarray
+    delay: delays_lib.DelayDistribution
+    obs_size: int
+    action_size: int
+    policy_input_size: int
+    replay_fields: Tuple[str, ...]
+    policy_input: Callable
+    actor: Any
+    critic: Any
+
+
+def _positive_int(name, v) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+        raise ValueError(f"{name} must be a positive int, got {v!r}")
+    return int(v)
+
+
+def _adam_step(params, grads, opt_state, lr, optimizer):
+    """One Adam step with a traced learning rate: ``p - lr * adam(g)``."""
+    direction, opt_state = optimizer.update(grads, opt_state, params)
+    params = jax.tree.map(lambda p, d: p - lr * d, params, direction)
+    return params, opt_state
+
+
+def _extras_at(extras: Mapping[str, jax.Array], position, nxt: bool) -> dict:
+    """Extras of one window position; for ``next_obs``, ``next_<name>`` as ``<name>``."""
+    take = (lambda v: v) if position is None else (lambda v: v[:, position])
+    out = {k: take(v) for k, v in extras.items() if not k.startswith("next_")}
+    if nxt:
+        out.update({k[len("next_"):]: take(v) for k, v in extras.items() if k.startswith("next_")})
+    return out
+
+
+def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
+                 delay: delays_lib.DelayLike = None, *,
+                 policy_input: Optional[Callable] = None,
+                 policy_input_size: Optional[int] = None,
+                 replay_fields: Sequence[str] = ()) -> Learner:
+    """Builds the learner for ``config.algo``.
+
+    Args:
+      config: :class:`LearnerConfig`.
+      obs_size: observation size ``O`` (the critic's state input).
+      action_size: action size ``A``; actions are in ``[-1, 1]``.
+      delay: the TOTAL delay distribution (observation delay convolved with
+        action delay), anything :func:`dadac_jax.delays.resolve` accepts.
+        Ignored (one-hot at 0) for sac and dsac, which still record it.
+      policy_input: hook ``(obs, info) -> actor input`` for baselines
+        (default :func:`default_policy_input`).
+      policy_input_size: the actor input size (default ``obs_size``).
+      replay_fields: info fields the replay must store for this learner.
+    """
+    if not isinstance(config, LearnerConfig):
+        raise TypeError(f"config must be a LearnerConfig, got {type(config).__name__}")
+    obs_size = _positive_int("obs_size", obs_size)
+    action_size = _positive_int("action_size", action_size)
+    policy_input_size = obs_size if policy_input_size is None else _positive_int(
+        "policy_input_size", policy_input_size)
+    policy_input = default_policy_input if policy_input is None else policy_input
+    replay_fields = tuple(replay_fields)
+    for f in replay_fields:
+        if not isinstance(f, str) or not f:
+            raise ValueError(f"replay_fields must be non-empty strings, got {f!r}")
+    delay = delays_lib.resolve(delay)
+
+    if config.value_correction:
+        pmf_np = np.asarray(delay.pmf, np.float32)
+    else:
+        pmf_np = np.ones((1,), np.float32)
+    window = int(pmf_np.shape[0])
+    distributional = config.distributional
+    mode = config.discount_mode
+    policy_delay = config.policy_delay
+    eps_dsac, clip_scale = config.dsac_eps, config.clip_scale
+
+    actor = TanhGaussianActor(action_size, config.hidden_sizes, config.activation)
+    critic = TwinCritic(config.hidden_sizes, config.activation, distributional, config.min_std)
+    adam = optax.scale_by_adam(eps=config.adam_eps)
+
+    def init(key: jax.Array, hparams: Optional[Hyperparams] = None) -> LearnerState:
+        k_actor, k_critic = jax.random.split(key)
+        actor_params = actor.init(k_actor, jnp.zeros((policy_input_size,), jnp.float32))
+        critic_params = critic.init(k_critic, jnp.zeros((obs_size,), jnp.float32),
+                                    jnp.zeros((action_size,), jnp.float32))
+        log_alpha = jnp.asarray(math.log(config.init_alpha), jnp.float32)
+        hp = config.hyperparams(action_size) if hparams is None else Hyperparams(
+            *(jnp.asarray(v, jnp.float32) for v in hparams))
+        zero = jnp.zeros((), jnp.float32)
+        return LearnerState(
+            params=Params(actor_params, critic_params, log_alpha),
+            target_critic=critic_params,
+            actor_opt=adam.init(actor_params),
+            critic_opt=adam.init(critic_params),
+            alpha_opt=adam.init(log_alpha),
+            b=jnp.zeros((2,), jnp.float32),
+            omega=jnp.zeros((2,), jnp.float32),
+            step=jnp.zeros((), jnp.int32),
+            hparams=hp,
+            last_policy=PolicyMetrics(zero, zero, zero),
+        )
+
+    def _check_batch(batch: Batch) -> Batch:
+        if batch.reward.ndim != 2:
+            raise ValueError(f"batch.reward must be [B, W], got shape {batch.reward.shape}")
+        w = batch.reward.shape[1]
+        if w < window:
+            raise ValueError(f"batch window {w} is shorter than the learner's window {window} "
+                             f"(K + 1 for delay {delay.name!r}); sample longer windows")
+        if batch.obs.shape[-1] != obs_size or batch.action.shape[-1] != action_size:
+            raise ValueError(f"batch obs/action sizes {batch.obs.shape[-1]}/"
+                             f"{batch.action.shape[-1]} do not match the learner's "
+                             f"{obs_size}/{action_size}")
+        if w == window:
+            return batch
+        return jax.tree.map(lambda x: x[:, :window], batch)
+
+    def _soft_next(actor_params, critic_params, alpha, next_input, next_obs, noise):
+        """One offset of one sample: target twin critic at ``a' ~ pi(.|s')``.
+
+        Returns ``(mean [2], std [2] or None, alpha log pi(a'|s'))``.
+        """
+        mean, log_std = actor.apply(actor_params, next_input)
+        a_next, log_prob = action_from_noise(mean, log_std, noise)
+        out = critic.apply(critic_params, next_obs, a_next)
+        return out.mean, out.std, alpha * log_prob
+
+    def update(state: LearnerState, batch: Batch, key: jax.Array):
+        batch = _check_batch(batch)
+        hp = state.hparams
+        params = state.params
+        k_next, k_z, k_actor = jax.random.split(key, 3)
+        bsz = batch.reward.shape[0]
+        alpha = jnp.exp(params.log_alpha)
+        pmf = jnp.asarray(pmf_np)
+
+        # 1. Offset weights per sample.
+        weights, valid = jax.vmap(
+            lambda te, tr, m: targets.offset_weights(pmf, te, tr, in_buffer=m)
+        )(batch.terminated, batch.truncated, batch.mask)
+        contributing = jnp.sum((weights > 0).astype(jnp.float32), axis=-1)
+
+        # 2. Next actions and target critic at all offsets (vmap over samples, offsets).
+        next_input = policy_input(batch.next_obs, _extras_at(batch.extras, None, nxt=True))
+        noise = jax.random.normal(k_next, batch.next_obs.shape[:2] + (action_size,))
+        per_offset = jax.vmap(_soft_next, in_axes=(None, None, None, 0, 0, 0))
+        per_sample = jax.vmap(per_offset, in_axes=(None, None, None, 0, 0, 0))
+        t_mean, t_std, ent = per_sample(
+            params.actor, state.target_critic, alpha, next_input, batch.next_obs, noise)
+        # t_mean, t_std: [B, W, 2]; ent: [B, W]
+        t_mean, t_std, ent = jax.lax.stop_gradient((t_mean, t_std, ent))
+
+        # 3. Mean targets y_k (min over twin target means) and sampled z_k.
+        q_next = jnp.min(t_mean, axis=-1)
+        y = jax.vmap(targets.offset_targets, in_axes=(0, 0, 0, None, None))(
+            batch.reward, q_next - ent, batch.terminated, hp.gamma, mode)
+        if distributional:
+            pick = jnp.argmin(t_mean, axis=-1)[..., None]
+            m_sel = jnp.take_along_axis(t_mean, pick, axis=-1)[..., 0]
+            s_sel = jnp.take_along_axis(t_std, pick, axis=-1)[..., 0]
+            z_noise = jax.random.normal(k_z, m_sel.shape)
+            z = jax.vmap(targets.sampled_offset_targets,
+                         in_axes=(0, 0, 0, 0, 0, 0, None, None))(
+                batch.reward, m_sel, s_sel, z_noise, ent, batch.terminated, hp.gamma, mode)
+        y_bar = jnp.sum(jnp.where(weights > 0, weights * y, 0.0), axis=-1)
+
+        obs0, act0 = batch.obs[:, 0], batch.action[:, 0]
+        first = state.step == 0
+
+        # 4. Critic loss on Q(obs_t, action_t), once per sample.
+        def critic_loss_fn(critic_params):
+            out: CriticOutput = critic.apply(critic_params, obs0, act0)  # [2, B]
+            if distributional:
+                sigma = jax.lax.stop_gradient(out.std)
+                batch_sigma = jax.vmap(losses.masked_mean, in_axes=(0, None))(sigma, valid)
+                batch_sigma2 = jax.vmap(losses.masked_mean, in_axes=(0, None))(sigma ** 2, valid)
+                b = losses.running_average(state.b, batch_sigma, hp.tau_b, first)
+                omega = losses.running_average(state.omega, batch_sigma2, hp.tau_b, first)
+                per_sample_loss = jax.vmap(  # over samples
+                    losses.dsac_t_loss, in_axes=(0, 0, 0, 0, 0, None, None, None, None))
+                per_head = jax.vmap(  # over heads
+                    per_sample_loss, in_axes=(0, 0, None, None, None, 0, 0, None, None))
+                loss_bh = per_head(out.mean, out.std, y, z, weights, b, omega,
+                                   eps_dsac, clip_scale)
+                mean_sigma = jnp.mean(batch_sigma)
+            else:
+                loss_bh = losses.expected_value_loss(out.mean, y_bar[None])
+                b, omega = state.b, state.omega
+                mean_sigma = jnp.zeros((), jnp.float32)
+            loss = jnp.sum(jax.vmap(losses.masked_mean, in_axes=(0, None))(loss_bh, valid))
+            mean_q = losses.masked_mean(jnp.mean(out.mean, axis=0), valid)
+            return loss, (b, omega, mean_sigma, mean_q)
+
+        (critic_loss, (b, omega, mean_sigma, mean_q)), critic_grads = jax.value_and_grad(
+            critic_loss_fn, has_aux=True)(params.critic)
+        critic_params, critic_opt = _adam_step(params.critic, critic_grads, state.critic_opt,
+                                               hp.critic_lr, adam)
+
+        # 5. Actor, temperature and target updates every policy_delay calls.
+        mask0 = batch.mask[:, 0]
+        actor_input = policy_input(obs0, _extras_at(batch.extras, 0, nxt=False))
+
+        def policy_step(operand):
+            actor_params, log_alpha, actor_opt, alpha_opt, target_critic = operand
+
+            def actor_loss_fn(ap):
+                mean, log_std = actor.apply(ap, actor_input)
+                a_new, log_prob = action_from_noise(
+                    mean, log_std, jax.random.normal(k_actor, mean.shape))
+                q = critic.apply(jax.lax.stop_gradient(critic_params), obs0, a_new).mean
+                loss = losses.masked_mean(
+                    losses.actor_loss(log_prob, jnp.min(q, axis=0), alpha), mask0)
+                return loss, log_prob
+
+            (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
+                actor_params)
+            actor_params, actor_opt = _adam_step(actor_params, a_grads, actor_opt,
+                                                 hp.actor_lr, adam)
+            alpha_loss_fn = lambda la: losses.masked_mean(  # noqa: E731
+                losses.temperature_loss(la, log_prob, hp.target_entropy), mask0)
+            al_loss, al_grad = jax.value_and_grad(alpha_loss_fn)(log_alpha)
+            log_alpha, alpha_opt = _adam_step(log_alpha, al_grad, alpha_opt, hp.alpha_lr, adam)
+            target_critic = optax.incremental_update(critic_params, target_critic, hp.tau)
+            entropy = -losses.masked_mean(jax.lax.stop_gradient(log_prob), mask0)
+            return ((actor_params, log_alpha, actor_opt, alpha_opt, target_critic),
+                    PolicyMetrics(a_loss, al_loss, entropy))
+
+        def skip(operand):
+            return operand, state.last_policy
+
+        operand = (params.actor, params.log_alpha, state.actor_opt, state.alpha_opt,
+                   state.target_critic)
+        (actor_params, log_alpha, actor_opt, alpha_opt, target_critic), last_policy = (
+            jax.lax.cond(state.step % policy_delay == 0, policy_step, skip, operand))
+
+        new_state = LearnerState(
+            params=Params(actor_params, critic_params, log_alpha),
+            target_critic=target_critic,
+            actor_opt=actor_opt,
+            critic_opt=critic_opt,
+            alpha_opt=alpha_opt,
+            b=b,
+            omega=omega,
+            step=state.step + 1,
+            hparams=hp,
+            last_policy=last_policy,
+        )
+        n_valid = jnp.sum(valid)
+        metrics = {
+            "critic_loss": critic_loss,
+            "actor_loss": last_policy.actor_loss,
+            "alpha_loss": last_policy.alpha_loss,
+            "alpha": jnp.exp(log_alpha),
+            "entropy": last_policy.entropy,
+            "mean_sigma": mean_sigma,
+            "mean_q": mean_q,
+            "mean_target": losses.masked_mean(y_bar, valid),
+            "mean_valid_offsets": jnp.mean(contributing),
+            "valid_fraction": n_valid.astype(jnp.float32) / bsz,
+        }
+        return new_state, metrics
+
+    def act(params: Params, obs: jax.Array, key: jax.Array, deterministic=False) -> jax.Array:
+        mean, log_std = actor.apply(params.actor, obs)
+        greedy = deterministic_action(mean)
+        if isinstance(deterministic, bool) and deterministic:
+            return greedy
+        sampled, _ = action_from_noise(mean, log_std, jax.random.normal(key, mean.shape))
+        if isinstance(deterministic, bool):
+            return sampled
+        return jnp.where(deterministic, greedy, sampled)
+
+    def acting_params(state: LearnerState) -> Params:
+        return state.params
+
+    return Learner(init=init, update=update, act=act, acting_params=acting_params, config=config, window=window,
+                   pmf=pmf_np, delay=delay, obs_size=obs_size, action_size=action_size,
+                   policy_input_size=policy_input_size, replay_fields=replay_fields,
+                   policy_input=policy_input, actor=actor, critic=critic)

@@ -1,0 +1,173 @@
+"""Actor and critic networks (flax linen).
+
+* :class:`TanhGaussianActor`: ``obs -> (mean, log_std)`` of a diagonal Gaussian
+  over pre-squash actions; the action is ``tanh(u)``, ``u ~ N(mean, std)``.
+  :func:`sample_action` draws a reparameterised action with its log-prob,
+  including the tanh change of variables
+  ``log pi(a) = log N(u) - sum_i log(1 - tanh(u_i)^2)``, computed stably as
+  ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))`` (distrax's Tanh).
+* :class:`TwinCritic`: two independent heads evaluated in one call (their
+  parameters stacked on a leading axis of size 2, via ``nn.vmap``). Each head
+  is an MLP on ``concat(obs, action)`` with either an expected-value output
+  ``Q`` or a Gaussian return distribution ``(mean, std)``,
+  ``std = softplus(raw) + min_std``.
+
+Defaults follow the paper: 3 x 256 hidden units, GELU, linear output. All
+modules accept any number of leading batch axes.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple, Optional, Sequence, Tuple
+
+import distrax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+__all__ = [
+    "ACTIVATIONS",
+    "get_activation",
+    "MLP",
+    "TanhGaussianActor",
+    "CriticOutput",
+    "CriticHead",
+    "TwinCritic",
+    "action_distribution",
+    "sample_action",
+    "action_from_noise",
+    "deterministic_action",
+]
+
+ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "gelu": nn.gelu,  # tanh approximation, as torch's nn.GELU(approximate="tanh")
+    "gelu_exact": lambda x: nn.gelu(x, approximate=False),
+    "relu": nn.relu,
+    "elu": nn.elu,
+    "silu": nn.silu,
+    "tanh": jnp.tanh,
+}
+
+
+def get_activation(name: str) -> Callable[[jax.Array], jax.Array]:
+    if name not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {name!r}; valid: {sorted(ACTIVATIONS)}")
+    return ACTIVATIONS[name]
+
+
+class MLP(nn.Module):
+    """Dense layers with an activation between them and a linear output."""
+
+    hidden_sizes: Sequence[int]
+    out_size: int
+    activation: str = "gelu"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        act = get_activation(self.activation)
+        for i, width in enumerate(self.hidden_sizes):
+            x = act(nn.Dense(width, name=f"hidden_{i}")(x))
+        return nn.Dense(self.out_size, name="out")(x)
+
+
+class TanhGaussianActor(nn.Module):
+    """``obs [..., O] -> (mean [..., A], log_std [..., A])`` before the tanh.
+
+    ``log_std`` is clipped to ``[log_std_min, log_std_max]``.
+    """
+
+    action_size: int
+    hidden_sizes: Sequence[int] = (256, 256, 256)
+    activation: str = "gelu"
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> Tuple[jax.Array, jax.Array]:
+        out = MLP(self.hidden_sizes, 2 * self.action_size, self.activation, name="mlp")(obs)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
+
+
+def action_distribution(mean: jax.Array, log_std: jax.Array) -> distrax.Distribution:
+    """The tanh-squashed diagonal Gaussian, event shape ``[A]``."""
+    base = distrax.MultivariateNormalDiag(loc=mean, scale_diag=jnp.exp(log_std))
+    return distrax.Transformed(base, distrax.Block(distrax.Tanh(), ndims=1))
+
+
+def sample_action(mean: jax.Array, log_std: jax.Array, key: jax.Array) -> Tuple[jax.Array, jax.Array]:
+    """Reparameterised ``a = tanh(mean + std * eps)`` and ``log pi(a)`` ``[...]``.
+
+    The log-prob is evaluated at the pre-squash sample (no ``atanh``), so it
+    stays finite when ``a`` rounds to +-1.
+    """
+    return action_distribution(mean, log_std).sample_and_log_prob(seed=key)
+
+
+def action_from_noise(mean: jax.Array, log_std: jax.Array,
+                      noise: jax.Array) -> Tuple[jax.Array, jax.Array]:
+    """``a = tanh(u)``, ``u = mean + std * noise``, and ``log pi(a)`` ``[...]``.
+
+    The same density as :func:`sample_action` with the standard-normal noise
+    given (so a caller can draw all noise of an update in one call):
+    ``log pi(a) = log N(u; mean, std) - sum_i log(1 - tanh(u_i)^2)``.
+    """
+    u = mean + jnp.exp(log_std) * noise
+    base_log_prob = distrax.MultivariateNormalDiag(mean, jnp.exp(log_std)).log_prob(u)
+    action, log_det = distrax.Tanh().forward_and_log_det(u)
+    return action, base_log_prob - jnp.sum(log_det, axis=-1)
+
+
+def deterministic_action(mean: jax.Array) -> jax.Array:
+    """The squashed mean ``tanh(mean)`` (evaluation action)."""
+    return jnp.tanh(mean)
+
+
+class CriticOutput(NamedTuple):
+    """Twin critic outputs, each ``[2, ...]`` (head axis first).
+
+    ``std`` is None for expected-value critics.
+    """
+
+    mean: jax.Array
+    std: Optional[jax.Array]
+
+
+class CriticHead(nn.Module):
+    """One head: ``(obs, action) -> Q`` or ``(mean, std)`` of the return."""
+
+    hidden_sizes: Sequence[int] = (256, 256, 256)
+    activation: str = "gelu"
+    distributional: bool = False
+    min_std: float = 1e-3
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array):
+        x = jnp.concatenate([obs, action], axis=-1)
+        out = MLP(self.hidden_sizes, 2 if self.distributional else 1, self.activation,
+                  name="mlp")(x)
+        if not self.distributional:
+            return out[..., 0], None
+        return out[..., 0], jax.nn.softplus(out[..., 1]) + self.min_std
+
+
+class TwinCritic(nn.Module):
+    """Two independent :class:`CriticHead` s; returns :class:`CriticOutput`."""
+
+    hidden_sizes: Sequence[int] = (256, 256, 256)
+    activation: str = "gelu"
+    distributional: bool = False
+    min_std: float = 1e-3
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> CriticOutput:
+        heads = nn.vmap(
+            CriticHead,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=2,
+        )(self.hidden_sizes, self.activation, self.distributional, self.min_std, name="heads")
+        mean, std = heads(obs, action)
+        return CriticOutput(mean, std)

@@ -1,0 +1,72 @@
+"""Named configurations: ``paper`` (the paper's hyperparameter table) and
+``fast`` (small nets and budget, for the cheap env and quick checks)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from dadac_jax import delays as delays_lib
+from dadac_jax.learner import ALGOS, LearnerConfig
+from dadac_jax.train import TrainConfig
+
+__all__ = ["PRESETS", "make", "algos", "config_from_dict"]
+
+
+def _paper(env: str, algo: str) -> TrainConfig:
+    return TrainConfig(env=env, learner=LearnerConfig(algo=algo))
+
+
+def _fast(env: str, algo: str) -> TrainConfig:
+    learner = LearnerConfig(algo=algo, hidden_sizes=(64, 64), batch_size=64,
+                            critic_lr=1e-3, actor_lr=1e-3, alpha_lr=1e-3)
+    return TrainConfig(env=env, learner=learner, total_steps=20_000, warmup_steps=1_000,
+                       replay_size=100_000, num_envs=1, chunk_steps=250, eval_every=2_000,
+                       eval_episodes=5, checkpoint_every=5_000)
+
+
+PRESETS = {"paper": _paper, "fast": _fast}
+
+
+def algos() -> tuple[str, ...]:
+    return tuple(ALGOS)
+
+
+def make(preset: str, env: str = "humanoid", algo: str = "dadac") -> TrainConfig:
+    """The config of ``preset`` for ``env`` and ``algo``."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(sorted(PRESETS))}")
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
+    return PRESETS[preset](env, algo)
+
+
+def _delay_spec(d):
+    """Back from ``DelayDistribution.to_dict()``: the name when it resolves
+    to the same PMF, else the PMF itself."""
+    if d is None or isinstance(d, str):
+        return d
+    dist = delays_lib.DelayDistribution.from_dict(d)
+    try:
+        named = delays_lib.get(d.get("name", ""))
+        if named == dist:
+            return d["name"]
+    except (ValueError, TypeError):
+        pass
+    return tuple(float(x) for x in d["pmf"])
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    """Inverse of ``TrainConfig.to_dict`` (reads a run's config.json)."""
+    d = dict(d)
+    learner = dict(d.pop("learner"))
+    for k, v in list(learner.items()):
+        if isinstance(v, list):
+            learner[k] = tuple(v)
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = set(d) - fields
+    if unknown:
+        raise ValueError(f"config has unknown fields {sorted(unknown)}")
+    d["obs_delay"] = _delay_spec(d.get("obs_delay"))
+    d["action_delay"] = _delay_spec(d.get("action_delay"))
+    d["env_kwargs"] = tuple(sorted((d.get("env_kwargs") or {}).items()))
+    return TrainConfig(learner=LearnerConfig(**learner), **d)

@@ -1,0 +1,162 @@
+"""A run directory: config, metrics (CSV, JSONL, TensorBoard), learning curve.
+
+Layout of ``out/``::
+
+  config.json      the full config (written at start)
+  metrics.jsonl    every row, train and eval, one JSON object a line
+  train.csv        train rows (one per logged chunk)
+  eval.csv         eval rows: mean, std and per-seed returns
+  curve.png        eval return against env steps, mean and band over seeds
+  tb/              TensorBoard events
+  checkpoints/     see dadac_jax.checkpoint
+  summary.md       the final summary table
+
+On resume, rows after the checkpoint's step are dropped (that stretch is
+re-run), so the files read as one uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+__all__ = ["RunLog", "plot_curves"]
+
+
+def _clean(v):
+    if isinstance(v, (np.floating, np.integer)):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+class RunLog:
+    """Appends rows to the files of one run directory."""
+
+    def __init__(self, out: str | os.PathLike, config: dict, resume_step: Optional[int] = None,
+                 title: str = ""):
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.title = title
+        self.rows: list[dict] = []
+        jsonl = self.out / "metrics.jsonl"
+        if resume_step is not None and jsonl.exists():
+            with open(jsonl) as f:
+                self.rows = [r for r in map(json.loads, f) if r.get("step", 0) <= resume_step]
+        else:
+            for name in ("metrics.jsonl", "train.csv", "eval.csv"):
+                (self.out / name).unlink(missing_ok=True)
+        with open(self.out / "config.json", "w") as f:
+            json.dump(config, f, indent=2, default=str)
+        self._rewrite()
+        self._tb = None
+        try:
+            from tensorboardX import SummaryWriter
+            self._tb = SummaryWriter(str(self.out / "tb"), purge_step=resume_step)
+        except ImportError:  # pragma: no cover - tensorboardx is a dependency
+            self._tb = None
+
+    # -- files ---------------------------------------------------------------
+    def _rewrite(self) -> None:
+        with open(self.out / "metrics.jsonl", "w") as f:
+            for r in self.rows:
+                f.write(json.dumps(r) + "\n")
+        for kind in ("train", "eval"):
+            rows = [r for r in self.rows if r["kind"] == kind]
+            path = self.out / f"{kind}.csv"
+            if not rows:
+                path.unlink(missing_ok=True)
+                continue
+            self._write_csv(path, rows, mode="w")
+
+    @staticmethod
+    def _flat(row: dict) -> dict:
+        flat = {}
+        for k, v in row.items():
+            if isinstance(v, (list, tuple)):
+                for i, x in enumerate(v):
+                    flat[f"{k}_{i}"] = x
+            else:
+                flat[k] = v
+        return flat
+
+    def _write_csv(self, path: Path, rows: list[dict], mode: str) -> None:
+        flat = [self._flat(r) for r in rows]
+        fields = list(dict.fromkeys(k for r in flat for k in r))
+        new = mode == "w" or not path.exists()
+        if not new:
+            with open(path) as f:
+                header = next(csv.reader(f), [])
+            if header != fields:  # a new column appeared: rewrite that file whole
+                return self._write_csv(path, [r for r in self.rows if r["kind"] == rows[0]["kind"]], "w")
+        with open(path, mode if not new else "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=fields)
+            if new:
+                w.writeheader()
+            w.writerows(flat)
+
+    def log(self, row: dict) -> None:
+        """Appends one row (needs ``kind`` and ``step``)."""
+        row = {k: ([_clean(x) for x in v] if isinstance(v, (list, tuple)) else _clean(v))
+               for k, v in row.items()}
+        self.rows.append(row)
+        with open(self.out / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        self._write_csv(self.out / f"{row['kind']}.csv", [row], mode="a")
+        if self._tb is not None:
+            for k, v in row.items():
+                if k not in ("kind", "step") and isinstance(v, (int, float)) and v is not None:
+                    self._tb.add_scalar(f"{row['kind']}/{k}", v, row["step"])
+            self._tb.flush()
+        if row["kind"] == "eval":
+            self.plot()
+
+    def plot(self) -> Optional[Path]:
+        evals = [r for r in self.rows if r["kind"] == "eval"]
+        if not evals:
+            return None
+        steps = np.array([r["step"] for r in evals])
+        per_seed = np.array([[np.nan if x is None else x for x in r["returns"]] for r in evals], float)
+        return plot_curves({self.title or "eval": (steps, per_seed)}, self.out / "curve.png",
+                           title=self.title)
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def plot_curves(curves: dict, path: str | os.PathLike, title: str = "",
+                ylabel: str = "evaluation return") -> Path:
+    """One line per entry: ``name -> (steps [T], returns [T, seeds])``,
+    the mean over seeds with a band of one standard deviation."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for name, (steps, returns) in curves.items():
+        returns = np.atleast_2d(np.asarray(returns, float))
+        mean = np.nanmean(returns, axis=1)
+        std = np.nanstd(returns, axis=1)
+        line, = ax.plot(steps, mean, label=f"{name}")
+        if returns.shape[1] > 1:
+            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    tmp = Path(str(path) + ".tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return Path(path)

@@ -1,0 +1,598 @@
+"""End-to-end compiled trainer: delayed envs + replay + learner in one program.
+
+One *iteration* is ``env_repeats`` vectorised steps of ``num_envs`` delayed
+environments (the policy acts on the delayed observation), each inserted into
+replay, followed by ``updates_per_iter`` gradient updates; the update-to-data
+ratio is ``updates_per_iter / (env_repeats * num_envs)`` (default 1 update
+per env step, as in the paper). ``run_chunk`` scans ``iters_per_chunk``
+iterations, so the host is touched only between chunks (logging, evaluation,
+checkpoints).
+
+Before ``warmup_steps`` env steps have been taken the actions are uniform in
+[-1, 1] and no update is made; the switch is a ``lax.cond`` on a counter
+shared by all seeds, so it is a real branch, not a select.
+
+``seeds = S`` runs S independent trainings in one program: every per-seed
+leaf carries a leading axis of size S and the whole step is ``vmap``-ed over
+it (seed ``s`` uses ``PRNGKey(seed + s)``, so ``seeds=2`` equals two
+single-seed runs). The caller decides ``jit`` and sharding; :func:`shardings`
+gives the data-parallel layout the driver uses: environment and replay rows
+split over all local devices along the env axis, everything else replicated.
+Replay sampling is stratified over env rows and vmapped over them, so each
+device gathers from its own rows and the learner's batch is sharded on its
+batch axis; XLA's SPMD partitioner turns the gradient sums into all-reduces.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs as envs_lib
+from dadac_jax import delays as delays_lib
+from dadac_jax import learner as learner_lib
+from dadac_jax import replay as replay_lib
+from dadac_jax.types import Transition
+
+__all__ = [
+    "TrainConfig",
+    "TrainState",
+    "make_train",
+    "make_evaluate",
+    "build",
+    "shardings",
+    "train",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """What to train and for how long. Shapes and counts are static.
+
+    Attributes:
+      env: a registered env name (``envs.names()``).
+      obs_delay / action_delay: a delay name (``"gamma"``, ``"fixed:3"``), a
+        PMF tuple or None (no delay).
+      episode_length: None = the env's default time limit.
+      num_envs: environments stepped together (one vector step).
+      total_steps: env steps per seed (summed over the num_envs envs).
+      utd: gradient updates per env step (1.0 in the paper).
+      warmup_steps: env steps of uniform random actions before learning.
+      replay_size: replay capacity in transitions per seed (capped at
+        total_steps); split evenly over the envs.
+      chunk_steps: env steps per compiled chunk (host touched in between).
+      eval_every / eval_episodes: deterministic evaluation on the delayed env.
+      checkpoint_every: env steps between checkpoints (0 = only at the end).
+      seeds / seed: seeds ``seed .. seed + seeds - 1``, vmapped together.
+      learner: the learner's config (algorithm, nets, hyperparameters).
+      env_kwargs: extra keyword arguments for ``envs.make`` as (key, value) pairs.
+    """
+
+    env: str = "humanoid"
+    obs_delay: Any = "double_gaussian"
+    action_delay: Any = None
+    episode_length: Optional[int] = None
+    num_envs: int = 1
+    total_steps: int = 1_000_000
+    utd: float = 1.0
+    warmup_steps: int = 10_000
+    replay_size: int = 1_000_000
+    chunk_steps: int = 1_000
+    eval_every: int = 10_000
+    eval_episodes: int = 10
+    checkpoint_every: int = 50_000
+    seeds: int = 1
+    seed: int = 0
+    learner: learner_lib.LearnerConfig = dataclasses.field(default_factory=learner_lib.LearnerConfig)
+    env_kwargs: tuple = ()
+
+    def __post_init__(self):
+        if not isinstance(self.env, str) or self.env not in envs_lib.names():
+            raise ValueError(f"unknown env {self.env!r}; valid: {', '.join(envs_lib.names())}")
+        for name in ("obs_delay", "action_delay"):
+            value = getattr(self, name)
+            if isinstance(value, list):
+                object.__setattr__(self, name, tuple(value))
+            delays_lib.resolve(getattr(self, name))  # raises on a bad name or PMF
+        positive = ("num_envs", "total_steps", "replay_size", "chunk_steps", "seeds", "eval_episodes")
+        for name in positive:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        for name in ("warmup_steps", "eval_every", "checkpoint_every", "seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        if self.episode_length is not None and (not isinstance(self.episode_length, int) or self.episode_length < 1):
+            raise ValueError(f"episode_length must be a positive integer or None, got {self.episode_length!r}")
+        if not (isinstance(self.utd, (int, float)) and math.isfinite(self.utd) and self.utd > 0):
+            raise ValueError(f"utd must be a positive number of updates per env step, got {self.utd!r}")
+        self.iteration  # validates the utd / num_envs combination
+        b, n = self.learner.batch_size, self.num_envs
+        if max(b, n) % min(b, n):
+            raise ValueError(f"batch_size ({b}) and num_envs ({n}) must divide one another: "
+                             "replay sampling is stratified over env rows")
+        if self.replay_per_env < 2:
+            raise ValueError(f"replay_size {self.replay_size} leaves under 2 transitions per env "
+                             f"with num_envs={n}")
+
+    # -- derived, static ---------------------------------------------------
+    @property
+    def iteration(self) -> tuple[int, int]:
+        """(env_repeats, updates_per_iter): vector steps and updates per iteration."""
+        per_vstep = self.utd * self.num_envs
+        if per_vstep >= 1:
+            g = round(per_vstep)
+            if abs(g - per_vstep) > 1e-9:
+                raise ValueError(f"utd * num_envs = {per_vstep:g} updates per vector step must be a "
+                                 "whole number (or its reciprocal a whole number)")
+            return 1, int(g)
+        m = round(1.0 / per_vstep)
+        if abs(m - 1.0 / per_vstep) > 1e-6:
+            raise ValueError(f"1 / (utd * num_envs) = {1.0 / per_vstep:g} vector steps per update must "
+                             "be a whole number")
+        return int(m), 1
+
+    @property
+    def steps_per_iter(self) -> int:
+        return self.iteration[0] * self.num_envs
+
+    @property
+    def iters_per_chunk(self) -> int:
+        return max(1, self.chunk_steps // self.steps_per_iter)
+
+    @property
+    def steps_per_chunk(self) -> int:
+        return self.iters_per_chunk * self.steps_per_iter
+
+    @property
+    def replay_per_env(self) -> int:
+        return max(1, min(self.replay_size, self.total_steps) // self.num_envs)
+
+    def make_env(self):
+        return envs_lib.make(self.env, obs_delay=self.obs_delay, action_delay=self.action_delay,
+                             episode_length=self.episode_length,
+                             **dict(self.env_kwargs))
+
+    def total_delay(self) -> delays_lib.DelayDistribution:
+        return delays_lib.convolve(delays_lib.resolve(self.obs_delay), delays_lib.resolve(self.action_delay))
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["learner"] = dataclasses.asdict(self.learner)
+        for name in ("obs_delay", "action_delay"):
+            d[name] = delays_lib.resolve(getattr(self, name)).to_dict()
+        d["env_kwargs"] = {k: v for k, v in self.env_kwargs}
+        return d
+
+
+class TrainState(NamedTuple):
+    """The whole training state; per-seed leaves have a leading seed axis."""
+
+    learner: Any        # LearnerState            [S, ...]
+    replay: Any         # ReplayState             [S, N, T, ...]
+    env: Any            # delayed env State       [S, N, ...]
+    key: jax.Array      # PRNG keys               [S, 2]
+    ep_return: jax.Array  # running agent return  [S, N]
+    ep_length: jax.Array  # running length        [S, N]
+    step: jax.Array     # env steps per seed taken so far (shared), int32 scalar
+    updates: jax.Array  # gradient updates per seed so far (shared), int32 scalar
+
+
+class ChunkMetrics(NamedTuple):
+    """Per-seed statistics of one chunk (each leaf [S])."""
+
+    episodes: jax.Array      # episodes finished in the chunk
+    return_sum: jax.Array    # sum of their agent returns
+    length_sum: jax.Array    # sum of their lengths
+    learner: dict            # learner metrics averaged over the chunk's updates
+
+
+class Components(NamedTuple):
+    config: TrainConfig
+    env: Any
+    eval_env: Any
+    learner: Any
+    replay: Any
+    example_transition: Any
+
+
+def build(config: TrainConfig, env=None) -> Components:
+    """Builds the env, learner and replay a config describes."""
+    env = env if env is not None else config.make_env()
+    eval_env = env
+    learner = learner_lib.make_learner(config.learner, env.observation_size, env.action_size,
+                                       env.total_delay)
+    replay = replay_lib.make_replay(config.replay_per_env, config.num_envs, learner.window)
+    example = example_transition(learner, env)
+    return Components(config, env, eval_env, learner, replay, example)
+
+
+def transition_from_step(learner, state, action, next_state) -> Transition:
+    """The replay transition of one (batched) env step.
+
+    ``obs`` is the delayed observation acted on, ``next_obs`` the one
+    delivered after the step *before* any auto-reset. A learner's extra
+    field ``X`` is read from ``state.info[X]`` (its value when acting) and
+    ``next_X`` from ``next_state.info["next_X"]`` (pre-reset).
+    """
+    extras = {}
+    for name in learner.replay_fields:
+        src = next_state.info if name.startswith("next_") else state.info
+        extras[name] = src[name]
+    return Transition(obs=state.obs, action=action, reward=next_state.reward,
+                      next_obs=next_state.info["next_obs"],
+                      terminated=next_state.info["terminated"] > 0,
+                      truncated=next_state.info["truncated"] > 0, extras=extras)
+
+
+def example_transition(learner, env) -> Transition:
+    """One unbatched transition with the shapes and dtypes replay stores."""
+    def one(key):
+        state = env.reset(key)
+        nxt = env.step(state, jnp.zeros((env.action_size,), jnp.float32))
+        return transition_from_step(learner, state, jnp.zeros((env.action_size,), jnp.float32), nxt)
+    shapes = jax.eval_shape(one, jax.random.PRNGKey(0))
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+
+def _seed_keys(config: TrainConfig) -> jax.Array:
+    return jnp.stack([jax.random.PRNGKey(config.seed + s) for s in range(config.seeds)])
+
+
+def make_train(config: TrainConfig, env=None):
+    """Returns ``(init, run_chunk)``, pure functions the caller may jit.
+
+    ``init() -> TrainState`` builds the state of all seeds (keys from
+    ``config.seed``). ``run_chunk(state) -> (state, ChunkMetrics)`` advances
+    every seed by ``config.steps_per_chunk`` env steps.
+    """
+    c = build(config, env)
+    return _make_train(c)
+
+
+def _make_train(c: Components):
+    config, env, learner, replay = c.config, c.env, c.learner, c.replay
+    n = config.num_envs
+    env_repeats, updates_per_iter = config.iteration
+    b = config.learner.batch_size
+    groups = min(n, b)
+    rows_per_group, samples_per_group = n // groups, b // groups
+    action_size = env.action_size
+
+    def init_one(key):
+        k_learner, k_env, k_run = jax.random.split(key, 3)
+        env_state = jax.vmap(env.reset)(jax.random.split(k_env, n))
+        return (learner.init(k_learner), replay.init(c.example_transition), env_state, k_run,
+                jnp.zeros((n,), jnp.float32), jnp.zeros((n,), jnp.int32))
+
+    def init():
+        parts = jax.vmap(init_one)(_seed_keys(config))
+        return TrainState(*parts, step=jnp.int32(0), updates=jnp.int32(0))
+
+    def sample(replay_state, key):
+        """Stratified over env rows: ``groups`` groups of rows, vmapped."""
+        grouped = jax.tree.map(lambda x: x.reshape((groups, rows_per_group) + x.shape[1:]), replay_state)
+        keys = jax.random.split(key, groups)
+        batch = jax.vmap(lambda s, k: replay.sample(s, k, samples_per_group))(grouped, keys)
+        return jax.tree.map(lambda x: x.reshape((b,) + x.shape[2:]), batch)
+
+    def env_step(carry, key, params, learning):
+        env_state, replay_state, ep_return, ep_length, stats = carry
+        k_act, k_rand = jax.random.split(key)
+        obs = jax.vmap(learner.policy_input)(env_state.obs, env_state.info)
+        policy_action = learner.act(params, obs, k_act)
+        random_action = jax.random.uniform(k_rand, (n, action_size), jnp.float32, -1.0, 1.0)
+        action = jnp.where(learning, policy_action, random_action)
+        next_state = jax.vmap(env.step)(env_state, action)
+        transition = transition_from_step(learner, env_state, action, next_state)
+        replay_state = replay.add(replay_state, transition)
+        done = next_state.done > 0
+        ep_return = ep_return + next_state.reward
+        ep_length = ep_length + 1
+        episodes, return_sum, length_sum = stats
+        stats = (episodes + jnp.sum(done),
+                 return_sum + jnp.sum(jnp.where(done, ep_return, 0.0)),
+                 length_sum + jnp.sum(jnp.where(done, ep_length, 0)))
+        ep_return = jnp.where(done, 0.0, ep_return)
+        ep_length = jnp.where(done, 0, ep_length)
+        return (next_state, replay_state, ep_return, ep_length, stats)
+
+    def do_updates(learner_state, replay_state, key):
+        def one(ls, k):
+            k_sample, k_update = jax.random.split(k)
+            ls, metrics = learner.update(ls, sample(replay_state, k_sample), k_update)
+            return ls, metrics
+        ls, metrics = jax.lax.scan(one, learner_state, jax.random.split(key, updates_per_iter))
+        return ls, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+
+    def iteration_one(seed_state, learning):
+        learner_state, replay_state, env_state, key, ep_return, ep_length, stats, msum = seed_state
+        key, k_env, k_upd = jax.random.split(key, 3)
+        carry = (env_state, replay_state, ep_return, ep_length, stats)
+        params = learner.acting_params(learner_state)
+        carry, _ = jax.lax.scan(lambda cr, k: (env_step(cr, k, params, learning), None),
+                                carry, jax.random.split(k_env, env_repeats))
+        env_state, replay_state, ep_return, ep_length, stats = carry
+        metrics_shape = jax.eval_shape(do_updates, learner_state, replay_state, k_upd)[1]
+        learner_state, metrics = jax.lax.cond(
+            learning,
+            lambda: do_updates(learner_state, replay_state, k_upd),
+            lambda: (learner_state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), metrics_shape)))
+        msum = jax.tree.map(lambda a, m: a + jnp.where(learning, m, 0.0), msum, metrics)
+        return (learner_state, replay_state, env_state, key, ep_return, ep_length, stats, msum)
+
+    def run_chunk(state: TrainState):
+        s = config.seeds
+        stats0 = (jnp.zeros((s,), jnp.int32), jnp.zeros((s,), jnp.float32), jnp.zeros((s,), jnp.int32))
+        one_ls = jax.tree.map(lambda x: x[0], state.learner)
+        one_rs = jax.tree.map(lambda x: x[0], state.replay)
+        mshape = jax.eval_shape(do_updates, one_ls, one_rs, jax.random.PRNGKey(0))[1]
+        msum0 = jax.tree.map(lambda m: jnp.zeros((s,) + m.shape, jnp.float32), mshape)
+        per_seed = (state.learner, state.replay, state.env, state.key, state.ep_return,
+                    state.ep_length, stats0, msum0)
+
+        def body(carry, _):
+            per_seed, step, updates = carry
+            learning = step >= config.warmup_steps
+            per_seed = jax.vmap(iteration_one, in_axes=(0, None))(per_seed, learning)
+            step = step + config.steps_per_iter
+            updates = updates + jnp.where(learning, updates_per_iter, 0)
+            return (per_seed, step, updates), learning
+
+        (per_seed, step, updates), learned = jax.lax.scan(
+            body, (per_seed, state.step, state.updates), None, length=config.iters_per_chunk)
+        learner_state, replay_state, env_state, key, ep_return, ep_length, stats, msum = per_seed
+        n_learn = jnp.maximum(jnp.sum(learned), 1)
+        metrics = ChunkMetrics(episodes=stats[0], return_sum=stats[1], length_sum=stats[2],
+                               learner=jax.tree.map(lambda m: m / n_learn, msum))
+        new_state = TrainState(learner_state, replay_state, env_state, key, ep_return, ep_length,
+                               step, updates)
+        return new_state, metrics
+
+    return init, run_chunk
+
+
+def make_evaluate(config: TrainConfig, env=None, learner=None):
+    """Returns ``evaluate(learner_states, key) -> returns [S, eval_episodes]``.
+
+    Deterministic policy, ``eval_episodes`` delayed envs per seed, each run
+    to its agent-side episode end (time limit + the largest total delay +
+    1 steps bounds it), under ``lax.scan``. Pure; the caller jits it.
+    """
+    if env is None or learner is None:
+        c = build(config, env)
+        env, learner = c.env, c.learner
+    e = config.eval_episodes
+    horizon = int(env.episode_length) + int(env.total_delay.max_delay) + 2
+
+    def one_seed(learner_state, key):
+        params = learner.acting_params(learner_state)
+        k_reset, k_loop = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, e))
+
+        def step(carry, k):
+            state, ret, alive = carry
+            obs = jax.vmap(learner.policy_input)(state.obs, state.info)
+            action = learner.act(params, obs, k, deterministic=True)
+            state = jax.vmap(env.step)(state, action)
+            ret = ret + jnp.where(alive, state.reward, 0.0)
+            alive = alive & (state.done <= 0)
+            return (state, ret, alive), None
+
+        init = (state, jnp.zeros((e,), jnp.float32), jnp.ones((e,), bool))
+        (_, ret, _), _ = jax.lax.scan(step, init, jax.random.split(k_loop, horizon))
+        return ret
+
+    def evaluate(learner_states, key):
+        keys = jax.random.split(key, config.seeds)
+        return jax.vmap(one_seed)(learner_states, keys)
+
+    return evaluate
+
+
+def shardings(state_shape: TrainState, mesh: jax.sharding.Mesh) -> TrainState:
+    """Data-parallel layout: env and replay rows split over ``mesh``'s
+    ``"env"`` axis (their axis 1, after the seed axis), the rest replicated."""
+    P = jax.sharding.PartitionSpec
+    rows = jax.sharding.NamedSharding(mesh, P(None, "env"))
+    rep = jax.sharding.NamedSharding(mesh, P())
+    per_row = lambda tree: jax.tree.map(lambda x: rows if x.ndim >= 2 else rep, tree)
+    rep_tree = lambda tree: jax.tree.map(lambda _: rep, tree)
+    return TrainState(
+        learner=rep_tree(state_shape.learner), replay=per_row(state_shape.replay),
+        env=per_row(state_shape.env), key=rep, ep_return=rows, ep_length=rows,
+        step=rep, updates=rep)
+
+
+# ---------------------------------------------------------------------------
+# Host-side driver
+# ---------------------------------------------------------------------------
+
+def make_mesh(num_envs: int, devices=None) -> jax.sharding.Mesh:
+    """A 1-D ``"env"`` mesh over the local devices that divide ``num_envs``."""
+    devices = list(devices if devices is not None else jax.local_devices())
+    d = len(devices)
+    while num_envs % d:
+        d -= 1
+    return jax.sharding.Mesh(np.array(devices[:d]), ("env",))
+
+
+def memory_bytes(c: Components) -> int:
+    """Replay bytes for all seeds (the dominant allocation)."""
+    per_seed = replay_lib.replay_bytes(c.config.replay_per_env, c.config.num_envs, c.example_transition)
+    return int(per_seed) * c.config.seeds
+
+
+def total_memory_bytes() -> int:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
+        return 0
+
+
+def check_memory(c: Components, fraction: float = 0.7) -> None:
+    """Refuses, with the figures, a config whose replay cannot fit in memory.
+
+    The budget is ``fraction`` of physical memory (the rest is for the
+    program, XLA's temporaries and a checkpoint's host copy).
+    """
+    need = memory_bytes(c)
+    have = total_memory_bytes()
+    if have and need > fraction * have:
+        per = replay_lib.bytes_per_transition(c.example_transition)
+        raise MemoryError(
+            f"replay needs {need / 2**30:.1f} GiB ({per} B/transition x {c.config.replay_per_env} "
+            f"x {c.config.num_envs} envs x {c.config.seeds} seeds) but this machine has "
+            f"{have / 2**30:.1f} GiB ({fraction:.0%} usable): lower --replay-size, --seeds or --steps")
+
+
+class Policy(NamedTuple):
+    """What :func:`train` returns for acting: ``act(params, obs, key)``."""
+
+    act: Callable
+    policy_input: Callable
+
+
+def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = None,
+          resume: bool = False, progress: bool = True, devices=None, log_fn=None):
+    """Trains and returns ``(make_policy, params, metrics)``.
+
+    Args:
+      env: a registered env name, or an env object (the delayed env from
+        ``envs.make``); a name overrides ``config.env``.
+      config: a :class:`TrainConfig` (defaults: the paper's).
+      out: run directory for config, metrics, curve and checkpoints; None
+        keeps everything in memory (no checkpoints).
+      resume: continue from the newest checkpoint in ``out``.
+      progress: show a progress bar (env steps, steps/s, last eval, ETA).
+      devices: devices to shard envs and replay over (default: all local).
+
+    Returns:
+      make_policy: ``make_policy(params, deterministic=True) -> f(obs, key)``
+        for one seed's params (index the seed axis of ``params``).
+      params: the acting (actor) params of every seed, leading axis = seed.
+      metrics: the list of logged rows (train and eval).
+    """
+    from dadac_jax import checkpoint as ckpt_lib
+    from dadac_jax.progress import Progress
+    from dadac_jax.run_log import RunLog
+
+    config = config or TrainConfig()
+    env_obj = None
+    if isinstance(env, str):
+        if env != config.env:
+            config = dataclasses.replace(config, env=env)
+    elif env is not None:
+        env_obj = env
+    c = build(config, env_obj)
+    check_memory(c)
+    init, run_chunk = _make_train(c)
+    evaluate = make_evaluate(config, c.env, c.learner)
+
+    mesh = make_mesh(config.num_envs, devices)
+    state_shape = jax.eval_shape(init)
+    sh = shardings(state_shape, mesh)
+    run_j = jax.jit(run_chunk, in_shardings=(sh,), donate_argnums=0)
+    eval_j = jax.jit(evaluate)
+    config_dict = config.to_dict()
+    ckpt_dir = os.path.join(out, "checkpoints") if out else None
+
+    start_step = None
+    if resume:
+        if not out:
+            raise ValueError("resume needs a run directory (out)")
+        start_step = ckpt_lib.latest(ckpt_dir)
+        if start_step is None:
+            raise FileNotFoundError(f"--resume {out}: no checkpoint in {ckpt_dir}")
+        meta = ckpt_lib.load_meta(ckpt_dir, start_step)
+        ckpt_lib.check_compatible(meta["config"], config_dict, path=f"{ckpt_dir}/step_{start_step}")
+        like = jax.tree.map(lambda s, shd: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=shd),
+                            state_shape, sh)
+        state = ckpt_lib.restore(ckpt_dir, start_step, like)
+        state = TrainState(*state)
+    else:
+        state = jax.jit(init, out_shardings=sh)()
+
+    log = RunLog(out, config_dict, resume_step=start_step, title=_title(config)) if out else None
+    rows: list[dict] = list(log.rows) if log else []
+
+    def emit(row):
+        rows.append(row)
+        if log:
+            log.log(row)
+        if log_fn:
+            log_fn(row)
+
+    def save(step):
+        if ckpt_dir:
+            ckpt_lib.save(ckpt_dir, step, state, {"config": config_dict})
+
+    step = int(state.step)
+    last_eval = next((r["return_mean"] for r in reversed(rows) if r["kind"] == "eval"), None)
+    bar = Progress(config.total_steps, initial=step, enabled=progress,
+                   desc=f"{config.learner.algo} {config.env}")
+    import time
+    try:
+        while step < config.total_steps:
+            t0 = time.perf_counter()
+            state, m = run_j(state)
+            m = jax.device_get(m)
+            new_step = int(state.step)
+            dt = time.perf_counter() - t0
+            episodes = np.asarray(m.episodes)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                per_seed_return = np.where(episodes > 0, np.asarray(m.return_sum) / np.maximum(episodes, 1), np.nan)
+            row = {"kind": "train", "step": new_step, "updates": int(state.updates),
+                   "steps_per_s": config.steps_per_chunk * config.seeds / dt, "seconds": dt,
+                   "episodes": int(episodes.sum()),
+                   "train_return": float(np.nanmean(per_seed_return)) if np.any(episodes > 0) else None}
+            if int(state.updates) > 0:
+                row.update({k: float(np.mean(v)) for k, v in m.learner.items()})
+            emit(row)
+            crossed = lambda every: every and (new_step // every > step // every)
+            if crossed(config.eval_every) or new_step >= config.total_steps:
+                key = jax.random.fold_in(jax.random.PRNGKey(config.seed), new_step)
+                returns = np.asarray(jax.device_get(eval_j(state.learner, key)))  # [S, E]
+                per_seed = returns.mean(axis=1)
+                last_eval = float(per_seed.mean())
+                emit({"kind": "eval", "step": new_step, "return_mean": last_eval,
+                      "return_std": float(per_seed.std()), "returns": per_seed.tolist()})
+            step = new_step
+            if crossed(config.checkpoint_every) or step >= config.total_steps:
+                save(step)
+            bar.update(step, steps_per_s=row["steps_per_s"], last_eval=last_eval)
+    except KeyboardInterrupt:
+        bar.close()
+        if ckpt_dir and step < config.total_steps and int(state.step) == step:
+            save(step)
+            print(f"\ninterrupted: checkpoint saved at step {step} in {ckpt_dir}; "
+                  f"continue with --resume {out}")
+        raise
+    finally:
+        bar.close()
+        if log:
+            log.close()
+
+    learner = c.learner
+    acting = jax.vmap(learner.acting_params)(state.learner)
+
+    def make_policy(params, deterministic: bool = True):
+        def policy(obs, key=None):
+            key = jax.random.PRNGKey(0) if key is None else key
+            return learner.act(params, obs, key, deterministic=deterministic)
+        return policy
+
+    return make_policy, acting, rows
+
+
+def _title(config: TrainConfig) -> str:
+    od = delays_lib.resolve(config.obs_delay).name
+    ad = delays_lib.resolve(config.action_delay).name
+    return f"{config.learner.algo} on {config.env} (obs delay {od}, action delay {ad})"

@@ -1,0 +1,131 @@
+"""Delayed environments: ``envs.make(name, obs_delay=..., action_delay=...)``.
+
+Registered names (:func:`names`): the Brax MJX tasks ``humanoid``, ``ant``,
+``halfcheetah``, ``hopper``, ``walker2d``, ``reacher`` (``brax.envs``,
+``backend='mjx'``) and ``pendulum`` (pure JAX, Gymnasium Pendulum-v1, see
+:mod:`envs.pendulum`). Each simulator is wrapped in Brax's ``EpisodeWrapper``
+for its time limit (truncation), then in :class:`envs.delay.DelayWrapper`.
+
+Defaults: ``episode_length=None`` means the env's own default (1000 for the
+Brax tasks, 200 for pendulum). ``sim_reset=None`` means ``"fresh"`` for
+pendulum (a new random initial state each episode, cheap) and ``"cached"`` for
+the MJX tasks (Brax's approach: each env restores the initial state of its
+last explicit ``reset``; recomputing an MJX reset every step under ``vmap``
+would cost about as much as the step itself).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Dict, Optional
+
+from envs.delay import SIM_RESET_MODES, DelayState, DelayWrapper, canonicalize
+from envs.pendulum import Pendulum
+
+__all__ = ["make", "make_simulator", "names", "DelayWrapper", "DelayState", "Pendulum",
+           "canonicalize", "BRAX_ENVS", "DEFAULT_EPISODE_LENGTH"]
+
+#: Registered name -> the name in ``brax.envs``.
+BRAX_ENVS: Dict[str, str] = {
+    "humanoid": "humanoid",
+    "ant": "ant",
+    "halfcheetah": "halfcheetah",
+    "hopper": "hopper",
+    "walker2d": "walker2d",
+    "reacher": "reacher",
+}
+
+#: Brax's conventional time limit for its tasks.
+DEFAULT_EPISODE_LENGTH = 1000
+
+
+def _pendulum(**kwargs):
+    return Pendulum(**kwargs), Pendulum.episode_length, "fresh"
+
+
+def _brax(name: str) -> Callable:
+    def build(**kwargs):
+        from brax import envs as brax_envs  # slow import: only when asked for
+
+        kwargs.setdefault("backend", "mjx")
+        return brax_envs.get_environment(BRAX_ENVS[name], **kwargs), DEFAULT_EPISODE_LENGTH, "cached"
+
+    return build
+
+
+_REGISTRY: Dict[str, Callable] = {"pendulum": _pendulum, **{n: _brax(n) for n in BRAX_ENVS}}
+
+
+def names() -> list[str]:
+    """The env names :func:`make` accepts."""
+    return sorted(_REGISTRY)
+
+
+def _episode_wrapper():
+    try:
+        from brax.envs.wrappers.training import EpisodeWrapper
+    except ImportError:  # pragma: no cover - older/newer Brax layouts
+        from brax.envs.wrappers import EpisodeWrapper  # type: ignore
+    return EpisodeWrapper
+
+
+def _check_name(name) -> str:
+    if not isinstance(name, str) or name.strip().lower() not in _REGISTRY:
+        raise ValueError(f"unknown env {name!r}; valid: {', '.join(names())}")
+    return name.strip().lower()
+
+
+def _check_int(what: str, value, minimum: int) -> int:
+    import numbers
+
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or int(value) < minimum:
+        raise ValueError(f"{what} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def make_simulator(name: str, episode_length: Optional[int] = None, **kwargs):
+    """The undelayed simulator: the raw env in Brax's ``EpisodeWrapper``.
+
+    Returns ``(env, default_sim_reset)``. ``kwargs`` go to the env constructor
+    (``brax.envs.get_environment`` for the MJX tasks).
+    """
+    key = _check_name(name)
+    if episode_length is not None:
+        episode_length = _check_int("episode_length", episode_length, 1)
+    raw, default_length, default_reset = _REGISTRY[key](**kwargs)
+    length = default_length if episode_length is None else episode_length
+    return _episode_wrapper()(raw, length, 1), default_reset
+
+
+def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[int] = None,
+         action_history: int = 0, auto_reset: bool = True, sim_reset: Optional[str] = None,
+         record_delays: bool = False, **kwargs) -> DelayWrapper:
+    """A delayed env (unbatched; ``jax.vmap`` its ``reset``/``step``).
+
+    Args:
+      name: one of :func:`names`.
+      obs_delay, action_delay: None (no delay), a name (``"gamma"``,
+        ``"double_gaussian"``, ``"uniform"``, ``"fixed:3"``, ``"uniform:1:4"``),
+        a PMF list (index = delay) or a ``DelayDistribution``.
+      episode_length: the time limit in env steps; None = the env's default
+        (1000 for Brax tasks, 200 for pendulum).
+      action_history: H >= 0, puts the last H actions sent in
+        ``info['action_history']``.
+      auto_reset: Brax-style reset in the step where the agent's episode ends.
+      sim_reset: ``"fresh"`` or ``"cached"``; None = the env's default
+        (pendulum ``"fresh"``, MJX tasks ``"cached"``).
+      record_delays: put the per-step delay draws in ``info`` (for tests).
+      **kwargs: passed to the env constructor.
+    """
+    key = _check_name(name)
+    if episode_length is not None:
+        episode_length = _check_int("episode_length", episode_length, 1)
+    action_history = _check_int("action_history", action_history, 0)
+    if sim_reset is not None and sim_reset not in SIM_RESET_MODES:
+        raise ValueError(f"sim_reset must be one of {SIM_RESET_MODES} or None, got {sim_reset!r}")
+    # Resolve delays before building the (slow) simulator so bad specs fail fast.
+    from dadac_jax import delays
+
+    obs_d, act_d = delays.resolve(obs_delay), delays.resolve(action_delay)
+    sim, default_reset = make_simulator(key, episode_length, **kwargs)
+    return DelayWrapper(sim, obs_d, act_d, action_history=action_history, auto_reset=auto_reset,
+                        sim_reset=sim_reset or default_reset, record_delays=record_delays)

@@ -1,0 +1,453 @@
+"""Random observation and action delays as a jittable Brax env transform.
+
+:class:`DelayWrapper` implements DESIGN.md section 3. Per agent step ``t``
+(``t = 0, 1, ...`` within an episode):
+
+1. The agent's action ``a_t`` becomes a packet with delay ``d_a ~ P_a`` that
+   reaches the simulator at step ``t + d_a``.
+2. The simulator applies the newest arrived action (largest send step); if no
+   newer one arrived it keeps the previous one; before the episode's first
+   action arrives it applies zeros.
+3. Physics advances one env step (env reward ``rho_t``, termination and
+   time-limit flags). Once the simulator has terminated or hit its time limit
+   physics is frozen: its state stops changing and ``env_reward`` is 0.
+4. The simulator sends an observation packet (observation, cumulative episode
+   reward, terminated and truncated flags) with delay ``d_o ~ P_o``; while
+   frozen this is a copy of the final packet, each copy with its own delay.
+5. The agent holds the newest arrived packet (largest creation step); a packet
+   older than the held one is dropped; if nothing newer arrived it keeps the
+   held one. The agent's reward is the cumulative reward of the packet it now
+   holds minus that of the packet it held before (computed as the sum of the
+   per-step env rewards of the packets created in between, which is the same
+   number without the cancellation error of subtracting two float32 sums). So
+   the agent's rewards sum to the env's rewards over each episode.
+6. The agent's episode ends (``done = 1``) at the step it receives a packet
+   carrying a flag. Only then are the simulator, both queues and all counters
+   reset (with ``auto_reset=True``, in the same step, Brax style).
+
+Every packet arrives within ``max_delay`` steps, so each stream is a ring
+buffer of ``max_delay + 1`` slots indexed by creation step modulo the size;
+"newest arrived" is a masked argmax over it. All per-step work is O(max_delay)
+elementwise work on small arrays (no Python loops over time, no scatter or
+gather: slot writes and reads are one-hot selects).
+
+Conventions (``t`` = index of the step being taken, the reset state is "step
+-1"): the initial observation counts as created at step -1 and delivered at
+once; the zero action counts as sent at step -1. Hence ``obs_age`` is
+``t - creation step`` of the held packet (0 at reset and with no delay; ``k``
+once ``t >= k - 1`` under a fixed delay ``k``) and ``action_age`` is
+``t - send step`` of the applied action.
+
+``state.info`` keys (all present at reset and after every step, fixed dtypes):
+
+  ``obs_age``      int32    steps since the held observation was created
+  ``action_age``   int32    steps since the applied action was sent
+  ``true_obs``     float32  [obs_size] observation of the current simulator state
+  ``env_reward``   float32  the simulator's reward this step (0 while frozen)
+  ``terminated``   float32  flag in the delivered packet (agent side)
+  ``truncated``    float32  time-limit flag in the delivered packet (agent side)
+  ``next_obs``     float32  delivered observation before any auto-reset
+  ``next_true_obs``float32  simulator observation before any auto-reset
+  ``action_history`` float32 [H, action_size] last H actions sent, oldest
+                   first (after step t it ends with a_t), only when H > 0
+  ``next_action_history`` the same before any auto-reset, only when H > 0
+  ``obs_delay_sample``, ``action_delay_sample`` int32, the delays drawn for
+                   this step's two packets, only with ``record_delays=True``
+
+With auto-reset, ``obs``, ``obs_age``, ``action_age``, ``true_obs`` and
+``action_history`` describe the state after the reset (the new episode's
+first observation, ages 0, zero history); ``reward``, ``done``,
+``env_reward``, ``terminated``, ``truncated`` and the ``next_*`` keys describe
+the transition that just ended. When ``done`` is 0 the ``next_*`` keys equal
+their current counterparts.
+
+Simulator resets on auto-reset (``sim_reset``): ``"fresh"`` calls the inner
+env's ``reset`` with a new key (every step, selected under ``where``, which is
+cheap for pure-JAX envs like pendulum); ``"cached"`` restores the simulator
+state produced by the last explicit :meth:`DelayWrapper.reset` (Brax's
+``AutoResetWrapper`` approach: no reset computation per step, but every
+episode of an env starts from the same initial state). Queues, counters, held
+observation, cumulative reward and action history are always reset; the PRNG
+key keeps advancing, so delay draws are never reused.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State
+from flax import struct
+from jax import lax
+
+from dadac_jax import delays as delays_lib
+
+__all__ = ["DelayWrapper", "DelayState", "DelayQueues", "canonicalize", "SIM_RESET_MODES"]
+
+SIM_RESET_MODES = ("fresh", "cached")
+
+_F32 = jnp.float32
+_I32 = jnp.int32
+
+
+def _canonical_leaf(x):
+    x = jnp.asarray(x)
+    dt = x.dtype
+    if jnp.issubdtype(dt, jnp.floating):
+        target = _F32
+    elif jnp.issubdtype(dt, jnp.bool_):
+        target = jnp.bool_
+    elif jnp.issubdtype(dt, jnp.unsignedinteger):
+        target = jnp.uint32
+    elif jnp.issubdtype(dt, jnp.integer):
+        target = _I32
+    else:  # PRNG key arrays and anything exotic: leave as is
+        return x
+    # convert_element_type also drops weak types, so reset and step agree.
+    return lax.convert_element_type(x, target)
+
+
+def canonicalize(tree):
+    """Casts every leaf to a fixed dtype (float32/int32/uint32/bool), not weak.
+
+    Brax envs return e.g. a strong float32 ``done`` from ``reset`` and a weak
+    one from ``step``; a jitted step fed its own output would then compile
+    twice. Casting both to the same types makes the pytrees identical.
+    Also rebuilds every container, so in-place ``dict`` updates made by
+    wrapped envs (``state.info[...] = ...``) cannot reach the caller's copy.
+    """
+    return jax.tree.map(_canonical_leaf, tree)
+
+
+@struct.dataclass
+class DelayQueues:
+    """Internal state of the delay transform (one env, unbatched)."""
+
+    key: jax.Array            # uint32[2], advances every step and across episodes
+    t: jax.Array              # int32, agent steps taken in this episode
+    # action stream: ring buffer indexed by send step % (K_a + 1)
+    act_buf: jax.Array        # f32 [K_a+1, A]
+    act_sent: jax.Array       # i32 [K_a+1], -1 = empty
+    act_arrive: jax.Array     # i32 [K_a+1]
+    applied: jax.Array        # f32 [A], the action the simulator applies
+    applied_sent: jax.Array   # i32, its send step (-1 = the zero action)
+    # observation stream: ring buffer indexed by creation step % (K_o + 1)
+    obs_buf: jax.Array        # f32 [K_o+1, O]
+    obs_sent: jax.Array       # i32 [K_o+1], creation step, -1 = empty
+    obs_arrive: jax.Array     # i32 [K_o+1]
+    obs_reward: jax.Array     # f32 [K_o+1], env reward of the creating step
+    obs_cum: jax.Array        # f32 [K_o+1], cumulative episode reward
+    obs_term: jax.Array       # bool [K_o+1]
+    obs_trunc: jax.Array      # bool [K_o+1]
+    held_obs: jax.Array       # f32 [O], the agent's observation
+    held_sent: jax.Array      # i32, its creation step (-1 = initial obs)
+    held_cum: jax.Array       # f32, its cumulative reward
+    held_term: jax.Array      # bool
+    held_trunc: jax.Array     # bool
+    sim_cum: jax.Array        # f32, simulator-side cumulative episode reward
+    history: Optional[jax.Array]  # f32 [H, A] or None
+    sim: Any                  # inner sim State without pipeline_state (dict)
+    sim_init: Any             # cached initial inner sim State ("cached") or None
+
+
+@struct.dataclass
+class DelayState(State):
+    """A Brax ``State`` whose ``delay`` field holds the transform's queues.
+
+    ``pipeline_state`` is the simulator's physics state (not delayed), ``obs``
+    the delivered observation, ``reward`` the agent's reward, ``done`` the end
+    of the agent's episode (float32), ``metrics`` the simulator's metrics.
+    """
+
+    delay: Optional[DelayQueues] = None
+
+
+def _where(c, x, y):
+    """``jnp.where`` over matching pytrees with a scalar condition."""
+    return jax.tree.map(lambda a, b: jnp.where(c, a, b), x, y)
+
+
+def _select_slot(onehot, buf):
+    """Reads the slot marked by a one-hot mask (all False -> zeros)."""
+    m = jnp.reshape(onehot, onehot.shape + (1,) * (buf.ndim - 1))
+    return jnp.sum(jnp.where(m, buf, jnp.zeros((), buf.dtype)), axis=0).astype(buf.dtype)
+
+
+def _write_slot(onehot, buf, value):
+    m = jnp.reshape(onehot, onehot.shape + (1,) * (buf.ndim - 1))
+    return jnp.where(m, jnp.asarray(value, buf.dtype)[None], buf)
+
+
+def _newest_arrived(sent, arrive, t, held_sent):
+    """Masked argmax: the newest packet that has arrived by ``t`` and is newer
+    than the held one. Returns (one-hot mask, found?, its send step)."""
+    ok = (arrive <= t) & (sent > held_sent)
+    best = jnp.max(jnp.where(ok, sent, jnp.int32(-2)))
+    found = best > held_sent
+    return ok & (sent == best) & found, found, jnp.where(found, best, held_sent)
+
+
+class DelayWrapper(Env):
+    """Delays the observations and/or actions of a (time-limited) Brax env.
+
+    Args:
+      env: the simulator, an unbatched Brax ``Env`` whose ``done`` is its
+        termination or time limit and whose ``info['truncation']`` (if present,
+        as with Brax's ``EpisodeWrapper``) marks the time limit.
+      obs_delay, action_delay: anything :func:`dadac_jax.delays.resolve`
+        accepts (None = no delay, a name, a PMF vector, a distribution).
+      action_history: H >= 0; with H > 0 ``info['action_history']`` holds the
+        last H actions sent.
+      auto_reset: reset (Brax style) in the step where the agent's episode ends.
+      sim_reset: ``"fresh"`` or ``"cached"`` (see the module docstring).
+      record_delays: also put the delays drawn each step into ``info``.
+
+    ``reset(rng)`` takes a raw ``uint32[2]`` key (a typed key is converted);
+    ``reset``/``step`` are unbatched: ``jax.vmap`` them for many envs.
+    """
+
+    def __init__(self, env: Env, obs_delay=None, action_delay=None, *,
+                 action_history: int = 0, auto_reset: bool = True,
+                 sim_reset: str = "fresh", record_delays: bool = False):
+        if isinstance(action_history, bool) or not isinstance(action_history, (int, np.integer)) \
+                or action_history < 0:
+            raise ValueError(f"action_history must be a non-negative integer, got {action_history!r}")
+        if sim_reset not in SIM_RESET_MODES:
+            raise ValueError(f"sim_reset must be one of {SIM_RESET_MODES}, got {sim_reset!r}")
+        self.env = env
+        self._obs_delay = delays_lib.resolve(obs_delay)
+        self._action_delay = delays_lib.resolve(action_delay)
+        self._total_delay = delays_lib.convolve(self._obs_delay, self._action_delay)
+        self._history = int(action_history)
+        self.auto_reset = bool(auto_reset)
+        self.sim_reset = sim_reset
+        self.record_delays = bool(record_delays)
+        self._obs_size = None
+
+    # ------------------------------------------------------------------ API
+    @property
+    def obs_delay(self) -> delays_lib.DelayDistribution:
+        return self._obs_delay
+
+    @property
+    def action_delay(self) -> delays_lib.DelayDistribution:
+        return self._action_delay
+
+    @property
+    def total_delay(self) -> delays_lib.DelayDistribution:
+        """``convolve(obs_delay, action_delay)``: the learner's target PMF."""
+        return self._total_delay
+
+    @property
+    def action_history(self) -> int:
+        return self._history
+
+    @property
+    def episode_length(self) -> Optional[int]:
+        """The simulator's time limit (from its ``EpisodeWrapper``), or None."""
+        n = getattr(self.env, "episode_length", None)
+        return None if n is None else int(n)
+
+    @property
+    def observation_size(self) -> int:
+        if self._obs_size is None:
+            size = self.env.observation_size
+            if not isinstance(size, (int, np.integer)):
+                raise TypeError(f"DelayWrapper needs a flat array observation, got size {size!r}")
+            self._obs_size = int(size)
+        return self._obs_size
+
+    @property
+    def action_size(self) -> int:
+        return int(self.env.action_size)
+
+    @property
+    def backend(self) -> str:
+        return self.env.backend
+
+    @property
+    def unwrapped(self) -> Env:
+        return self.env.unwrapped
+
+    def __repr__(self) -> str:
+        return (f"DelayWrapper({type(self.env.unwrapped).__name__}, obs_delay={self._obs_delay.name}, "
+                f"action_delay={self._action_delay.name}, episode_length={self.episode_length}, "
+                f"action_history={self._history}, auto_reset={self.auto_reset}, "
+                f"sim_reset={self.sim_reset!r})")
+
+    # ------------------------------------------------------------ internals
+    @staticmethod
+    def _draw(dist: delays_lib.DelayDistribution, key) -> jax.Array:
+        if dist.is_deterministic:
+            return jnp.int32(dist.max_delay)
+        return dist.sample(key)
+
+    @staticmethod
+    def _flags(sim: State):
+        done = sim.done > 0
+        trunc = jnp.asarray(sim.info.get("truncation", jnp.zeros((), _F32))) > 0
+        trunc = trunc & done
+        return done & ~trunc, trunc
+
+    def _sim_reset(self, key) -> State:
+        return canonicalize(self.env.reset(key))
+
+    def _init_queues(self, sim: State, key, sim_init) -> DelayQueues:
+        """Queues of a new episode whose simulator state is ``sim``."""
+        ka, ko = self._action_delay.max_delay + 1, self._obs_delay.max_delay + 1
+        obs = jnp.asarray(sim.obs, _F32)
+        a = self.action_size
+        empty = lambda n: jnp.full((n,), -1, _I32)
+        return DelayQueues(
+            key=key,
+            t=jnp.zeros((), _I32),
+            act_buf=jnp.zeros((ka, a), _F32),
+            act_sent=empty(ka),
+            act_arrive=jnp.zeros((ka,), _I32),
+            applied=jnp.zeros((a,), _F32),
+            applied_sent=jnp.full((), -1, _I32),
+            obs_buf=jnp.zeros((ko,) + obs.shape, _F32),
+            obs_sent=empty(ko),
+            obs_arrive=jnp.zeros((ko,), _I32),
+            obs_reward=jnp.zeros((ko,), _F32),
+            obs_cum=jnp.zeros((ko,), _F32),
+            obs_term=jnp.zeros((ko,), bool),
+            obs_trunc=jnp.zeros((ko,), bool),
+            held_obs=obs,
+            held_sent=jnp.full((), -1, _I32),
+            held_cum=jnp.zeros((), _F32),
+            held_term=jnp.zeros((), bool),
+            held_trunc=jnp.zeros((), bool),
+            sim_cum=jnp.zeros((), _F32),
+            history=jnp.zeros((self._history, a), _F32) if self._history else None,
+            sim=dict(obs=sim.obs, reward=sim.reward, done=sim.done, metrics=sim.metrics,
+                     info=sim.info),
+            sim_init=sim_init,
+        )
+
+    @staticmethod
+    def _sim_state(pipeline_state, q: DelayQueues) -> State:
+        return State(pipeline_state=pipeline_state, **q.sim)
+
+    def _info(self, q: DelayQueues, *, env_reward, terminated, truncated, next_obs,
+              next_true_obs, next_history, d_o, d_a) -> dict:
+        t_now = q.t - 1  # index of the step just taken (-1 at reset)
+        info = dict(
+            obs_age=(t_now - q.held_sent).astype(_I32),
+            action_age=(t_now - q.applied_sent).astype(_I32),
+            true_obs=jnp.asarray(q.sim["obs"], _F32),
+            env_reward=jnp.asarray(env_reward, _F32),
+            terminated=jnp.asarray(terminated, _F32),
+            truncated=jnp.asarray(truncated, _F32),
+            next_obs=jnp.asarray(next_obs, _F32),
+            next_true_obs=jnp.asarray(next_true_obs, _F32),
+        )
+        if self._history:
+            info["action_history"] = q.history
+            info["next_action_history"] = next_history
+        if self.record_delays:
+            info["obs_delay_sample"] = jnp.asarray(d_o, _I32)
+            info["action_delay_sample"] = jnp.asarray(d_a, _I32)
+        return info
+
+    # --------------------------------------------------------------- reset
+    def reset(self, rng: jax.Array) -> DelayState:
+        if jnp.issubdtype(jnp.asarray(rng).dtype, jax.dtypes.prng_key):
+            rng = jax.random.key_data(rng)
+        rng = jnp.asarray(rng, jnp.uint32)
+        sim_key, delay_key = jax.random.split(rng)
+        sim = self._sim_reset(sim_key)
+        q = self._init_queues(sim, delay_key, sim if self.sim_reset == "cached" else None)
+        zero = jnp.zeros((), _F32)
+        no_delay = jnp.zeros((), _I32)
+        info = self._info(q, env_reward=zero, terminated=zero, truncated=zero,
+                          next_obs=q.held_obs, next_true_obs=sim.obs, next_history=q.history,
+                          d_o=no_delay, d_a=no_delay)
+        return DelayState(pipeline_state=sim.pipeline_state, obs=q.held_obs, reward=zero,
+                          done=zero, metrics=sim.metrics, info=info, delay=q)
+
+    # ---------------------------------------------------------------- step
+    def step(self, state: DelayState, action: jax.Array) -> DelayState:
+        q: DelayQueues = state.delay
+        if q is None:
+            raise ValueError("DelayWrapper.step needs a state returned by DelayWrapper.reset/step")
+        t = q.t
+        key, k_act, k_obs, k_reset = jax.random.split(q.key, 4)
+        d_a = self._draw(self._action_delay, k_act)
+        d_o = self._draw(self._obs_delay, k_obs)
+        a = jnp.reshape(jnp.asarray(action, _F32), (self.action_size,))
+
+        # 1-2. action packet in, newest arrived action applied.
+        ka = self._action_delay.max_delay + 1
+        slot_a = jnp.arange(ka, dtype=_I32) == (t % ka)
+        act_buf = _write_slot(slot_a, q.act_buf, a)
+        act_sent = jnp.where(slot_a, t, q.act_sent)
+        act_arrive = jnp.where(slot_a, t + d_a, q.act_arrive)
+        pick_a, found_a, applied_sent = _newest_arrived(act_sent, act_arrive, t, q.applied_sent)
+        applied = jnp.where(found_a, _select_slot(pick_a, act_buf), q.applied)
+
+        # 3. physics (frozen once the simulator is done).
+        sim_prev = self._sim_state(state.pipeline_state, q)
+        frozen = sim_prev.done > 0
+        # tree.map copies the containers: envs mutate state.info / metrics in place.
+        sim_next = canonicalize(self.env.step(jax.tree.map(lambda x: x, sim_prev), applied))
+        sim = _where(frozen, sim_prev, sim_next)
+        env_reward = jnp.where(frozen, jnp.zeros((), _F32), sim.reward)
+        sim_cum = q.sim_cum + env_reward
+        term, trunc = self._flags(sim)
+
+        # 4. observation packet out.
+        ko = self._obs_delay.max_delay + 1
+        slot_o = jnp.arange(ko, dtype=_I32) == (t % ko)
+        obs_buf = _write_slot(slot_o, q.obs_buf, sim.obs)
+        obs_sent = jnp.where(slot_o, t, q.obs_sent)
+        obs_arrive = jnp.where(slot_o, t + d_o, q.obs_arrive)
+        obs_reward = jnp.where(slot_o, env_reward, q.obs_reward)
+        obs_cum = jnp.where(slot_o, sim_cum, q.obs_cum)
+        obs_term = jnp.where(slot_o, term, q.obs_term)
+        obs_trunc = jnp.where(slot_o, trunc, q.obs_trunc)
+
+        # 5. the agent takes the newest arrived packet.
+        pick_o, found_o, held_sent = _newest_arrived(obs_sent, obs_arrive, t, q.held_sent)
+        sel = lambda buf, old: jnp.where(found_o, _select_slot(pick_o, buf), old)
+        held_obs = sel(obs_buf, q.held_obs)
+        held_cum = sel(obs_cum, q.held_cum)
+        held_term = sel(obs_term, q.held_term)
+        held_trunc = sel(obs_trunc, q.held_trunc)
+        # cum(new) - cum(old) == sum of the rewards of packets created in between.
+        between = (obs_sent > q.held_sent) & (obs_sent <= held_sent)
+        reward = jnp.sum(jnp.where(between, obs_reward, jnp.zeros((), _F32)))
+        done = held_term | held_trunc
+
+        history = q.history
+        if self._history:
+            history = jnp.concatenate([history[1:], a[None]], axis=0)
+
+        nq = DelayQueues(
+            key=key, t=t + 1,
+            act_buf=act_buf, act_sent=act_sent, act_arrive=act_arrive,
+            applied=applied, applied_sent=applied_sent,
+            obs_buf=obs_buf, obs_sent=obs_sent, obs_arrive=obs_arrive,
+            obs_reward=obs_reward, obs_cum=obs_cum, obs_term=obs_term, obs_trunc=obs_trunc,
+            held_obs=held_obs, held_sent=held_sent, held_cum=held_cum,
+            held_term=held_term, held_trunc=held_trunc, sim_cum=sim_cum, history=history,
+            sim=dict(obs=sim.obs, reward=sim.reward, done=sim.done, metrics=sim.metrics,
+                     info=sim.info),
+            sim_init=q.sim_init,
+        )
+        pipeline_state = sim.pipeline_state
+
+        # 6. the agent's episode ended: reset simulator, queues and counters.
+        if self.auto_reset:
+            new_sim = q.sim_init if self.sim_reset == "cached" else self._sim_reset(k_reset)
+            rq = self._init_queues(new_sim, key, None)
+            pipeline_state = _where(done, new_sim.pipeline_state, pipeline_state)
+            nq = _where(done, rq, nq.replace(sim_init=None)).replace(sim_init=q.sim_init)
+
+        info = self._info(nq, env_reward=env_reward, terminated=held_term, truncated=held_trunc,
+                          next_obs=held_obs, next_true_obs=sim.obs, next_history=history,
+                          d_o=d_o, d_a=d_a)
+        return DelayState(pipeline_state=pipeline_state, obs=nq.held_obs, reward=reward,
+                          done=done.astype(_F32), metrics=sim.metrics, info=info, delay=nq)

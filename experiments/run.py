@@ -1,0 +1,191 @@
+"""Train an agent on a delayed environment.
+
+  python -m experiments.run --env humanoid --delay double_gaussian
+
+runs DADAC with the paper's defaults (1e6 env steps, 1 update per env step,
+3 x 256 GELU nets, batch 256, 10,000 warm-up steps). ``--preset fast`` is a
+small configuration for the cheap ``pendulum`` env and quick checks.
+
+The run directory (``--out``, default ``runs/<env>-<algo>-<delay>``) gets
+config.json, train.csv / eval.csv / metrics.jsonl, TensorBoard events in
+tb/, curve.png (refreshed at each evaluation), checkpoints/ and summary.md.
+``--resume DIR`` continues a run from its newest checkpoint, exactly.
+Exit code 2 means a bad flag or value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+ALGOS = ("dadac", "dsac", "sac_vc", "sac")
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    pass
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from dadac_jax import presets
+
+    p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
+                                formatter_class=_Formatter)
+    p.add_argument("--env", default="humanoid", help="environment (see envs.names())")
+    p.add_argument("--algo", default="dadac", help=f"algorithm: one of {', '.join(presets.algos())}")
+    p.add_argument("--delay", default=None,
+                   help="observation delay (shorthand for --obs-delay): gamma, double_gaussian, "
+                        "uniform, none, fixed:K, uniform:LO:HI [default: double_gaussian]")
+    p.add_argument("--obs-delay", default=None, help="observation delay, same forms as --delay")
+    p.add_argument("--action-delay", default=None, help="action delay, same forms as --delay [default: none]")
+    p.add_argument("--preset", default="paper", choices=sorted(presets.PRESETS),
+                   help="defaults for every flag left unset: paper (the paper's table) or fast "
+                        "(small nets and budget)")
+    p.add_argument("--steps", type=int, default=None, help="env steps per seed [paper: 1000000]")
+    p.add_argument("--num-envs", type=int, default=None, help="envs stepped together [paper: 1]")
+    p.add_argument("--utd", type=float, default=None, help="gradient updates per env step [paper: 1]")
+    p.add_argument("--seeds", type=int, default=1, help="independent seeds trained in one program (vmapped)")
+    p.add_argument("--seed", type=int, default=0, help="first seed; seeds are seed..seed+seeds-1")
+    p.add_argument("--eval-every", type=int, default=None, help="env steps between evaluations [paper: 10000]")
+    p.add_argument("--eval-episodes", type=int, default=None, help="episodes per evaluation [paper: 10]")
+    p.add_argument("--discount-mode", default=None, choices=("offset", "one"),
+                   help="discount of offset k: gamma^max(k,1) (offset) or gamma (one) [offset]")
+    p.add_argument("--warmup", type=int, default=None, help="random-action env steps before learning [paper: 10000]")
+    p.add_argument("--batch-size", type=int, default=None, help="samples per update [paper: 256]")
+    p.add_argument("--hidden", default=None, help="hidden layer sizes, comma separated [paper: 256,256,256]")
+    p.add_argument("--replay-size", type=int, default=None, help="replay capacity per seed [paper: 1000000]")
+    p.add_argument("--episode-length", type=int, default=None, help="time limit (default: the env's own)")
+    p.add_argument("--chunk-steps", type=int, default=None, help="env steps per compiled chunk [1000]")
+    p.add_argument("--checkpoint-every", type=int, default=None, help="env steps between checkpoints [50000]")
+    p.add_argument("--out", default=None, help="run directory [runs/<env>-<algo>-<delay>]")
+    p.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue the run in DIR from its newest checkpoint (its config.json "
+                        "supplies every flag not given)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def config_from_args(args, parser):
+    """The TrainConfig the flags describe (preset first, then explicit flags)."""
+    from dadac_jax import presets
+
+    if args.resume:
+        path = os.path.join(args.resume, "config.json")
+        if not os.path.isfile(path):
+            parser.error(f"--resume {args.resume}: no config.json there (not a run directory)")
+        with open(path) as f:
+            base = presets.config_from_dict(json.load(f))
+    else:
+        base = presets.make(args.preset, env=args.env, algo=args.algo)
+    if args.delay is not None and args.obs_delay is not None:
+        parser.error("give --delay or --obs-delay, not both (--delay is the observation delay)")
+    obs_delay = args.obs_delay if args.obs_delay is not None else args.delay
+    learner_changes = {}
+    if args.discount_mode is not None:
+        learner_changes["discount_mode"] = args.discount_mode
+    if args.batch_size is not None:
+        learner_changes["batch_size"] = args.batch_size
+    if args.hidden is not None:
+        try:
+            learner_changes["hidden_sizes"] = tuple(int(h) for h in args.hidden.split(","))
+        except ValueError:
+            parser.error(f"--hidden must be comma-separated integers, got {args.hidden!r}")
+    if args.resume and args.algo != parser.get_default("algo"):
+        learner_changes["algo"] = args.algo
+    changes = {}
+    if args.resume:
+        if args.env != parser.get_default("env"):
+            changes["env"] = args.env
+    for flag, field in (("steps", "total_steps"), ("num_envs", "num_envs"), ("utd", "utd"),
+                        ("eval_every", "eval_every"), ("eval_episodes", "eval_episodes"),
+                        ("warmup", "warmup_steps"), ("replay_size", "replay_size"),
+                        ("episode_length", "episode_length"), ("chunk_steps", "chunk_steps"),
+                        ("checkpoint_every", "checkpoint_every")):
+        value = getattr(args, flag)
+        if value is not None:
+            changes[field] = value
+    if not args.resume or args.seeds != parser.get_default("seeds"):
+        changes["seeds"] = args.seeds
+    if not args.resume or args.seed != parser.get_default("seed"):
+        changes["seed"] = args.seed
+    if obs_delay is not None:
+        changes["obs_delay"] = obs_delay
+    if args.action_delay is not None:
+        changes["action_delay"] = None if args.action_delay.lower() == "none" else args.action_delay
+    if changes.get("obs_delay", "x") is not None and str(changes.get("obs_delay", "x")).lower() == "none":
+        changes["obs_delay"] = None
+    learner = dataclasses.replace(base.learner, **learner_changes)
+    return dataclasses.replace(base, learner=learner, **changes)
+
+
+def default_out(config) -> str:
+    from dadac_jax import delays
+
+    tag = delays.resolve(config.obs_delay).name.replace(":", "")
+    if config.action_delay is not None:
+        tag += "-act" + delays.resolve(config.action_delay).name.replace(":", "")
+    return os.path.join("runs", f"{config.env}-{config.learner.algo}-{tag}")
+
+
+def summary_table(config, rows, wall: float) -> str:
+    import numpy as np
+
+    evals = [r for r in rows if r["kind"] == "eval"]
+    final = evals[-1] if evals else None
+    best = max(evals, key=lambda r: r["return_mean"]) if evals else None
+    trains = [r for r in rows if r["kind"] == "train"]
+    sps = float(np.median([r["steps_per_s"] for r in trains[1:]])) if len(trains) > 1 else float("nan")
+    lines = [
+        "| algo | env | obs delay | action delay | steps | seeds | final eval (mean ± std) | best eval | steps/s | wall |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    from dadac_jax import delays
+    fin = f"{final['return_mean']:.1f} ± {final['return_std']:.1f}" if final else "-"
+    bst = f"{best['return_mean']:.1f} @ {best['step']}" if best else "-"
+    lines.append(f"| {config.learner.algo} | {config.env} | {delays.resolve(config.obs_delay).name} | "
+                 f"{delays.resolve(config.action_delay).name} | {config.total_steps} | {config.seeds} | "
+                 f"{fin} | {bst} | {sps:.0f} | {wall:.0f} s |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from dadac_jax import compile_cache, presets
+
+    if args.algo not in presets.algos():
+        parser.error(f"unknown --algo {args.algo!r}; valid: {', '.join(presets.algos())}")
+    try:
+        config = config_from_args(args, parser)
+    except (ValueError, TypeError) as e:
+        parser.error(str(e))
+    out = args.resume or args.out or default_out(config)
+    compile_cache.enable()
+
+    from dadac_jax import train as train_lib
+    from dadac_jax.checkpoint import IncompatibleCheckpoint
+
+    print(f"training {config.learner.algo} on {config.env}: {config.total_steps} steps x "
+          f"{config.seeds} seed(s), {config.num_envs} env(s), utd {config.utd:g}; run directory {out}",
+          file=sys.stderr)
+    t0 = time.time()
+    try:
+        _, _, rows = train_lib.train(config.env, config, out=out, resume=bool(args.resume),
+                                     progress=not args.no_progress)
+    except (IncompatibleCheckpoint, FileNotFoundError, MemoryError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    table = summary_table(config, rows, time.time() - t0)
+    with open(os.path.join(out, "summary.md"), "w") as f:
+        f.write(table + "\n")
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
