@@ -56,7 +56,8 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 def check_compatible(saved: dict, current: dict, path: str = "") -> None:
     """Raises :class:`IncompatibleCheckpoint` naming each differing field."""
-    a, b = _flatten(saved), _flatten(current)
+    normal = lambda d: json.loads(json.dumps(d, default=str))  # noqa: E731  (tuples -> lists)
+    a, b = _flatten(normal(saved)), _flatten(normal(current))
     diffs = []
     for key in sorted(set(a) | set(b)):
         if key.split(".")[0] in RESUMABLE_FIELDS:

@@ -242,6 +242,12 @@ class Learner(NamedTuple):
         target update). ``batch`` is a :class:`~dadac_jax.types.Batch` with
         window >= ``window`` (extra positions are ignored).
       acting_params: ``acting_params(state) -> Params``, what ``act`` takes.
+      critic_step: ``critic_step(state, batch, key) -> (state, metrics)``,
+        the critic half of ``update`` (no step increment; for benchmarks and
+        custom schedules).
+      policy_step: ``policy_step(state, batch, key) -> state``, the actor,
+        temperature and target half (``update`` runs it when
+        ``step % policy_delay == 0``).
       act: ``act(params, obs, key, deterministic=False) -> action`` on
         unbatched ``[P]`` or batched ``[..., P]`` actor input (``P`` =
         ``policy_input_size``); ``deterministic`` may be a Python or traced
@@ -261,6 +267,8 @@ class Learner(NamedTuple):
     update: Callable
     act: Callable
     acting_params: Callable
+    critic_step: Callable
+    policy_step: Callable
     config: LearnerConfig
     window: int
     pmf: np.ndarray
@@ -285,6 +293,12 @@ def _adam_step(params, grads, opt_state, lr, optimizer):
     direction, opt_state = optimizer.update(grads, opt_state, params)
     params = jax.tree.map(lambda p, d: p - lr * d, params, direction)
     return params, opt_state
+
+
+def _zero_where_not(keep: jax.Array, x: jax.Array) -> jax.Array:
+    """``x`` where ``keep`` (broadcast over trailing axes), else 0."""
+    keep = keep.reshape(keep.shape + (1,) * (x.ndim - keep.ndim))
+    return jnp.where(keep, x, jnp.zeros((), x.dtype))
 
 
 def _extras_at(extras: Mapping[str, jax.Array], position, nxt: bool) -> dict:
@@ -350,10 +364,9 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         log_alpha = jnp.asarray(math.log(config.init_alpha), jnp.float32)
         hp = config.hyperparams(action_size) if hparams is None else Hyperparams(
             *(jnp.asarray(v, jnp.float32) for v in hparams))
-        zero = jnp.zeros((), jnp.float32)
         return LearnerState(
             params=Params(actor_params, critic_params, log_alpha),
-            target_critic=critic_params,
+            target_critic=jax.tree.map(jnp.copy, critic_params),  # own buffers (donation)
             actor_opt=adam.init(actor_params),
             critic_opt=adam.init(critic_params),
             alpha_opt=adam.init(log_alpha),
@@ -361,7 +374,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
             omega=jnp.zeros((2,), jnp.float32),
             step=jnp.zeros((), jnp.int32),
             hparams=hp,
-            last_policy=PolicyMetrics(zero, zero, zero),
+            last_policy=PolicyMetrics(*(jnp.zeros((), jnp.float32) for _ in range(3))),
         )
 
     def _check_batch(batch: Batch) -> Batch:
@@ -389,12 +402,12 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         out = critic.apply(critic_params, next_obs, a_next)
         return out.mean, out.std, alpha * log_prob
 
-    def update(state: LearnerState, batch: Batch, key: jax.Array):
+    def critic_step(state: LearnerState, batch: Batch, key: jax.Array):
+        """Steps 1-4: one critic update (and the running b, omega)."""
         batch = _check_batch(batch)
         hp = state.hparams
         params = state.params
-        k_next, k_z, k_actor = jax.random.split(key, 3)
-        bsz = batch.reward.shape[0]
+        k_next, k_z = jax.random.split(key)
         alpha = jnp.exp(params.log_alpha)
         pmf = jnp.asarray(pmf_np)
 
@@ -402,127 +415,129 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         weights, valid = jax.vmap(
             lambda te, tr, m: targets.offset_weights(pmf, te, tr, in_buffer=m)
         )(batch.terminated, batch.truncated, batch.mask)
-        contributing = jnp.sum((weights > 0).astype(jnp.float32), axis=-1)
+
+        # Positions that do not enter the loss may hold anything (unwritten
+        # buffer, the next episode): zero them so not even a NaN reaches a
+        # gradient (a masked-out NaN still poisons backprop through a net).
+        used = weights > 0  # [B, W]
+        next_obs = _zero_where_not(used, batch.next_obs)
+        next_input = _zero_where_not(used, policy_input(
+            batch.next_obs, _extras_at(batch.extras, None, nxt=True)))
+        reward = _zero_where_not(used, batch.reward)
 
         # 2. Next actions and target critic at all offsets (vmap over samples, offsets).
-        next_input = policy_input(batch.next_obs, _extras_at(batch.extras, None, nxt=True))
-        noise = jax.random.normal(k_next, batch.next_obs.shape[:2] + (action_size,))
+        noise = jax.random.normal(k_next, next_obs.shape[:2] + (action_size,))
         per_offset = jax.vmap(_soft_next, in_axes=(None, None, None, 0, 0, 0))
         per_sample = jax.vmap(per_offset, in_axes=(None, None, None, 0, 0, 0))
-        t_mean, t_std, ent = per_sample(
-            params.actor, state.target_critic, alpha, next_input, batch.next_obs, noise)
-        # t_mean, t_std: [B, W, 2]; ent: [B, W]
-        t_mean, t_std, ent = jax.lax.stop_gradient((t_mean, t_std, ent))
+        t_mean, t_std, ent = jax.lax.stop_gradient(per_sample(
+            params.actor, state.target_critic, alpha, next_input, next_obs, noise))
+        # t_mean, t_std: [B, W, 2] (t_std None for expected-value critics); ent: [B, W]
 
         # 3. Mean targets y_k (min over twin target means) and sampled z_k.
-        q_next = jnp.min(t_mean, axis=-1)
         y = jax.vmap(targets.offset_targets, in_axes=(0, 0, 0, None, None))(
-            batch.reward, q_next - ent, batch.terminated, hp.gamma, mode)
+            reward, jnp.min(t_mean, axis=-1) - ent, batch.terminated, hp.gamma, mode)
+        y_bar = jnp.sum(jnp.where(weights > 0, weights * y, 0.0), axis=-1)
         if distributional:
-            pick = jnp.argmin(t_mean, axis=-1)[..., None]
+            pick = jnp.argmin(t_mean, axis=-1)[..., None]  # the head giving the min mean
             m_sel = jnp.take_along_axis(t_mean, pick, axis=-1)[..., 0]
             s_sel = jnp.take_along_axis(t_std, pick, axis=-1)[..., 0]
-            z_noise = jax.random.normal(k_z, m_sel.shape)
             z = jax.vmap(targets.sampled_offset_targets,
                          in_axes=(0, 0, 0, 0, 0, 0, None, None))(
-                batch.reward, m_sel, s_sel, z_noise, ent, batch.terminated, hp.gamma, mode)
-        y_bar = jnp.sum(jnp.where(weights > 0, weights * y, 0.0), axis=-1)
+                reward, m_sel, s_sel, jax.random.normal(k_z, m_sel.shape), ent,
+                batch.terminated, hp.gamma, mode)
 
-        obs0, act0 = batch.obs[:, 0], batch.action[:, 0]
+        obs0 = _zero_where_not(valid, batch.obs[:, 0])
+        act0 = _zero_where_not(valid, batch.action[:, 0])
         first = state.step == 0
+        per_head_mean = jax.vmap(losses.masked_mean, in_axes=(0, None))  # [2, B] -> [2]
 
         # 4. Critic loss on Q(obs_t, action_t), once per sample.
         def critic_loss_fn(critic_params):
             out: CriticOutput = critic.apply(critic_params, obs0, act0)  # [2, B]
             if distributional:
                 sigma = jax.lax.stop_gradient(out.std)
-                batch_sigma = jax.vmap(losses.masked_mean, in_axes=(0, None))(sigma, valid)
-                batch_sigma2 = jax.vmap(losses.masked_mean, in_axes=(0, None))(sigma ** 2, valid)
+                batch_sigma = per_head_mean(sigma, valid)
                 b = losses.running_average(state.b, batch_sigma, hp.tau_b, first)
-                omega = losses.running_average(state.omega, batch_sigma2, hp.tau_b, first)
-                per_sample_loss = jax.vmap(  # over samples
+                omega = losses.running_average(state.omega, per_head_mean(sigma ** 2, valid),
+                                               hp.tau_b, first)
+                over_samples = jax.vmap(
                     losses.dsac_t_loss, in_axes=(0, 0, 0, 0, 0, None, None, None, None))
-                per_head = jax.vmap(  # over heads
-                    per_sample_loss, in_axes=(0, 0, None, None, None, 0, 0, None, None))
-                loss_bh = per_head(out.mean, out.std, y, z, weights, b, omega,
-                                   eps_dsac, clip_scale)
+                over_heads = jax.vmap(
+                    over_samples, in_axes=(0, 0, None, None, None, 0, 0, None, None))
+                loss_hb = over_heads(out.mean, out.std, y, z, weights, b, omega,
+                                     eps_dsac, clip_scale)
                 mean_sigma = jnp.mean(batch_sigma)
             else:
-                loss_bh = losses.expected_value_loss(out.mean, y_bar[None])
+                loss_hb = losses.expected_value_loss(out.mean, y_bar[None])
                 b, omega = state.b, state.omega
                 mean_sigma = jnp.zeros((), jnp.float32)
-            loss = jnp.sum(jax.vmap(losses.masked_mean, in_axes=(0, None))(loss_bh, valid))
+            loss = jnp.sum(per_head_mean(loss_hb, valid))
             mean_q = losses.masked_mean(jnp.mean(out.mean, axis=0), valid)
             return loss, (b, omega, mean_sigma, mean_q)
 
-        (critic_loss, (b, omega, mean_sigma, mean_q)), critic_grads = jax.value_and_grad(
+        (critic_loss, (b, omega, mean_sigma, mean_q)), grads = jax.value_and_grad(
             critic_loss_fn, has_aux=True)(params.critic)
-        critic_params, critic_opt = _adam_step(params.critic, critic_grads, state.critic_opt,
+        critic_params, critic_opt = _adam_step(params.critic, grads, state.critic_opt,
                                                hp.critic_lr, adam)
-
-        # 5. Actor, temperature and target updates every policy_delay calls.
-        mask0 = batch.mask[:, 0]
-        actor_input = policy_input(obs0, _extras_at(batch.extras, 0, nxt=False))
-
-        def policy_step(operand):
-            actor_params, log_alpha, actor_opt, alpha_opt, target_critic = operand
-
-            def actor_loss_fn(ap):
-                mean, log_std = actor.apply(ap, actor_input)
-                a_new, log_prob = action_from_noise(
-                    mean, log_std, jax.random.normal(k_actor, mean.shape))
-                q = critic.apply(jax.lax.stop_gradient(critic_params), obs0, a_new).mean
-                loss = losses.masked_mean(
-                    losses.actor_loss(log_prob, jnp.min(q, axis=0), alpha), mask0)
-                return loss, log_prob
-
-            (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
-                actor_params)
-            actor_params, actor_opt = _adam_step(actor_params, a_grads, actor_opt,
-                                                 hp.actor_lr, adam)
-            alpha_loss_fn = lambda la: losses.masked_mean(  # noqa: E731
-                losses.temperature_loss(la, log_prob, hp.target_entropy), mask0)
-            al_loss, al_grad = jax.value_and_grad(alpha_loss_fn)(log_alpha)
-            log_alpha, alpha_opt = _adam_step(log_alpha, al_grad, alpha_opt, hp.alpha_lr, adam)
-            target_critic = optax.incremental_update(critic_params, target_critic, hp.tau)
-            entropy = -losses.masked_mean(jax.lax.stop_gradient(log_prob), mask0)
-            return ((actor_params, log_alpha, actor_opt, alpha_opt, target_critic),
-                    PolicyMetrics(a_loss, al_loss, entropy))
-
-        def skip(operand):
-            return operand, state.last_policy
-
-        operand = (params.actor, params.log_alpha, state.actor_opt, state.alpha_opt,
-                   state.target_critic)
-        (actor_params, log_alpha, actor_opt, alpha_opt, target_critic), last_policy = (
-            jax.lax.cond(state.step % policy_delay == 0, policy_step, skip, operand))
-
-        new_state = LearnerState(
-            params=Params(actor_params, critic_params, log_alpha),
-            target_critic=target_critic,
-            actor_opt=actor_opt,
-            critic_opt=critic_opt,
-            alpha_opt=alpha_opt,
-            b=b,
-            omega=omega,
-            step=state.step + 1,
-            hparams=hp,
-            last_policy=last_policy,
-        )
-        n_valid = jnp.sum(valid)
+        state = state._replace(params=params._replace(critic=critic_params),
+                               critic_opt=critic_opt, b=b, omega=omega)
         metrics = {
             "critic_loss": critic_loss,
-            "actor_loss": last_policy.actor_loss,
-            "alpha_loss": last_policy.alpha_loss,
-            "alpha": jnp.exp(log_alpha),
-            "entropy": last_policy.entropy,
             "mean_sigma": mean_sigma,
             "mean_q": mean_q,
             "mean_target": losses.masked_mean(y_bar, valid),
-            "mean_valid_offsets": jnp.mean(contributing),
-            "valid_fraction": n_valid.astype(jnp.float32) / bsz,
+            "mean_valid_offsets": jnp.mean(jnp.sum((weights > 0).astype(jnp.float32), -1)),
+            "valid_fraction": jnp.mean(valid.astype(jnp.float32)),
         }
-        return new_state, metrics
+        return state, metrics
+
+    def policy_step(state: LearnerState, batch: Batch, key: jax.Array):
+        """Step 5: actor and temperature updates on obs_t, Polyak target update."""
+        batch = _check_batch(batch)
+        hp = state.hparams
+        params = state.params
+        alpha = jnp.exp(params.log_alpha)
+        mask0 = batch.mask[:, 0]
+        obs0 = _zero_where_not(mask0, batch.obs[:, 0])
+        actor_input = _zero_where_not(mask0, policy_input(
+            batch.obs[:, 0], _extras_at(batch.extras, 0, nxt=False)))
+        critic_params = jax.lax.stop_gradient(params.critic)
+
+        def actor_loss_fn(actor_params):
+            mean, log_std = actor.apply(actor_params, actor_input)
+            a_new, log_prob = action_from_noise(mean, log_std, jax.random.normal(key, mean.shape))
+            q = critic.apply(critic_params, obs0, a_new).mean  # [2, B]
+            loss = losses.masked_mean(losses.actor_loss(log_prob, jnp.min(q, axis=0), alpha),
+                                      mask0)
+            return loss, jax.lax.stop_gradient(log_prob)
+
+        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(params.actor)
+        actor_params, actor_opt = _adam_step(params.actor, a_grads, state.actor_opt,
+                                             hp.actor_lr, adam)
+        al_loss, al_grad = jax.value_and_grad(lambda la: losses.masked_mean(
+            losses.temperature_loss(la, log_prob, hp.target_entropy), mask0))(params.log_alpha)
+        log_alpha, alpha_opt = _adam_step(params.log_alpha, al_grad, state.alpha_opt,
+                                          hp.alpha_lr, adam)
+        target_critic = optax.incremental_update(params.critic, state.target_critic, hp.tau)
+        last = PolicyMetrics(a_loss, al_loss, -losses.masked_mean(log_prob, mask0))
+        return state._replace(params=Params(actor_params, params.critic, log_alpha),
+                              target_critic=target_critic, actor_opt=actor_opt,
+                              alpha_opt=alpha_opt, last_policy=last)
+
+    def update(state: LearnerState, batch: Batch, key: jax.Array):
+        k_critic, k_policy = jax.random.split(key)
+        batch = _check_batch(batch)
+        do_policy = state.step % policy_delay == 0
+        state, metrics = critic_step(state, batch, k_critic)
+        state = jax.lax.cond(do_policy, policy_step, lambda s, b, k: s, state, batch, k_policy)
+        state = state._replace(step=state.step + 1)
+        metrics.update(
+            actor_loss=state.last_policy.actor_loss,
+            alpha_loss=state.last_policy.alpha_loss,
+            entropy=state.last_policy.entropy,
+            alpha=jnp.exp(state.params.log_alpha),
+        )
+        return state, metrics
 
     def act(params: Params, obs: jax.Array, key: jax.Array, deterministic=False) -> jax.Array:
         mean, log_std = actor.apply(params.actor, obs)
@@ -537,7 +552,8 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
     def acting_params(state: LearnerState) -> Params:
         return state.params
 
-    return Learner(init=init, update=update, act=act, acting_params=acting_params, config=config, window=window,
+    return Learner(init=init, update=update, act=act, acting_params=acting_params,
+                   critic_step=critic_step, policy_step=policy_step, config=config, window=window,
                    pmf=pmf_np, delay=delay, obs_size=obs_size, action_size=action_size,
                    policy_input_size=policy_input_size, replay_fields=replay_fields,
                    policy_input=policy_input, actor=actor, critic=critic)

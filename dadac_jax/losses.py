@@ -71,7 +71,10 @@ def dsac_t_loss(mu: jax.Array, sigma: jax.Array, y: jax.Array, z: jax.Array,
       the DSAC-T update.
     """
     mu_c, sigma_c = sg(mu), sg(sigma)
-    y, z, b, omega = sg(y), sg(z), sg(b), sg(omega)
+    used = weights > 0  # unused offsets may hold anything: keep NaN out of the gradient too
+    y = jnp.where(used, sg(y), mu_c)
+    z = jnp.where(used, sg(z), mu_c)
+    b, omega = sg(b), sg(omega)
     zc = clip_to_bound(z, mu_c, clip_scale * b)
     coef_mu = (y - mu_c) / (sigma_c ** 2 + eps)
     coef_sigma = ((zc - mu_c) ** 2 - sigma_c ** 2) / (sigma_c ** 3 + eps)

@@ -169,6 +169,7 @@ class TrainConfig:
         for name in ("obs_delay", "action_delay"):
             d[name] = delays_lib.resolve(getattr(self, name)).to_dict()
         d["env_kwargs"] = {k: v for k, v in self.env_kwargs}
+        d["replay_capacity_per_env"] = self.replay_per_env  # derived; a resumed run must match it
         return d
 
 

@@ -253,10 +253,12 @@ class DelayWrapper(Env):
     @property
     def observation_size(self) -> int:
         if self._obs_size is None:
-            size = self.env.observation_size
-            if not isinstance(size, (int, np.integer)):
-                raise TypeError(f"DelayWrapper needs a flat array observation, got size {size!r}")
-            self._obs_size = int(size)
+            # Brax's PipelineEnv.observation_size runs a reset eagerly (slow for
+            # MJX); tracing it abstractly gives the same shape at no compute.
+            obs = jax.eval_shape(self.env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32)).obs
+            if not hasattr(obs, "shape") or len(obs.shape) != 1:
+                raise TypeError(f"DelayWrapper needs a flat array observation, got {obs!r}")
+            self._obs_size = int(obs.shape[0])
         return self._obs_size
 
     @property

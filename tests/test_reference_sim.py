@@ -18,8 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from brax.envs.base import Env, State
-from brax.envs.wrappers.training import EpisodeWrapper
+from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper
 
+from dadac_jax import delays
 from envs.delay import DelayWrapper
 
 TERM_ACTION = 7.0
@@ -204,3 +205,24 @@ def test_reward_is_conserved_per_episode_counter():
         assert rew[start:e + 1].sum() == info["env_reward"][start:e + 1].sum()
         start = e + 1
     assert len(ends) > 10
+
+
+def test_fixed_zero_is_the_undelayed_env_bitwise():
+    T, L, key = 300, 13, jax.random.PRNGKey(9)
+    env = _make("fixed:0", delays.fixed(0), L, "cached")
+    actions = _actions(1, T)
+    _, (obs, rew, done, info) = _rollout(env, key, actions)
+    raw = AutoResetWrapper(EpisodeWrapper(CounterEnv(), L, 1))
+
+    def body(s, a):
+        s = raw.step(s, a[None])
+        return s, (s.obs, s.reward, s.done)
+
+    s0 = raw.reset(jax.random.split(key)[0])
+    _, (uo, ur, ud) = jax.lax.scan(body, s0, jnp.asarray(actions))
+    np.testing.assert_array_equal(obs, uo)
+    np.testing.assert_array_equal(rew, ur)
+    np.testing.assert_array_equal(done, ud)
+    assert done.sum() > 10
+    np.testing.assert_array_equal(info["obs_age"], 0)
+    np.testing.assert_array_equal(info["action_age"], 0)

@@ -1,0 +1,191 @@
+"""The end-to-end trainer: determinism, resume equality, seeds, devices, CLI."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from dadac_jax import checkpoint, presets, train
+from dadac_jax.learner import LearnerConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TINY_FLAGS = ["--env", "pendulum", "--delay", "gamma", "--preset", "fast", "--hidden", "32,32",
+              "--batch-size", "16", "--num-envs", "2", "--warmup", "100", "--chunk-steps", "50",
+              "--eval-every", "200", "--eval-episodes", "2", "--checkpoint-every", "200",
+              "--no-progress"]
+
+
+def tiny_config(**changes) -> train.TrainConfig:
+    learner = LearnerConfig(algo=changes.pop("algo", "dadac"), hidden_sizes=(32, 32), batch_size=16,
+                            critic_lr=1e-3, actor_lr=1e-3, alpha_lr=1e-3)
+    base = train.TrainConfig(env="pendulum", obs_delay="gamma", learner=learner, num_envs=2,
+                             total_steps=400, warmup_steps=100, replay_size=2_000, chunk_steps=50,
+                             eval_every=200, eval_episodes=2, checkpoint_every=200)
+    return dataclasses.replace(base, **changes)
+
+
+def run_cli(*args, env=None, check=True):
+    full_env = dict(os.environ, **(env or {}))
+    proc = subprocess.run([sys.executable, "-m", "experiments.run", *args], cwd=ROOT,
+                          capture_output=True, text=True, env=full_env, timeout=600)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"exit {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr[-4000:]}")
+    return proc
+
+
+def train_rows(out: Path):
+    rows = [json.loads(line) for line in open(out / "metrics.jsonl")]
+    drop = {"steps_per_s", "seconds"}
+    return [{k: v for k, v in r.items() if k not in drop} for r in rows]
+
+
+def load_state(out: Path, config: train.TrainConfig):
+    init, _ = train.make_train(config)
+    like = jax.eval_shape(init)
+    step = checkpoint.latest(out / "checkpoints")
+    return step, checkpoint.restore(out / "checkpoints", step, like)
+
+
+def assert_trees_equal(a, b, exact=True, atol=0.0):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        x, y = np.asarray(x), np.asarray(y)
+        if exact:
+            np.testing.assert_array_equal(x, y)
+        else:
+            np.testing.assert_allclose(x, y, rtol=1e-4, atol=atol)
+
+
+def test_cli_end_to_end_writes_run_directory(tmp_path):
+    out = tmp_path / "run"
+    proc = run_cli(*TINY_FLAGS, "--steps", "400", "--out", str(out))
+    for name in ("config.json", "train.csv", "eval.csv", "metrics.jsonl", "curve.png", "summary.md"):
+        assert (out / name).is_file(), name
+    assert any((out / "tb").iterdir())
+    assert checkpoint.latest(out / "checkpoints") == 400
+    evals = [r for r in train_rows(out) if r["kind"] == "eval"]
+    assert [r["step"] for r in evals] == [200, 400]
+    assert "| dadac | pendulum | gamma |" in proc.stdout
+    config = json.load(open(out / "config.json"))
+    assert config["num_envs"] == 2 and config["learner"]["hidden_sizes"] == [32, 32]
+
+
+def test_resume_in_fresh_process_is_bitwise_equal(tmp_path):
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    # A replay smaller than half the run: both runs size it alike and the ring wraps.
+    run_cli(*TINY_FLAGS, "--replay-size", "160", "--steps", "400", "--out", str(straight))
+    run_cli(*TINY_FLAGS, "--replay-size", "160", "--steps", "200", "--out", str(split))
+    assert checkpoint.latest(split / "checkpoints") == 200
+    run_cli("--resume", str(split), "--steps", "400", "--no-progress")
+    config = presets.config_from_dict(json.load(open(straight / "config.json")))
+    s1, a = load_state(straight, config)
+    s2, b = load_state(split, config)
+    assert s1 == s2 == 400
+    assert int(a.updates) > 0
+    assert_trees_equal(a, b, exact=True)
+    rows_a, rows_b = train_rows(straight), train_rows(split)
+    assert rows_a == rows_b
+
+
+def test_resume_refuses_other_config(tmp_path):
+    out = tmp_path / "run"
+    run_cli(*TINY_FLAGS, "--steps", "200", "--out", str(out))
+    proc = run_cli("--resume", str(out), "--algo", "sac", "--no-progress", check=False)
+    assert proc.returncode == 2
+    assert "learner.algo" in proc.stderr and "'dadac'" in proc.stderr and "'sac'" in proc.stderr
+    proc = run_cli("--resume", str(tmp_path / "nowhere"), check=False)
+    assert proc.returncode == 2 and "config.json" in proc.stderr
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--env", "nosuchenv"], "nosuchenv"),
+    (["--algo", "ppo"], "ppo"),
+    (["--delay", "gauss"], "gauss"),
+    (["--obs-delay", "fixed:-1"], "fixed:-1"),
+    (["--steps", "0"], "total_steps"),
+    (["--steps", "ten"], "ten"),
+    (["--num-envs", "3", "--batch-size", "16"], "divide"),
+    (["--utd", "0.3"], "utd"),
+    (["--discount-mode", "half"], "half"),
+    (["--hidden", "64,x"], "64,x"),
+    (["--preset", "huge"], "huge"),
+])
+def test_cli_bad_values_exit_2_with_message(args, message):
+    proc = run_cli("--env", "pendulum", *args, "--no-progress", check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_replay_that_cannot_fit_is_refused_up_front():
+    config = tiny_config(seeds=8, num_envs=16, total_steps=10**9, replay_size=10**9)
+    components = train.build(config)
+    with pytest.raises(MemoryError, match=r"GiB .*B/transition"):
+        train.check_memory(components)
+
+
+def _run_chunks(config, chunks=6):
+    init, run_chunk = train.make_train(config)
+    run = jax.jit(run_chunk)
+    state = jax.jit(init)()
+    out = []
+    for _ in range(chunks):
+        state, m = run(state)
+        out.append(jax.device_get(m))
+    return state, out
+
+
+def test_same_seed_gives_identical_metrics():
+    config = tiny_config()
+    s1, m1 = _run_chunks(config)
+    s2, m2 = _run_chunks(config)
+    assert int(s1.updates) > 0
+    assert_trees_equal(m1, m2, exact=True)
+    assert_trees_equal(s1.learner, s2.learner, exact=True)
+    _, m3 = _run_chunks(tiny_config(seed=5))
+    assert not np.allclose(m1[-1].learner["critic_loss"], m3[-1].learner["critic_loss"])
+
+
+def test_two_seeds_equal_two_single_seed_runs():
+    both, _ = _run_chunks(tiny_config(seeds=2, seed=3))
+    for s in (0, 1):
+        single, _ = _run_chunks(tiny_config(seeds=1, seed=3 + s))
+        pick = jax.tree.map(lambda x: x[s:s + 1], (both.learner, both.replay, both.ep_return))
+        assert_trees_equal(pick, (single.learner, single.replay, single.ep_return),
+                           exact=False, atol=1e-5)
+
+
+DEVICE_SCRIPT = """
+import sys, jax, numpy as np
+sys.path.insert(0, {root!r})
+from tests.test_train import tiny_config
+from dadac_jax import train
+config = tiny_config(total_steps=300, num_envs=4)
+_, params, rows = train.train("pendulum", config, progress=False)
+leaves = [np.asarray(x) for x in jax.tree.leaves(params)]
+np.savez({out!r}, n_devices=len(jax.devices()), *leaves)
+"""
+
+
+def test_two_host_devices_match_one_device(tmp_path):
+    results = {}
+    for n in (1, 2):
+        out = tmp_path / f"params{n}.npz"
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+        proc = subprocess.run([sys.executable, "-c", DEVICE_SCRIPT.format(root=str(ROOT), out=str(out))],
+                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-4000:]
+        results[n] = np.load(out)
+    assert int(results[1]["n_devices"]) == 1 and int(results[2]["n_devices"]) == 2
+    keys = [k for k in results[1].files if k.startswith("arr_")]
+    assert keys
+    for k in keys:
+        np.testing.assert_allclose(results[1][k], results[2][k], rtol=1e-3, atol=1e-4)
