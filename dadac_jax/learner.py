@@ -24,8 +24,8 @@ One update, for a batch of windows ``t .. t+W-1`` (``W = window``):
 1. offset weights ``w [B, W]`` and a per-sample ``valid`` flag
    (:func:`dadac_jax.targets.offset_weights`, episode ends and buffer mask);
 2. ``a'_k ~ pi(.|next_obs_{t+k})`` and the target twin critic at every offset,
-   all offsets at once (``jax.vmap`` over samples and offsets, so the MLPs
-   see one ``[B * W, ...]`` matmul per layer);
+   all offsets at once (the MLPs see one ``[B * W, ...]`` matmul per layer);
+   the per-offset target maths is ``jax.vmap``-ed over samples and offsets;
 3. mean targets ``y_k`` (and DSAC-T's sampled-return targets ``z_k``);
 4. the critic loss (DSAC-T or expected-value) on ``Q(obs_t, action_t)``,
    computed once per sample, masked mean over samples with a valid offset;
@@ -393,9 +393,9 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         return jax.tree.map(lambda x: x[:, :window], batch)
 
     def _soft_next(actor_params, critic_params, alpha, next_input, next_obs, noise):
-        """One offset of one sample: target twin critic at ``a' ~ pi(.|s')``.
+        """Target twin critic at ``a' ~ pi(.|s')`` (any leading axes ``[...]``).
 
-        Returns ``(mean [2], std [2] or None, alpha log pi(a'|s'))``.
+        Returns ``(mean [2, ...], std [2, ...] or None, alpha log pi(a'|s') [...])``.
         """
         mean, log_std = actor.apply(actor_params, next_input)
         a_next, log_prob = action_from_noise(mean, log_std, noise)
@@ -425,13 +425,17 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
             batch.next_obs, _extras_at(batch.extras, None, nxt=True)))
         reward = _zero_where_not(used, batch.reward)
 
-        # 2. Next actions and target critic at all offsets (vmap over samples, offsets).
+        # 2. Next actions and the target critic at all offsets at once: the
+        # networks map over the leading [B, W] axes, so every layer is one
+        # [B * W]-row matmul (what vmap over samples and offsets lowers to,
+        # without the head/offset transposes a nested vmap puts around the
+        # twin-head batch axis).
         noise = jax.random.normal(k_next, next_obs.shape[:2] + (action_size,))
-        per_offset = jax.vmap(_soft_next, in_axes=(None, None, None, 0, 0, 0))
-        per_sample = jax.vmap(per_offset, in_axes=(None, None, None, 0, 0, 0))
-        t_mean, t_std, ent = jax.lax.stop_gradient(per_sample(
+        t_mean, t_std, ent = jax.lax.stop_gradient(_soft_next(
             params.actor, state.target_critic, alpha, next_input, next_obs, noise))
-        # t_mean, t_std: [B, W, 2] (t_std None for expected-value critics); ent: [B, W]
+        # t_mean, t_std: [2, B, W] (t_std None for expected-value critics); ent: [B, W]
+        t_mean = jnp.moveaxis(t_mean, 0, -1)  # [B, W, 2]: small
+        t_std = None if t_std is None else jnp.moveaxis(t_std, 0, -1)
 
         # 3. Mean targets y_k (min over twin target means) and sampled z_k.
         y = jax.vmap(targets.offset_targets, in_axes=(0, 0, 0, None, None))(

@@ -67,7 +67,8 @@ class TrainConfig:
       replay_size: replay capacity in transitions per seed (capped at
         total_steps); split evenly over the envs.
       chunk_steps: env steps per compiled chunk (host touched in between).
-      eval_every / eval_episodes: deterministic evaluation on the delayed env.
+      eval_every / eval_episodes: deterministic evaluation on the delayed env
+        every ``eval_every`` env steps and at the end (0 = never).
       checkpoint_every: env steps between checkpoints (0 = only at the end).
       seeds / seed: seeds ``seed .. seed + seeds - 1``, vmapped together.
       learner: the learner's config (algorithm, nets, hyperparameters).
@@ -250,8 +251,8 @@ def _seed_keys(config: TrainConfig) -> jax.Array:
 def make_train(config: TrainConfig, env=None):
     """Returns ``(init, run_chunk)``, pure functions the caller may jit.
 
-    ``init() -> TrainState`` builds the state of all seeds (keys from
-    ``config.seed``). ``run_chunk(state) -> (state, ChunkMetrics)`` advances
+    ``init(keys=None) -> TrainState`` builds the state of all seeds (keys
+    ``PRNGKey(config.seed + s)`` unless ``keys [S, 2]`` are given). ``run_chunk(state) -> (state, ChunkMetrics)`` advances
     every seed by ``config.steps_per_chunk`` env steps.
     """
     c = build(config, env)
@@ -273,8 +274,9 @@ def _make_train(c: Components):
         return (learner.init(k_learner), replay.init(c.example_transition), env_state, k_run,
                 jnp.zeros((n,), jnp.float32), jnp.zeros((n,), jnp.int32))
 
-    def init():
-        parts = jax.vmap(init_one)(_seed_keys(config))
+    def init(keys=None):
+        keys = _seed_keys(config) if keys is None else keys
+        parts = jax.vmap(init_one)(keys)
         return TrainState(*parts, step=jnp.int32(0), updates=jnp.int32(0))
 
     def sample(replay_state, key):
@@ -398,31 +400,45 @@ def make_evaluate(config: TrainConfig, env=None, learner=None):
     return evaluate
 
 
+def make_mesh(config: TrainConfig, devices=None) -> jax.sharding.Mesh:
+    """A 1-D mesh over the devices for data parallelism.
+
+    The axis is ``"env"`` (env and replay rows split over devices) when
+    ``num_envs`` divides over them, else ``"seed"`` (whole seeds per device)
+    when ``seeds`` does; it uses the largest device count that divides.
+    Default devices: ``jax.devices()`` (all hosts' under ``jax.distributed``).
+    """
+    devices = list(devices if devices is not None else jax.devices())
+    for d in range(len(devices), 0, -1):
+        for axis, count in (("env", config.num_envs), ("seed", config.seeds)):
+            if count % d == 0:
+                return jax.sharding.Mesh(np.array(devices[:d]), (axis,))
+
+
 def shardings(state_shape: TrainState, mesh: jax.sharding.Mesh) -> TrainState:
-    """Data-parallel layout: env and replay rows split over ``mesh``'s
-    ``"env"`` axis (their axis 1, after the seed axis), the rest replicated."""
+    """The data-parallel layout of a :class:`TrainState` on ``mesh``.
+
+    On an ``"env"`` mesh, env and replay rows (their axis 1, after the seed
+    axis) are split over devices and the learner replicated: each device
+    steps its envs and gathers its samples (sampling is stratified over
+    rows) and XLA all-reduces the gradients. On a ``"seed"`` mesh every
+    per-seed leaf is split on its seed axis (axis 0). Counters replicated.
+    """
     P = jax.sharding.PartitionSpec
-    rows = jax.sharding.NamedSharding(mesh, P(None, "env"))
     rep = jax.sharding.NamedSharding(mesh, P())
-    per_row = lambda tree: jax.tree.map(lambda x: rows if x.ndim >= 2 else rep, tree)
-    rep_tree = lambda tree: jax.tree.map(lambda _: rep, tree)
+    if mesh.axis_names == ("seed",):
+        seeds = jax.sharding.NamedSharding(mesh, P("seed"))
+        split = lambda tree: jax.tree.map(lambda _: seeds, tree)  # noqa: E731
+        return TrainState(learner=split(state_shape.learner), replay=split(state_shape.replay),
+                          env=split(state_shape.env), key=seeds, ep_return=seeds,
+                          ep_length=seeds, step=rep, updates=rep)
+    rows = jax.sharding.NamedSharding(mesh, P(None, "env"))
+    per_row = lambda tree: jax.tree.map(lambda x: rows if x.ndim >= 2 else rep, tree)  # noqa: E731
+    rep_tree = lambda tree: jax.tree.map(lambda _: rep, tree)  # noqa: E731
     return TrainState(
         learner=rep_tree(state_shape.learner), replay=per_row(state_shape.replay),
         env=per_row(state_shape.env), key=rep, ep_return=rows, ep_length=rows,
         step=rep, updates=rep)
-
-
-# ---------------------------------------------------------------------------
-# Host-side driver
-# ---------------------------------------------------------------------------
-
-def make_mesh(num_envs: int, devices=None) -> jax.sharding.Mesh:
-    """A 1-D ``"env"`` mesh over the local devices that divide ``num_envs``."""
-    devices = list(devices if devices is not None else jax.local_devices())
-    d = len(devices)
-    while num_envs % d:
-        d -= 1
-    return jax.sharding.Mesh(np.array(devices[:d]), ("env",))
 
 
 def memory_bytes(c: Components) -> int:
@@ -497,7 +513,7 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
     init, run_chunk = _make_train(c)
     evaluate = make_evaluate(config, c.env, c.learner)
 
-    mesh = make_mesh(config.num_envs, devices)
+    mesh = make_mesh(config, devices)
     state_shape = jax.eval_shape(init)
     sh = shardings(state_shape, mesh)
     run_j = jax.jit(run_chunk, in_shardings=(sh,), donate_argnums=0)
@@ -558,7 +574,7 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
                 row.update({k: float(np.mean(v)) for k, v in m.learner.items()})
             emit(row)
             crossed = lambda every: every and (new_step // every > step // every)
-            if crossed(config.eval_every) or new_step >= config.total_steps:
+            if config.eval_every and (crossed(config.eval_every) or new_step >= config.total_steps):
                 key = jax.random.fold_in(jax.random.PRNGKey(config.seed), new_step)
                 returns = np.asarray(jax.device_get(eval_j(state.learner, key)))  # [S, E]
                 per_seed = returns.mean(axis=1)

@@ -17,10 +17,14 @@
 5. The agent holds the newest arrived packet (largest creation step); a packet
    older than the held one is dropped; if nothing newer arrived it keeps the
    held one. The agent's reward is the cumulative reward of the packet it now
-   holds minus that of the packet it held before (computed as the sum of the
-   per-step env rewards of the packets created in between, which is the same
-   number without the cancellation error of subtracting two float32 sums). So
-   the agent's rewards sum to the env's rewards over each episode.
+   holds minus that of the packet it held before. So the agent's rewards sum
+   to the env's rewards over each episode.
+
+   Implementation: instead of the cumulative sum, each packet stores its own
+   step's env reward, and the agent's reward is the sum over the packets
+   created after the old held one up to the new one. That is the same number
+   (all those packets are still in the ring buffer, see below) without the
+   float32 cancellation error of subtracting two large cumulative sums.
 6. The agent's episode ends (``done = 1``) at the step it receives a packet
    carrying a flag. Only then are the simulator, both queues and all counters
    reset (with ``auto_reset=True``, in the same step, Brax style).
@@ -137,16 +141,13 @@ class DelayQueues:
     obs_buf: jax.Array        # f32 [K_o+1, O]
     obs_sent: jax.Array       # i32 [K_o+1], creation step, -1 = empty
     obs_arrive: jax.Array     # i32 [K_o+1]
-    obs_reward: jax.Array     # f32 [K_o+1], env reward of the creating step
-    obs_cum: jax.Array        # f32 [K_o+1], cumulative episode reward
+    obs_reward: jax.Array     # f32 [K_o+1], env reward of the creating step (0 for copies)
     obs_term: jax.Array       # bool [K_o+1]
     obs_trunc: jax.Array      # bool [K_o+1]
     held_obs: jax.Array       # f32 [O], the agent's observation
     held_sent: jax.Array      # i32, its creation step (-1 = initial obs)
-    held_cum: jax.Array       # f32, its cumulative reward
     held_term: jax.Array      # bool
     held_trunc: jax.Array     # bool
-    sim_cum: jax.Array        # f32, simulator-side cumulative episode reward
     history: Optional[jax.Array]  # f32 [H, A] or None
     sim: Any                  # inner sim State without pipeline_state (dict)
     sim_init: Any             # cached initial inner sim State ("cached") or None
@@ -281,10 +282,12 @@ class DelayWrapper(Env):
 
     # ------------------------------------------------------------ internals
     @staticmethod
-    def _draw(dist: delays_lib.DelayDistribution, key) -> jax.Array:
+    def _draw(dist: delays_lib.DelayDistribution, u: jax.Array) -> jax.Array:
+        """Inverse-CDF draw from one uniform ``u`` in [0, 1): P(d = k) = pmf[k]."""
         if dist.is_deterministic:
             return jnp.int32(dist.max_delay)
-        return dist.sample(key)
+        cdf = np.cumsum(np.asarray(dist.pmf, np.float64))[:-1].astype(np.float32)
+        return jnp.sum(u >= jnp.asarray(cdf)).astype(_I32)
 
     @staticmethod
     def _flags(sim: State):
@@ -314,15 +317,12 @@ class DelayWrapper(Env):
             obs_sent=empty(ko),
             obs_arrive=jnp.zeros((ko,), _I32),
             obs_reward=jnp.zeros((ko,), _F32),
-            obs_cum=jnp.zeros((ko,), _F32),
             obs_term=jnp.zeros((ko,), bool),
             obs_trunc=jnp.zeros((ko,), bool),
             held_obs=obs,
             held_sent=jnp.full((), -1, _I32),
-            held_cum=jnp.zeros((), _F32),
             held_term=jnp.zeros((), bool),
             held_trunc=jnp.zeros((), bool),
-            sim_cum=jnp.zeros((), _F32),
             history=jnp.zeros((self._history, a), _F32) if self._history else None,
             sim=dict(obs=sim.obs, reward=sim.reward, done=sim.done, metrics=sim.metrics,
                      info=sim.info),
@@ -361,7 +361,8 @@ class DelayWrapper(Env):
         rng = jnp.asarray(rng, jnp.uint32)
         sim_key, delay_key = jax.random.split(rng)
         sim = self._sim_reset(sim_key)
-        q = self._init_queues(sim, delay_key, sim if self.sim_reset == "cached" else None)
+        cache = self.auto_reset and self.sim_reset == "cached"
+        q = self._init_queues(sim, delay_key, sim if cache else None)
         zero = jnp.zeros((), _F32)
         no_delay = jnp.zeros((), _I32)
         info = self._info(q, env_reward=zero, terminated=zero, truncated=zero,
@@ -376,9 +377,13 @@ class DelayWrapper(Env):
         if q is None:
             raise ValueError("DelayWrapper.step needs a state returned by DelayWrapper.reset/step")
         t = q.t
-        key, k_act, k_obs, k_reset = jax.random.split(q.key, 4)
-        d_a = self._draw(self._action_delay, k_act)
-        d_o = self._draw(self._obs_delay, k_obs)
+        fresh = self.auto_reset and self.sim_reset == "fresh"
+        keys = jax.random.split(q.key, 3 if fresh else 2)
+        key, k_draw = keys[0], keys[1]
+        # One uniform per packet: the two delays of a step are independent.
+        u = jax.random.uniform(k_draw, (2,), _F32)
+        d_a = self._draw(self._action_delay, u[0])
+        d_o = self._draw(self._obs_delay, u[1])
         a = jnp.reshape(jnp.asarray(action, _F32), (self.action_size,))
 
         # 1-2. action packet in, newest arrived action applied.
@@ -397,7 +402,6 @@ class DelayWrapper(Env):
         sim_next = canonicalize(self.env.step(jax.tree.map(lambda x: x, sim_prev), applied))
         sim = _where(frozen, sim_prev, sim_next)
         env_reward = jnp.where(frozen, jnp.zeros((), _F32), sim.reward)
-        sim_cum = q.sim_cum + env_reward
         term, trunc = self._flags(sim)
 
         # 4. observation packet out.
@@ -407,7 +411,6 @@ class DelayWrapper(Env):
         obs_sent = jnp.where(slot_o, t, q.obs_sent)
         obs_arrive = jnp.where(slot_o, t + d_o, q.obs_arrive)
         obs_reward = jnp.where(slot_o, env_reward, q.obs_reward)
-        obs_cum = jnp.where(slot_o, sim_cum, q.obs_cum)
         obs_term = jnp.where(slot_o, term, q.obs_term)
         obs_trunc = jnp.where(slot_o, trunc, q.obs_trunc)
 
@@ -415,7 +418,6 @@ class DelayWrapper(Env):
         pick_o, found_o, held_sent = _newest_arrived(obs_sent, obs_arrive, t, q.held_sent)
         sel = lambda buf, old: jnp.where(found_o, _select_slot(pick_o, buf), old)
         held_obs = sel(obs_buf, q.held_obs)
-        held_cum = sel(obs_cum, q.held_cum)
         held_term = sel(obs_term, q.held_term)
         held_trunc = sel(obs_trunc, q.held_trunc)
         # cum(new) - cum(old) == sum of the rewards of packets created in between.
@@ -432,9 +434,9 @@ class DelayWrapper(Env):
             act_buf=act_buf, act_sent=act_sent, act_arrive=act_arrive,
             applied=applied, applied_sent=applied_sent,
             obs_buf=obs_buf, obs_sent=obs_sent, obs_arrive=obs_arrive,
-            obs_reward=obs_reward, obs_cum=obs_cum, obs_term=obs_term, obs_trunc=obs_trunc,
-            held_obs=held_obs, held_sent=held_sent, held_cum=held_cum,
-            held_term=held_term, held_trunc=held_trunc, sim_cum=sim_cum, history=history,
+            obs_reward=obs_reward, obs_term=obs_term, obs_trunc=obs_trunc,
+            held_obs=held_obs, held_sent=held_sent,
+            held_term=held_term, held_trunc=held_trunc, history=history,
             sim=dict(obs=sim.obs, reward=sim.reward, done=sim.done, metrics=sim.metrics,
                      info=sim.info),
             sim_init=q.sim_init,
@@ -443,7 +445,7 @@ class DelayWrapper(Env):
 
         # 6. the agent's episode ended: reset simulator, queues and counters.
         if self.auto_reset:
-            new_sim = q.sim_init if self.sim_reset == "cached" else self._sim_reset(k_reset)
+            new_sim = self._sim_reset(keys[2]) if fresh else q.sim_init
             rq = self._init_queues(new_sim, key, None)
             pipeline_state = _where(done, new_sim.pipeline_state, pipeline_state)
             nq = _where(done, rq, nq.replace(sim_init=None)).replace(sim_init=q.sim_init)

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from dadac_jax import compile_cache, delays
+from envs.delay import canonicalize
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,7 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=100, help="lax.scan length per timed call")
     parser.add_argument("--delay", default="double_gaussian", help="observation delay of the delayed env")
     parser.add_argument("--action-delay", default=None, help="action delay of the delayed env")
-    parser.add_argument("--repeats", type=int, default=3, help="timed calls per measurement")
+    parser.add_argument("--repeats", type=int, default=5,
+                        help="timed calls per measurement (raw and delayed alternate)")
     parser.add_argument("--actions", choices=("random", "zero"), default="random")
     parser.add_argument("--episode-length", type=int, default=None,
                         help="time limit (default: the env's own)")
@@ -47,29 +49,38 @@ def _rollout_fn(step, action_size: int, num_envs: int, steps: int, random_action
 
     def rollout(state, key):
         (state, key), rewards = jax.lax.scan(body, (state, key), None, length=steps)
-        return state, key, jnp.sum(rewards)
+        # Raw Brax step outputs are partly weak-typed (e.g. humanoid's done), so
+        # the scan's final carry would differ from its input and the next call
+        # would recompile; fixing the dtypes once per call costs nothing.
+        return canonicalize(state), key, jnp.sum(rewards)
 
     return jax.jit(rollout)
 
 
-def _measure(name, rollout, state, key, num_envs, steps, repeats):
+def _compile(name, rollout, state, key):
     t0 = time.perf_counter()
     state, key, r = rollout(state, key)
-    jax.block_until_ready(r)
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        state, key, r = rollout(state, key)
-        jax.block_until_ready((state, r))
-        times.append(time.perf_counter() - t0)
-    n_compiles = rollout._cache_size()
+    jax.block_until_ready((state, r))
+    return dict(name=name, rollout=rollout, state=state, key=key,
+                first_call_s=time.perf_counter() - t0, times=[])
+
+
+def _time_once(m) -> None:
+    t0 = time.perf_counter()
+    m["state"], m["key"], r = m["rollout"](m["state"], m["key"])
+    jax.block_until_ready((m["state"], r))
+    m["times"].append(time.perf_counter() - t0)
+
+
+def _summary(m, num_envs, steps) -> dict:
+    n_compiles = m["rollout"]._cache_size()
     if n_compiles != 1:
-        raise RuntimeError(f"{name}: rollout compiled {n_compiles} times; timings would include "
-                           "recompiles (reset/step pytrees differ in dtype or structure)")
-    best = min(times)
-    return dict(steps_per_s=num_envs * steps / best, best_s=best, times_s=times,
-                first_call_s=compile_s, compiles=n_compiles)
+        raise RuntimeError(f"{m['name']}: rollout compiled {n_compiles} times; timings would "
+                           "include recompiles (reset/step pytrees differ in dtype or structure)")
+    times = sorted(m["times"])
+    return dict(steps_per_s=num_envs * steps / times[0],
+                median_steps_per_s=num_envs * steps / times[len(times) // 2],
+                times_s=m["times"], first_call_s=m["first_call_s"], compiles=n_compiles)
 
 
 def main(args) -> dict:
@@ -100,15 +111,18 @@ def main(args) -> dict:
         row = dict(num_envs=n)
         # Raw Brax: canonical dtypes on the initial state so the scan carry is stable.
         raw_state = envs.canonicalize(jax.jit(raw.reset)(keys))
-        raw_roll = _rollout_fn(raw.step, action_size, n, args.steps, random_actions)
-        row["raw"] = _measure("raw", raw_roll, raw_state, jax.random.PRNGKey(1), n, args.steps,
-                              args.repeats)
-        del raw_state, raw_roll
+        raw_m = _compile("raw", _rollout_fn(raw.step, action_size, n, args.steps, random_actions),
+                         raw_state, jax.random.PRNGKey(1))
         d_state = jax.jit(jax.vmap(delayed.reset))(keys)
-        d_roll = _rollout_fn(jax.vmap(delayed.step), action_size, n, args.steps, random_actions)
-        row["delayed"] = _measure("delayed", d_roll, d_state, jax.random.PRNGKey(1), n, args.steps,
-                                  args.repeats)
-        del d_state, d_roll
+        d_m = _compile("delayed", _rollout_fn(jax.vmap(delayed.step), action_size, n, args.steps,
+                                              random_actions), d_state, jax.random.PRNGKey(1))
+        # Alternate the timed calls so both see the same machine load.
+        for _ in range(args.repeats):
+            _time_once(raw_m)
+            _time_once(d_m)
+        row["raw"] = _summary(raw_m, n, args.steps)
+        row["delayed"] = _summary(d_m, n, args.steps)
+        del raw_m, d_m, raw_state, d_state
         row["ratio"] = row["delayed"]["steps_per_s"] / row["raw"]["steps_per_s"]
         results["rows"].append(row)
         print(f"  num_envs={n}: raw {row['raw']['steps_per_s']:.0f}/s "

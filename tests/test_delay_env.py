@@ -252,7 +252,7 @@ def test_no_leakage_across_episodes():
             sim = env._sim_state(s.pipeline_state, q)
             clean = env._init_queues(sim, q.key, q.sim_init)
             jax.tree.map(np.testing.assert_array_equal, q, clean)
-            assert int(q.t) == 0 and int(q.held_sent) == -1 and float(q.sim_cum) == 0
+            assert int(q.t) == 0 and int(q.held_sent) == -1
             assert int(s.info["obs_age"]) == 0 and int(s.info["action_age"]) == 0
             np.testing.assert_array_equal(s.info["action_history"], 0.0)
             np.testing.assert_array_equal(s.obs, s.info["true_obs"])

@@ -118,10 +118,19 @@ def test_resume_refuses_other_config(tmp_path):
     (["--hidden", "64,x"], "64,x"),
     (["--preset", "huge"], "huge"),
 ])
-def test_cli_bad_values_exit_2_with_message(args, message):
-    proc = run_cli("--env", "pendulum", *args, "--no-progress", check=False)
-    assert proc.returncode == 2, proc.stderr
-    assert message in proc.stderr
+def test_cli_bad_values_exit_2_with_message(args, message, capsys):
+    from experiments import run
+    with pytest.raises(SystemExit) as exit_info:
+        run.main(["--env", "pendulum", *args, "--no-progress"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err
+
+
+def test_cli_bad_value_in_subprocess_has_no_traceback():
+    proc = run_cli("--env", "pendulum", "--delay", "gauss", check=False)
+    assert proc.returncode == 2
+    assert "unknown delay 'gauss'" in proc.stderr and "double_gaussian" in proc.stderr
     assert "Traceback" not in proc.stderr
 
 
@@ -132,10 +141,18 @@ def test_replay_that_cannot_fit_is_refused_up_front():
         train.check_memory(components)
 
 
+_COMPILED = {}
+
+
 def _run_chunks(config, chunks=6):
-    init, run_chunk = train.make_train(config)
-    run = jax.jit(run_chunk)
-    state = jax.jit(init)()
+    """Runs ``chunks`` chunks; programs are shared by configs that differ only in seed."""
+    key = dataclasses.replace(config, seed=0)
+    if key not in _COMPILED:
+        init, run_chunk = train.make_train(key)
+        _COMPILED[key] = (jax.jit(init), jax.jit(run_chunk))
+    init, run = _COMPILED[key]
+    keys = jax.numpy.stack([jax.random.PRNGKey(config.seed + s) for s in range(config.seeds)])
+    state = init(keys)
     out = []
     for _ in range(chunks):
         state, m = run(state)
@@ -166,26 +183,39 @@ def test_two_seeds_equal_two_single_seed_runs():
 DEVICE_SCRIPT = """
 import sys, jax, numpy as np
 sys.path.insert(0, {root!r})
-from tests.test_train import tiny_config
-from dadac_jax import train
-config = tiny_config(total_steps=300, num_envs=4)
-_, params, rows = train.train("pendulum", config, progress=False)
-leaves = [np.asarray(x) for x in jax.tree.leaves(params)]
-np.savez({out!r}, n_devices=len(jax.devices()), *leaves)
+from tests.test_train import device_run
+n_devices, leaves = device_run()
+np.savez({out!r}, n_devices=n_devices, *leaves)
 """
 
 
+def device_run():
+    """Trains through ``train.train`` on all local devices: 4 envs (split on
+    the env axis) and 2 seeds of 1 env (split on the seed axis)."""
+    leaves = []
+    for config in (tiny_config(total_steps=300, num_envs=4, eval_every=0),
+                   tiny_config(total_steps=150, num_envs=1, seeds=2, eval_every=0)):
+        _, params, _ = train.train("pendulum", config, progress=False)
+        leaves += [np.asarray(x) for x in jax.tree.leaves(params)]
+    return len(jax.devices()), leaves
+
+
+def test_mesh_axis_follows_what_divides():
+    devices = [jax.devices()[0]] * 2  # only the layout is inspected
+    assert train.make_mesh(tiny_config(num_envs=4), devices).axis_names == ("env",)
+    assert train.make_mesh(tiny_config(num_envs=1, seeds=2), devices).axis_names == ("seed",)
+    assert train.make_mesh(tiny_config(num_envs=1, seeds=3), devices).devices.size == 1
+
+
 def test_two_host_devices_match_one_device(tmp_path):
-    results = {}
-    for n in (1, 2):
-        out = tmp_path / f"params{n}.npz"
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
-        proc = subprocess.run([sys.executable, "-c", DEVICE_SCRIPT.format(root=str(ROOT), out=str(out))],
-                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
-        assert proc.returncode == 0, proc.stderr[-4000:]
-        results[n] = np.load(out)
-    assert int(results[1]["n_devices"]) == 1 and int(results[2]["n_devices"]) == 2
-    keys = [k for k in results[1].files if k.startswith("arr_")]
-    assert keys
-    for k in keys:
-        np.testing.assert_allclose(results[1][k], results[2][k], rtol=1e-3, atol=1e-4)
+    n1, one = device_run()  # this process: one CPU device
+    out = tmp_path / "params2.npz"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    proc = subprocess.run([sys.executable, "-c", DEVICE_SCRIPT.format(root=str(ROOT), out=str(out))],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    two = np.load(out)
+    assert n1 == 1 and int(two["n_devices"]) == 2
+    assert len(one) == len([k for k in two.files if k.startswith("arr_")]) > 0
+    for i, x in enumerate(one):
+        np.testing.assert_allclose(x, two[f"arr_{i}"], rtol=1e-3, atol=1e-4)

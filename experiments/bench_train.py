@@ -1,0 +1,154 @@
+"""End-to-end trainer throughput: time to first update, steady env steps/s, seeds, devices.
+
+Every measurement runs in a fresh subprocess (so "cold" really is cold and
+host-device counts can differ), at 1 gradient update per env step:
+
+  first update   seconds from process start to the end of the first chunk that
+                 made an update, with an empty compilation cache (cold) and
+                 again with the cache that run filled (warm)
+  steady state   env steps/s per seed after compilation, over --chunks chunks
+  seeds          aggregate env steps/s (seeds x per-seed) with 1, 2, 4, 8 seeds
+                 vmapped in one program
+  devices        the same config on 1 and 2 host devices
+                 (--xla_force_host_platform_device_count), envs and replay
+                 sharded over them
+
+Ratios are measured in the same run; the machine is shared, so only they mean
+much.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env", default="humanoid")
+    p.add_argument("--delay", default="double_gaussian", help="observation delay")
+    p.add_argument("--algos", default="dadac,sac", help="comma-separated algorithms")
+    p.add_argument("--seeds", default="1,2,4,8", help="seed counts for the seeds table")
+    p.add_argument("--devices", default="1,2", help="host device counts for the devices table")
+    p.add_argument("--num-envs", type=int, default=1, help="envs per seed (devices table: at least 2)")
+    p.add_argument("--chunk-steps", type=int, default=64, help="env steps per chunk while timing")
+    p.add_argument("--chunks", type=int, default=3, help="chunks timed after the first")
+    p.add_argument("--hidden", default="256,256,256")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--sections", default="first,seeds,devices",
+                   help="which tables: first (cold/warm first update), seeds, devices")
+
+
+def _config(args, algo: str, seeds: int, num_envs: int):
+    from dadac_jax.learner import LearnerConfig
+    from dadac_jax.train import TrainConfig
+
+    learner = LearnerConfig(algo=algo, hidden_sizes=tuple(int(h) for h in args["hidden"].split(",")),
+                            batch_size=args["batch_size"])
+    return TrainConfig(env=args["env"], obs_delay=args["delay"], learner=learner, num_envs=num_envs,
+                       total_steps=10**6, warmup_steps=0, replay_size=20_000 * seeds,
+                       chunk_steps=args["chunk_steps"], eval_every=0, seeds=seeds)
+
+
+def worker(spec: dict) -> dict:
+    """Runs in the subprocess: builds, compiles, times. Prints one JSON line."""
+    t_start = spec["t_start"]
+    import jax
+
+    from dadac_jax import compile_cache, train
+
+    compile_cache.enable(spec["cache_dir"])
+    config = _config(spec, spec["algo"], spec["seeds"], spec["num_envs"])
+    c = train.build(config)
+    init, run_chunk = train._make_train(c)
+    mesh = train.make_mesh(config)
+    sh = train.shardings(jax.eval_shape(init), mesh)
+    state = jax.jit(init, out_shardings=sh)()
+    run = jax.jit(run_chunk, in_shardings=(sh,), donate_argnums=0)
+    state, m = run(state)
+    jax.block_until_ready(state)
+    first_update = time.time() - t_start
+    times = []
+    for _ in range(spec["chunks"]):
+        t0 = time.perf_counter()
+        state, m = run(state)
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t0)
+    per_seed = config.steps_per_chunk / (sum(times) / len(times))
+    return {"first_update_s": first_update, "steps_per_s_per_seed": per_seed,
+            "aggregate_steps_per_s": per_seed * config.seeds, "devices": len(jax.devices()),
+            "updates": int(state.updates)}
+
+
+def _run(spec: dict, devices: int = 1) -> dict:
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
+    code = ("import json, sys, time; t=time.time(); spec=json.loads(sys.argv[1]); spec['t_start']=t;"
+            "from experiments.bench_train import worker; print('RESULT ' + json.dumps(worker(spec)))")
+    proc = subprocess.run([sys.executable, "-c", code, json.dumps(spec)], cwd=ROOT, env=env,
+                          capture_output=True, text=True)
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[len("RESULT "):])
+    raise RuntimeError(f"benchmark worker failed ({spec}):\n{proc.stderr[-3000:]}")
+
+
+def main(args) -> dict:
+    from dadac_jax import compile_cache
+
+    base = {"env": args.env, "delay": args.delay, "hidden": args.hidden, "batch_size": args.batch_size,
+            "chunk_steps": args.chunk_steps, "chunks": args.chunks}
+    sections = set(args.sections.split(","))
+    algos = args.algos.split(",")
+    results: dict = {"env": args.env, "delay": args.delay, "first": {}, "seeds": {}, "devices": {}}
+    warm_cache = str(compile_cache.default_dir())
+
+    if "first" in sections:
+        print(f"\n## time to first update ({args.env}, {args.delay}, 1 update/env step)\n")
+        print("| algo | cold cache (s) | warm cache (s) | steady env steps/s |")
+        print("|---|---|---|---|")
+        for algo in algos:
+            with tempfile.TemporaryDirectory() as cache:
+                spec = dict(base, algo=algo, seeds=1, num_envs=args.num_envs, cache_dir=cache)
+                cold = _run(spec)
+                warm = _run(spec)
+            results["first"][algo] = {"cold": cold, "warm": warm}
+            print(f"| {algo} | {cold['first_update_s']:.1f} | {warm['first_update_s']:.1f} | "
+                  f"{warm['steps_per_s_per_seed']:.1f} |", flush=True)
+
+    if "seeds" in sections:
+        counts = [int(s) for s in args.seeds.split(",")]
+        print(f"\n## seeds in one program (aggregate env steps/s)\n")
+        print("| algo | " + " | ".join(f"{s} seed(s)" for s in counts) + f" | {counts[-1]} vs 1 |")
+        print("|---|" + "---|" * (len(counts) + 1))
+        for algo in algos:
+            row = {}
+            for s in counts:
+                row[s] = _run(dict(base, algo=algo, seeds=s, num_envs=args.num_envs, cache_dir=warm_cache))
+            results["seeds"][algo] = row
+            agg = [row[s]["aggregate_steps_per_s"] for s in counts]
+            print(f"| {algo} | " + " | ".join(f"{a:.1f}" for a in agg) + f" | {agg[-1] / agg[0]:.2f}x |",
+                  flush=True)
+
+    if "devices" in sections:
+        counts = [int(d) for d in args.devices.split(",")]
+        n = max(args.num_envs, max(counts))
+        print(f"\n## host devices ({n} envs, sharded over devices; env steps/s)\n")
+        print("| algo | " + " | ".join(f"{d} device(s)" for d in counts) + f" | {counts[-1]} vs {counts[0]} |")
+        print("|---|" + "---|" * (len(counts) + 1))
+        for algo in algos:
+            row = {}
+            for d in counts:
+                row[d] = _run(dict(base, algo=algo, seeds=1, num_envs=n, cache_dir=warm_cache), devices=d)
+            results["devices"][algo] = row
+            sps = [row[d]["aggregate_steps_per_s"] for d in counts]
+            print(f"| {algo} | " + " | ".join(f"{x:.1f}" for x in sps) + f" | {sps[-1] / sps[0]:.2f}x |",
+                  flush=True)
+    return results
