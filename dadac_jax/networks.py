@@ -18,6 +18,7 @@ modules accept any number of leading batch axes.
 
 from __future__ import annotations
 
+import math
 from typing import Callable, NamedTuple, Optional, Sequence, Tuple
 
 import distrax
@@ -38,6 +39,8 @@ __all__ = [
     "action_from_noise",
     "deterministic_action",
 ]
+
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "gelu": nn.gelu,  # tanh approximation, as torch's nn.GELU(approximate="tanh")
@@ -113,7 +116,8 @@ def action_from_noise(mean: jax.Array, log_std: jax.Array,
     ``log pi(a) = log N(u; mean, std) - sum_i log(1 - tanh(u_i)^2)``.
     """
     u = mean + jnp.exp(log_std) * noise
-    base_log_prob = distrax.MultivariateNormalDiag(mean, jnp.exp(log_std)).log_prob(u)
+    # log N(u; mean, std) from the noise directly (same value, fewer ops).
+    base_log_prob = jnp.sum(-0.5 * noise ** 2 - log_std - _HALF_LOG_2PI, axis=-1)
     action, log_det = distrax.Tanh().forward_and_log_det(u)
     return action, base_log_prob - jnp.sum(log_det, axis=-1)
 

@@ -6,6 +6,9 @@ Sections (each a module ``experiments.bench_<section>`` exposing
   env      env steps/s of raw Brax envs and of the delayed env
   learner  updates/s and GFLOP/s of the four learner variants
   train    end-to-end trainer: time to first update, steps/s, seeds, devices
+  peers    Gymnasium MuJoCo + a Python delay wrapper, and Stable-Baselines3 SAC
+           (needs the optional extra: pip install -e ".[peers]")
+  all      every section above, the ratios against the peers, JSON + Markdown
 
 Benchmarks print ratios measured in one run; they are never run as tests.
 """
@@ -17,7 +20,7 @@ import importlib
 import json
 import sys
 
-SECTIONS = ("env", "learner", "train")
+SECTIONS = ("env", "learner", "train", "peers", "all")
 
 
 def build_parser() -> argparse.ArgumentParser:

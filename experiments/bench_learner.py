@@ -5,14 +5,16 @@ fixed synthetic batch with humanoid-sized inputs (obs 244, action 17 by
 default). FLOPs come from XLA's cost analysis of the compiled programs: the
 critic half every call plus the policy half every ``policy_delay``-th call
 (XLA counts a ``lax.cond`` as its costlier branch, so the whole update is not
-used for this). A 2048^3 float32 matmul is timed in the same run; ratios are
-against it. ``jax.log_compiles`` guards the timed loops: any compile there is
+used for this). A 2048^3 float32 matmul is timed in the same run, in short
+blocks interleaved with the variant's update blocks (so both see the same
+machine load); ratios are against it. ``jax.log_compiles`` guards the timed loops: any compile there is
 reported (and makes the numbers invalid).
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import time
 
 import jax
@@ -35,6 +37,8 @@ def add_arguments(parser) -> None:
                         help="timed seconds per variant (at least --min-updates updates)")
     parser.add_argument("--min-updates", type=int, default=20)
     parser.add_argument("--matmul-size", type=int, default=2048)
+    parser.add_argument("--block", type=float, default=0.5,
+                        help="seconds per interleaved block of updates / matmuls")
 
 
 class _CompileCounter(logging.Handler):
@@ -55,19 +59,23 @@ def _flops(compiled) -> float:
     return float(cost.get("flops", float("nan")))
 
 
-def _matmul_gflops(n: int, seconds: float = 3.0) -> float:
+def _make_matmul(n: int):
     a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
     b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
     f = jax.jit(jnp.matmul).lower(a, b).compile()
     f(a, b).block_until_ready()
+    return lambda: f(a, b).block_until_ready()
+
+
+def _timed_block(fn, seconds: float) -> tuple:
+    """Runs ``fn()`` repeatedly for about ``seconds``; returns (calls, seconds)."""
     reps, t0 = 0, time.perf_counter()
     while True:
-        f(a, b).block_until_ready()
+        fn()
         reps += 1
         dt = time.perf_counter() - t0
-        if dt > seconds and reps >= 3:
-            break
-    return 2.0 * n ** 3 * reps / dt / 1e9
+        if dt >= seconds:
+            return reps, dt
 
 
 def _synthetic_batch(key, batch_size, window, obs_size, action_size):
@@ -85,7 +93,7 @@ def _synthetic_batch(key, batch_size, window, obs_size, action_size):
     )
 
 
-def bench_variant(algo, args, delay, hidden, counter) -> dict:
+def bench_variant(algo, args, delay, hidden, counter, matmul) -> dict:
     from dadac_jax.learner import LearnerConfig, make_learner
     cfg = LearnerConfig(algo=algo, hidden_sizes=hidden, activation=args.activation,
                         batch_size=args.batch_size)
@@ -103,21 +111,32 @@ def bench_variant(algo, args, delay, hidden, counter) -> dict:
     flops = critic_flops + policy_flops / cfg.policy_delay
 
     keys = list(jax.random.split(key, 4 * cfg.policy_delay))  # no indexing ops while timing
-    for k in keys:  # warm-up: both branches of the policy cond
-        state, metrics = update(state, batch, k)
-    jax.block_until_ready(state)
+    box = {"state": state, "n": 0, "metrics": None}
+
+    def run_updates():  # whole policy_delay cycles, so the two branches mix as in training
+        st = box["state"]
+        for _ in range(2 * cfg.policy_delay):
+            st, box["metrics"] = update(st, batch, keys[box["n"] % len(keys)])
+            box["n"] += 1
+        jax.block_until_ready(st)
+        box["state"] = st
+
+    run_updates()  # warm-up: both branches of the policy cond
+    box["n"] = 0
     before = counter.count
-    n, t0 = 0, time.perf_counter()
+    # Interleave short blocks of updates and of the reference matmul, so both
+    # see the same machine (other processes' load) in the same proportion.
+    upd_t = mm_t = 0.0
+    mm_n = 0
     with jax.log_compiles(True):
-        while True:
-            for _ in range(2 * cfg.policy_delay):
-                state, metrics = update(state, batch, keys[n % len(keys)])
-                n += 1
-            jax.block_until_ready(state)
-            dt = time.perf_counter() - t0
-            if dt >= args.seconds and n >= args.min_updates:
-                break
+        while upd_t < args.seconds or box["n"] < args.min_updates:
+            _, dt = _timed_block(run_updates, args.block)
+            upd_t += dt
+            reps, dt = _timed_block(matmul, args.block)
+            mm_n, mm_t = mm_n + reps, mm_t + dt
     recompiles = counter.count - before
+    n, dt, metrics = box["n"], upd_t, box["metrics"]
+    matmul_rate = 2.0 * args.matmul_size ** 3 * mm_n / mm_t / 1e9
     finite = bool(all(np.isfinite(float(v)) for v in metrics.values()))
     return {
         "algo": algo,
@@ -128,6 +147,8 @@ def bench_variant(algo, args, delay, hidden, counter) -> dict:
         "critic_gflop": critic_flops / 1e9,
         "policy_gflop": policy_flops / 1e9,
         "gflop_per_s": flops * n / dt / 1e9,
+        "matmul_gflop_per_s": matmul_rate,
+        "fraction_of_matmul": flops * n / dt / 1e9 / matmul_rate,
         "compile_s": compile_s,
         "timed_updates": n,
         "recompiles_while_timing": recompiles,
@@ -146,27 +167,23 @@ def main(args) -> dict:
                  "jax._src.pjit"):
         logging.getLogger(name).addHandler(counter)
 
-    matmul = _matmul_gflops(args.matmul_size)
     print(f"device: {jax.devices()[0].device_kind}  delay: {delay.name} (K = {delay.max_delay})  "
           f"batch {args.batch_size}  obs {args.obs_size}  action {args.action_size}  "
           f"nets {hidden} {args.activation}")
-    print(f"matmul {args.matmul_size}^3 float32: {matmul:.1f} GFLOP/s")
-    rows = []
-    for algo in algos:
-        r = bench_variant(algo, args, delay, hidden, counter)
-        r["fraction_of_matmul"] = r["gflop_per_s"] / matmul
-        rows.append(r)
-    matmul_after = _matmul_gflops(args.matmul_size)
-    header = (f"{'algo':8s} {'W':>3s} {'updates/s':>10s} {'ms/upd':>8s} {'GFLOP/upd':>10s} "
-              f"{'GFLOP/s':>8s} {'vs matmul':>9s} {'compile s':>9s} {'recompiles':>10s}")
-    print(header)
+    matmul = _make_matmul(args.matmul_size)
+    rows = [bench_variant(algo, args, delay, hidden, counter, matmul) for algo in algos]
+    print(f"{'algo':8s} {'W':>3s} {'updates/s':>10s} {'ms/upd':>8s} {'GFLOP/upd':>10s} "
+          f"{'GFLOP/s':>8s} {'matmul':>7s} {'ratio':>6s} {'compile s':>9s} {'recompiles':>10s}")
     for r in rows:
         print(f"{r['algo']:8s} {r['window']:3d} {r['updates_per_s']:10.1f} {r['ms_per_update']:8.2f} "
               f"{r['gflop_per_update']:10.2f} {r['gflop_per_s']:8.1f} "
-              f"{100 * r['fraction_of_matmul']:8.0f}% {r['compile_s']:9.1f} "
-              f"{r['recompiles_while_timing']:10d}")
-    print(f"matmul rate after the runs: {matmul_after:.1f} GFLOP/s "
-          f"(ratios use the first measurement)")
-    return {"matmul_gflops": matmul, "matmul_gflops_after": matmul_after, "delay": delay.name,
-            "batch_size": args.batch_size, "obs_size": args.obs_size,
+              f"{r['matmul_gflop_per_s']:7.1f} {100 * r['fraction_of_matmul']:5.0f}% "
+              f"{r['compile_s']:9.1f} {r['recompiles_while_timing']:10d}")
+    try:
+        load = " (load average %.1f %.1f %.1f)" % os.getloadavg()
+    except OSError:
+        load = ""
+    print(f"matmul {args.matmul_size}^3 float32 interleaved with each variant{load}; "
+          f"ratio = achieved update GFLOP/s / that matmul GFLOP/s")
+    return {"delay": delay.name, "batch_size": args.batch_size, "obs_size": args.obs_size,
             "action_size": args.action_size, "hidden": list(hidden), "variants": rows}

@@ -92,3 +92,21 @@ def test_hopper_delay_and_auto_reset(hopper):
         assert int(after.info["obs_age"][i]) == 0 and int(after.delay.t[i]) == 0
         np.testing.assert_array_equal(after.info["action_history"][i], 0.0)
         assert float(after.info["truncated"][i]) + float(after.info["terminated"][i]) == 1.0
+
+
+def test_raw_brax_step_is_weak_typed_wrapper_is_not(hopper):
+    """Why the wrapper canonicalises: Brax's raw step returns weak-typed leaves
+    (e.g. ``done``) where reset returns strong ones (traced only, no compile)."""
+    env, _, states = hopper
+    sim = env.env
+    key = jax.random.PRNGKey(0)
+    reset_avals = jax.make_jaxpr(sim.reset)(key).out_avals
+    s = jax.eval_shape(sim.reset, key)
+    step_avals = jax.make_jaxpr(sim.step)(s, jnp.zeros(3)).out_avals
+    assert not any(a.weak_type for a in reset_avals)
+    assert any(a.weak_type for a in step_avals)
+    d = jax.eval_shape(env.reset, key)
+    wrapped = jax.make_jaxpr(env.step)(d, jnp.zeros(3)).out_avals
+    assert not any(a.weak_type for a in wrapped)
+    assert [(a.shape, a.dtype) for a in wrapped] == [
+        (x.shape[1:], x.dtype) for x in jax.tree.leaves(states[0])]

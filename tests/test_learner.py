@@ -249,23 +249,23 @@ def test_longer_batch_window_is_trimmed_and_short_is_refused():
 
 def test_act_batched_unbatched_deterministic():
     learner = make("dadac")
-    state = learner.init(jax.random.key(0))
+    state = jax.jit(learner.init)(jax.random.key(0))
     params = learner.acting_params(state)
     obs = jax.random.normal(jax.random.key(1), (7, OBS))
-    a = jax.jit(learner.act)(params, obs, jax.random.key(2))
+    act = jax.jit(learner.act, static_argnums=3)
+    a = act(params, obs, jax.random.key(2), False)
     assert a.shape == (7, ACT) and np.all(np.abs(np.asarray(a)) <= 1)
-    a1 = learner.act(params, obs[0], jax.random.key(2))
-    assert a1.shape == (ACT,)
-    det = learner.act(params, obs, jax.random.key(2), deterministic=True)
-    det2 = learner.act(params, obs, jax.random.key(3), deterministic=True)
-    np.testing.assert_array_equal(det, det2)
-    mean, _ = learner.actor.apply(params.actor, obs)
+    assert act(params, obs[0], jax.random.key(2), False).shape == (ACT,)
+    det = act(params, obs, jax.random.key(2), True)
+    np.testing.assert_array_equal(det, act(params, obs, jax.random.key(3), True))
+    assert not np.allclose(det, a)
+    mean, _ = jax.jit(learner.actor.apply)(params.actor, obs)
     np.testing.assert_allclose(det, np.tanh(mean), rtol=1e-5, atol=1e-6)
     traced = jax.jit(learner.act)(params, obs, jax.random.key(2), jnp.bool_(True))
     np.testing.assert_allclose(traced, det, rtol=1e-5, atol=1e-6)
     # vmapped over seeds
-    states = jax.vmap(learner.init)(jax.random.split(jax.random.key(0), 2))
-    acts = jax.vmap(learner.act, in_axes=(0, None, None))(states.params, obs, jax.random.key(2))
+    states = jax.jit(jax.vmap(learner.init))(jax.random.split(jax.random.key(0), 2))
+    acts = jax.jit(jax.vmap(learner.act, in_axes=(0, None, None)))(states.params, obs, jax.random.key(2))
     assert acts.shape == (2, 7, ACT)
 
 
@@ -283,7 +283,7 @@ def test_baseline_hooks_policy_input_and_extras():
     ks = jax.random.split(jax.random.key(3), 2)
     extras = {"action_history": jax.random.normal(ks[0], (B, 1, hist)),
               "next_action_history": jax.random.normal(ks[1], (B, 1, hist))}
-    state = learner.init(jax.random.key(0))
+    state = jax.jit(learner.init)(jax.random.key(0))
     kernel = state.params.actor["params"]["mlp"]["hidden_0"]["kernel"]
     assert kernel.shape[0] == OBS + hist
     seen = []
@@ -300,4 +300,4 @@ def test_baseline_hooks_policy_input_and_extras():
     assert m["critic_loss"].shape == ()
     assert seen and all(keys == ["action_history"] for keys in seen)
     inp = learner.policy_input(jnp.zeros((4, OBS)), {"action_history": jnp.zeros((4, hist))})
-    assert learner.act(state.params, inp, jax.random.key(0)).shape == (4, ACT)
+    assert jax.eval_shape(learner.act, state.params, inp, jax.random.key(0)).shape == (4, ACT)

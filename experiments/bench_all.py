@@ -1,0 +1,393 @@
+"""Every benchmark section in one run, with the peer comparisons as ratios.
+
+``python -m experiments.bench all [--quick] [--json-out F] [--md-out F]``
+
+Runs the ``env``, ``learner``, ``train`` and ``peers`` sections in this process
+(each with its own defaults, or smaller sizes with ``--quick``; extra flags per
+section with ``--env-args "..."`` etc.), then a GPU section (``env`` and
+``learner`` with bigger batches) when ``jax.devices()`` has a GPU. Prints and
+writes (JSON and Markdown, with the machine description) a summary of each
+comparison as a ratio of two numbers measured in this run:
+
+  rollouts  delayed MJX humanoid env steps/s at its best batch (env section)
+            vs Gymnasium Humanoid + DelayedEnv at its best vector setting
+            (peers section); target >= 1x
+  SAC       our SAC end to end (train section, steady env steps/s at 1 update
+            per env step) vs SB3 SAC with the same 3 x 256 GELU nets; target >= 2.5x
+  DADAC     our DADAC end to end vs the same SB3 SAC; target >= 1.0x
+
+A section that fails is recorded as ``{"error": ...}`` and the run goes on;
+a comparison whose numbers are missing shows n/a.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib
+import json
+import os
+import platform
+import shlex
+import sys
+import time
+import traceback
+from importlib import metadata
+from pathlib import Path
+
+SECTIONS = ("env", "learner", "train", "peers", "gpu")
+
+#: Smaller sizes for --quick (section flags; --<section>-args come after and win).
+QUICK = {
+    "env": ["--num-envs", "1,64", "--steps", "50", "--repeats", "2"],
+    "learner": ["--algos", "sac,dadac", "--seconds", "2", "--min-updates", "5",
+                "--matmul-size", "1024"],
+    "train": ["--sections", "first", "--chunks", "2", "--chunk-steps", "32"],
+    "peers": ["--rollout-steps", "1000", "--vector-sizes", "1,2,4", "--learning-starts", "100",
+              "--train-warmup", "20", "--train-steps", "200", "--rollout-repeats", "1"],
+    "gpu_env": ["--num-envs", "1024,4096", "--steps", "50", "--repeats", "2"],
+    "gpu_learner": ["--batch-size", "1024", "--algos", "sac,dadac", "--seconds", "2",
+                    "--min-updates", "5"],
+}
+#: The GPU section's sizes without --quick.
+GPU_FULL = {
+    "gpu_env": ["--num-envs", "256,1024,4096"],
+    "gpu_learner": ["--batch-size", "1024"],
+}
+#: Target ratio (ours / peer) of each comparison.
+TARGETS = {"rollouts": 1.0, "sac": 2.5, "dadac": 1.0}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quick", action="store_true", help="smaller sizes in every section")
+    parser.add_argument("--sections", default=",".join(SECTIONS),
+                        help=f"comma-separated subset of {', '.join(SECTIONS)}")
+    parser.add_argument("--json-out", default=str(Path("experiments/results/bench.json")))
+    parser.add_argument("--md-out", default=str(Path("experiments/results/bench.md")))
+    for name in ("env", "learner", "train", "peers", "gpu-env", "gpu-learner"):
+        parser.add_argument(f"--{name}-args", default="",
+                            help=f"extra flags for the {name} section, one string: "
+                                 f"--{name}-args=\"--flag value ...\"")
+
+
+# ------------------------------------------------------------------ machine
+def machine_info() -> dict:
+    info: dict = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                  "python": platform.python_version(), "platform": platform.platform(),
+                  "cpu_count": os.cpu_count()}
+    try:
+        info["cores_available"] = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        info["cores_available"] = os.cpu_count()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    info["cpu_model"] = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemTotal:"):
+                    info["memory_gib"] = round(int(line.split()[1]) / 2**20, 1)
+                    break
+    except OSError:
+        pass
+    try:
+        info["load_average"] = list(os.getloadavg())
+    except OSError:
+        pass
+    import jax
+    info["jax"] = jax.__version__
+    info["jax_devices"] = [str(d) for d in jax.devices()]
+    info["jax_platform"] = jax.devices()[0].platform
+    for pkg in ("jaxlib", "brax", "mujoco", "mujoco-mjx", "gymnasium", "torch", "stable-baselines3"):
+        try:
+            info[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            info[pkg] = None
+    return info
+
+
+def has_gpu() -> bool:
+    import jax
+    return any(d.platform in ("gpu", "cuda", "rocm") for d in jax.devices())
+
+
+# ------------------------------------------------------------------ running
+def section_args(section: str, argv) -> argparse.Namespace:
+    """The section's own defaults (its add_arguments on a fresh parser) plus ``argv``."""
+    module = importlib.import_module(f"experiments.bench_{section}")
+    parser = argparse.ArgumentParser(prog=f"bench {section}")
+    module.add_arguments(parser)
+    return parser.parse_args(list(argv))
+
+
+def run_section(section: str, argv) -> dict:
+    print(f"\n==== {section} {' '.join(argv)}\n", flush=True)
+    t0 = time.perf_counter()
+    try:
+        args = section_args(section, argv)
+        module = importlib.import_module(f"experiments.bench_{section}")
+        out = module.main(args)
+    except Exception as e:  # one failing section must not lose the others
+        traceback.print_exc()
+        out = {"error": f"{type(e).__name__}: {e}"}
+    except SystemExit as e:  # argparse refusing a flag
+        out = {"error": f"bad flags for {section}: {argv} (exit {e.code})"}
+    out = dict(out) if isinstance(out, dict) else {"result": out}
+    out["_argv"] = list(argv)
+    out["_seconds"] = time.perf_counter() - t0
+    return out
+
+
+# ------------------------------------------------------------------ summary
+def _get(d, *keys):
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+def best_delayed_rollout(env_res):
+    rows = _get(env_res, "rows") or []
+    best = None
+    for r in rows:
+        v = _get(r, "delayed", "steps_per_s")
+        if v is not None and (best is None or v > best[0]):
+            best = (v, f"batch {r['num_envs']}")
+    return best
+
+
+def train_steps_per_s(train_res, algo):
+    v = _get(train_res, "first", algo, "warm", "steps_per_s_per_seed")
+    if v is not None:
+        return v, "train section, warm cache, 1 seed"
+    seeds = _get(train_res, "seeds", algo) or {}
+    one = seeds.get(1, seeds.get("1"))
+    v = _get(one, "steps_per_s_per_seed")
+    return (v, "train section, seeds table, 1 seed") if v is not None else None
+
+
+def sb3_steps_per_s(peers_res, net):
+    r = _get(peers_res, "train", "variants", net)
+    if r is None:
+        return None
+    return r["steps_per_s"], f"SB3 SAC {net}, {r['torch_threads']} torch thread(s)"
+
+
+def comparisons(results: dict) -> list:
+    peers = results.get("peers")
+    rows = []
+
+    def add(key, what, ours, peer):
+        ratio = ours[0] / peer[0] if ours and peer and peer[0] else None
+        target = TARGETS.get(key)
+        rows.append({"key": key, "comparison": what,
+                     "ours": ours[0] if ours else None, "ours_setting": ours[1] if ours else None,
+                     "peer": peer[0] if peer else None, "peer_setting": peer[1] if peer else None,
+                     "ratio": ratio, "target": target,
+                     "met": None if ratio is None or target is None else bool(ratio >= target)})
+
+    ro = _get(peers, "rollout", "best")
+    peer_ro = (ro["steps_per_s"], f"Gymnasium + DelayedEnv, {ro['setting']}") if ro else None
+    ours_env = _get(results, "env", "env") or "?"
+    peer_env = _get(peers, "env_id") or "?"
+    add("rollouts", f"delayed MJX {ours_env} rollouts (best batch) vs Gymnasium {peer_env} + "
+        "wrapper (best vector setting), env steps/s", best_delayed_rollout(results.get("env")),
+        peer_ro)
+    sb3 = sb3_steps_per_s(peers, "gelu3x256")
+    train_env = _get(results, "train", "env") or "?"
+    for key, algo in (("sac", "SAC"), ("dadac", "DADAC")):
+        add(key, f"{algo} end to end ({train_env}) vs SB3 SAC ({peer_env}), same 3x256 GELU nets, "
+            "env steps/s at 1 update/step", train_steps_per_s(results.get("train"), key), sb3)
+    gpu_env = _get(results, "gpu", "env")
+    if gpu_env and best_delayed_rollout(gpu_env):
+        add("gpu_rollouts", f"GPU: delayed MJX {_get(gpu_env, 'env') or '?'} rollouts (best batch) "
+            f"vs Gymnasium {peer_env} + wrapper on the CPU (best vector setting)",
+            best_delayed_rollout(gpu_env), peer_ro)
+    return rows
+
+
+def _fmt(v, digits=1):
+    return "n/a" if v is None else f"{v:,.{digits}f}"
+
+
+def summary_table(rows) -> str:
+    lines = ["| comparison | ours | peer | ratio | target | met |", "|---|---:|---:|---:|---:|---|"]
+    for r in rows:
+        ours = _fmt(r["ours"]) + (f" ({r['ours_setting']})" if r["ours_setting"] else "")
+        peer = _fmt(r["peer"]) + (f" ({r['peer_setting']})" if r["peer_setting"] else "")
+        ratio = "n/a" if r["ratio"] is None else f"{r['ratio']:.2f}x"
+        target = "-" if r["target"] is None else f">= {r['target']:g}x"
+        met = {None: "n/a", True: "yes", False: "no"}[r["met"]]
+        lines.append(f"| {r['comparison']} | {ours} | {peer} | {ratio} | {target} | {met} |")
+    return "\n".join(lines)
+
+
+def _section_status(res) -> str:
+    if res is None:
+        return "not run"
+    if "skipped" in res:
+        return f"skipped: {res['skipped']}"
+    if "error" in res:
+        return f"error: {res['error']}"
+    return f"ran in {res.get('_seconds', 0):.0f} s, flags: `{' '.join(res.get('_argv', [])) or '(defaults)'}`"
+
+
+def markdown(results: dict) -> str:
+    m = results["machine"]
+    out = [f"# dadac-jax throughput benchmark ({m['date']})", ""]
+    out.append("Every ratio is of two numbers measured in this run on this machine. The machine may "
+               "have been shared with other jobs (load average at the start: "
+               f"{m.get('load_average')}).")
+    out += ["", "## Machine", "", "| | |", "|---|---|"]
+    for k in ("cpu_model", "cores_available", "cpu_count", "memory_gib", "python", "platform", "jax",
+              "jaxlib", "jax_devices", "brax", "mujoco", "mujoco-mjx", "gymnasium", "torch",
+              "stable-baselines3", "date"):
+        out.append(f"| {k} | {m.get(k)} |")
+    out += ["", "## Summary", "", summary_table(results["summary"]), "", "## Sections", ""]
+    for s in ("env", "learner", "train", "peers"):
+        out.append(f"- {s}: {_section_status(results.get(s))}")
+    gpu = results.get("gpu")
+    if gpu is not None:
+        out.append(f"- gpu: {gpu['skipped'] if 'skipped' in gpu else 'ran'}")
+    out.append("")
+
+    for render in (_md_env, _md_learner, _md_train, _md_peers, _md_gpu):
+        try:
+            out += render(results)
+        except (KeyError, TypeError, ValueError, AttributeError) as e:  # a section changed shape
+            out += [f"({render.__name__[4:]} details not rendered: {type(e).__name__}: {e}; "
+                    "see the JSON)", ""]
+    return "\n".join(out) + "\n"
+
+
+def _md_env(results) -> list:
+    env, out = results.get("env"), []
+    if _get(env, "rows"):
+        out += ["### env (delayed MJX vs raw Brax)", "",
+                "| num_envs | raw steps/s | delayed steps/s | delayed/raw |", "|---:|---:|---:|---:|"]
+        for r in env["rows"]:
+            out.append(f"| {r['num_envs']} | {_fmt(r['raw']['steps_per_s'], 0)} | "
+                       f"{_fmt(r['delayed']['steps_per_s'], 0)} | {r['ratio']:.3f} |")
+        out.append("")
+    return out
+
+
+def _md_learner(results, key="learner", title="learner") -> list:
+    learner = _get(results, *key.split("."))
+    out = []
+    if _get(learner, "variants"):
+        out += [f"### {title} (batch {learner.get('batch_size')})", "",
+                "| algo | updates/s | GFLOP/update | GFLOP/s | matmul GFLOP/s |",
+                "|---|---:|---:|---:|---:|"]
+        mm = learner.get("matmul_gflops")
+        for r in learner["variants"]:
+            m = r.get("matmul_gflop_per_s", mm if isinstance(mm, (int, float)) else None)
+            out.append(f"| {r['algo']} | {r['updates_per_s']:.1f} | {r['gflop_per_update']:.2f} | "
+                       f"{r['gflop_per_s']:.1f} | {_fmt(m)} |")
+        out.append("")
+    return out
+
+
+def _md_train(results) -> list:
+    train, out = results.get("train"), []
+    if _get(train, "first"):
+        out += ["### train (time to first update, steady env steps/s)", "",
+                "| algo | cold (s) | warm (s) | steady env steps/s |", "|---|---:|---:|---:|"]
+        for algo, r in train["first"].items():
+            out.append(f"| {algo} | {r['cold']['first_update_s']:.1f} | "
+                       f"{r['warm']['first_update_s']:.1f} | {r['warm']['steps_per_s_per_seed']:.1f} |")
+        out.append("")
+    return out
+
+
+def _md_peers(results) -> list:
+    peers, out = results.get("peers"), []
+    if not (_get(peers, "rollout") or _get(peers, "train")):
+        return out
+    out += [f"### peers ({peers['env_id']}, obs delay {peers['obs_delay']})", "",
+            "| peer | env steps/s |", "|---|---:|"]
+    ro = peers.get("rollout")
+    if ro:
+        out.append(f"| raw Gymnasium, 1 env | {_fmt(ro['raw_single']['steps_per_s'], 0)} |")
+        out.append(f"| delayed, 1 env | {_fmt(ro['single']['steps_per_s'], 0)} |")
+        for r in ro["vector"]:
+            out.append(f"| delayed, {r['mode']} x{r['num_envs']} | {_fmt(r['steps_per_s'], 0)} |")
+    for net, best in (_get(peers, "train", "variants") or {}).items():
+        for r in best["runs"]:
+            out.append(f"| SB3 SAC {net}, 1 update/step, {r['torch_threads']} torch thread(s) | "
+                       f"{_fmt(r['steps_per_s'])} |")
+    out.append("")
+    return out
+
+
+def _md_gpu(results) -> list:
+    gpu, out = results.get("gpu"), []
+    if not gpu or "skipped" in gpu:
+        return out
+    for name in ("env", "learner"):
+        out.append(f"- gpu {name}: {_section_status(gpu.get(name))}")
+    out.append("")
+    ge = gpu.get("env")
+    if _get(ge, "rows"):
+        out += ["### gpu env", "", "| num_envs | raw steps/s | delayed steps/s |", "|---:|---:|---:|"]
+        for r in ge["rows"]:
+            out.append(f"| {r['num_envs']} | {_fmt(r['raw']['steps_per_s'], 0)} | "
+                       f"{_fmt(r['delayed']['steps_per_s'], 0)} |")
+        out.append("")
+    return out + _md_learner(results, "gpu.learner", "gpu learner")
+
+
+# --------------------------------------------------------------------- main
+def main(args) -> dict:
+    wanted = [s.strip() for s in args.sections.split(",") if s.strip()]
+    for s in wanted:
+        if s not in SECTIONS:
+            raise ValueError(f"unknown section {s!r}; choose from {SECTIONS}")
+    results: dict = {"quick": bool(args.quick), "machine": machine_info()}
+    print(f"machine: {json.dumps(results['machine'])}", flush=True)
+
+    def argv(name):
+        quick = QUICK[name] if args.quick else []
+        return quick + shlex.split(getattr(args, f"{name}_args", "") or "")
+
+    for s in ("env", "learner", "train", "peers"):
+        if s in wanted:
+            results[s] = run_section(s, argv(s))
+    if "gpu" in wanted:
+        if has_gpu():
+            results["gpu"] = {}
+            for name in ("env", "learner"):
+                key = f"gpu_{name}"
+                extra = shlex.split(getattr(args, f"{key}_args", "") or "")
+                flags = (QUICK[key] if args.quick else GPU_FULL[key]) + extra
+                results["gpu"][name] = run_section(name, flags)
+        else:
+            reason = f"no GPU in jax.devices() ({results['machine']['jax_devices']})"
+            print(f"\ngpu section skipped: {reason}", flush=True)
+            results["gpu"] = {"skipped": reason}
+
+    results["summary"] = comparisons(results)
+    print("\n## Summary (ratios measured in this run)\n")
+    print(summary_table(results["summary"]))
+    for path, render in ((args.json_out, lambda: json.dumps(results, indent=2, default=str)),
+                         (args.md_out, lambda: markdown(results))):
+        if path:
+            p = Path(path)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_text(render())
+            print(f"wrote {p}")
+    return results
+
+
+if __name__ == "__main__":  # also runnable on its own: python -m experiments.bench_all
+    _p = argparse.ArgumentParser(prog="python -m experiments.bench_all", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(_p)
+    main(_p.parse_args())
+    sys.exit(0)

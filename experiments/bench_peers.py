@@ -1,0 +1,323 @@
+"""Peer throughput: Gymnasium MuJoCo + plain-Python delays, and Stable-Baselines3 SAC.
+
+``python -m experiments.bench peers --env-id Humanoid-v5 --delay double_gaussian``
+
+Needs the optional ``peers`` extra (gymnasium[mujoco], torch, stable-baselines3);
+without it the section prints why it was skipped and returns ``{"skipped": ...}``.
+
+rollout  env steps/s with random actions (uniform over the action space) of the
+         Gymnasium env wrapped in :class:`experiments.peers.delay_wrapper.DelayedEnv`:
+         one env in a plain loop (and the same env unwrapped, for the wrapper's
+         cost), then ``gymnasium.vector.SyncVectorEnv`` and ``AsyncVectorEnv``
+         at each ``--vector-sizes``. Vector envs auto-reset on the next step
+         (Gymnasium's default); those reset-only sub-steps are not counted.
+         Each measurement runs ``--rollout-steps`` env steps after
+         ``--rollout-warmup`` untimed vector steps.
+train    SB3 SAC on the delayed env at 1 gradient update per env step
+         (train_freq=1, gradient_steps=1), batch ``--batch-size``, for each net
+         in ``--nets`` (``gelu3x256``: net_arch [256, 256, 256] with
+         torch.nn.GELU, as ours; ``relu2x256``: SB3's default). Timed: the
+         ``--train-steps`` env steps (and updates) after ``--learning-starts``
+         random steps and ``--train-warmup`` untimed updates.
+
+Each SAC net is trained once per ``--torch-threads`` count (0 = all cores this
+process may use; ``torch.get_num_threads()`` is recorded); the fastest is the
+peer's figure. On a loaded machine all-core torch can be several times slower
+than one thread (its OpenMP workers wait on each other), hence both by
+default. The machine may be shared; only ratios measured in one run mean much.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import platform
+import time
+from importlib import metadata
+from typing import Optional
+
+NETS = {
+    "gelu3x256": dict(net_arch=[256, 256, 256], activation="gelu"),
+    "relu2x256": dict(net_arch=[256, 256], activation="relu"),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--env-id", default="auto",
+                        help="Gymnasium env id; auto = Humanoid-v5, else Humanoid-v4")
+    parser.add_argument("--delay", default="double_gaussian",
+                        help="observation delay (a dadac_jax.delays name, fixed:K, uniform:LO:HI, none)")
+    parser.add_argument("--action-delay", default=None, help="action delay (same forms)")
+    parser.add_argument("--parts", default="rollout,train", help="which parts: rollout, train")
+    parser.add_argument("--rollout-steps", type=int, default=3000,
+                        help="timed env steps per rollout measurement")
+    parser.add_argument("--rollout-warmup", type=int, default=20, help="untimed vector steps first")
+    parser.add_argument("--rollout-repeats", type=int, default=2,
+                        help="timed runs per setting (best kept; raw and delayed single alternate)")
+    parser.add_argument("--vector-sizes", default="1,2,4,8", help="comma-separated num_envs")
+    parser.add_argument("--vector-modes", default="sync,async", help="sync and/or async")
+    parser.add_argument("--async-context", default="spawn",
+                        help="multiprocessing start method of AsyncVectorEnv (spawn is safe "
+                             "after JAX started its threads; fork is not)")
+    parser.add_argument("--nets", default=",".join(NETS), help=f"SAC nets: {', '.join(NETS)}")
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--learning-starts", type=int, default=100,
+                        help="random env steps before the first update (untimed)")
+    parser.add_argument("--train-warmup", type=int, default=50,
+                        help="updates after learning starts, untimed")
+    parser.add_argument("--train-steps", type=int, default=500, help="timed env steps (= updates)")
+    parser.add_argument("--torch-threads", default="0,1",
+                        help="comma-separated torch thread counts to train with (0 = all available "
+                             "cores); comparisons use the fastest")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+# ------------------------------------------------------------------ helpers
+def missing_extra() -> Optional[str]:
+    """Why the peers extra cannot run here, or None when it can."""
+    for mod, pkg in (("gymnasium", "gymnasium[mujoco]"), ("mujoco", "mujoco"),
+                     ("torch", "torch"), ("stable_baselines3", "stable-baselines3")):
+        try:
+            __import__(mod)
+        except Exception as e:  # ImportError, or a broken install
+            return (f"{pkg} is not importable ({type(e).__name__}: {e}); install the peers extra: "
+                    "pip install -e '.[peers]'")
+    try:
+        import gymnasium.envs.mujoco  # noqa: F401
+    except Exception as e:
+        return f"gymnasium's MuJoCo envs are not importable ({type(e).__name__}: {e})"
+    return None
+
+
+def resolve_env_id(env_id: str) -> str:
+    import gymnasium as gym
+    if env_id != "auto":
+        return env_id
+    for cand in ("Humanoid-v5", "Humanoid-v4"):
+        if cand in gym.registry:
+            return cand
+    raise RuntimeError("neither Humanoid-v5 nor Humanoid-v4 is registered in gymnasium")
+
+
+def delay_pmf(spec) -> Optional[list]:
+    """A delay spec (None/'none' or anything dadac_jax.delays.resolve takes) as a PMF list."""
+    if spec is None or str(spec).lower() in ("", "none"):
+        return None
+    from dadac_jax import delays
+    return [float(p) for p in delays.resolve(spec).pmf]
+
+
+def make_env(env_id: str, obs_pmf, act_pmf, seed: int, wrap: bool = True):
+    """Top-level (picklable through functools.partial) so AsyncVectorEnv can spawn it."""
+    import gymnasium as gym
+
+    from experiments.peers.delay_wrapper import DelayedEnv
+    env = gym.make(env_id, disable_env_checker=True)
+    if wrap:
+        env = DelayedEnv(env, obs_delay=obs_pmf, action_delay=act_pmf, seed=seed)
+    env.action_space.seed(seed)
+    return env
+
+
+def _action_pool(space, n: int, seed: int):
+    import numpy as np
+    rng = np.random.default_rng(seed)
+    return rng.uniform(space.low, space.high, (n,) + space.shape).astype(space.dtype)
+
+
+def _single_rollout(env, steps: int, warmup: int, seed: int) -> dict:
+    pool = _action_pool(env.action_space, 256, seed)
+    env.reset(seed=seed)
+    episodes = 0
+
+    def run(n):
+        nonlocal episodes
+        for i in range(n):
+            _, _, te, tr, _ = env.step(pool[i % 256])
+            if te or tr:
+                env.reset()
+                episodes += 1
+
+    run(warmup)
+    episodes = 0
+    t0 = time.perf_counter()
+    run(steps)
+    dt = time.perf_counter() - t0
+    return {"steps_per_s": steps / dt, "timed_steps": steps, "seconds": dt, "episodes": episodes}
+
+
+def _vector_rollout(vec, num_envs: int, steps: int, warmup: int, seed: int) -> dict:
+    import numpy as np
+    pool = _action_pool(vec.single_action_space, 256 * num_envs, seed).reshape(
+        (256, num_envs) + vec.single_action_space.shape)
+    vec.reset(seed=seed)
+    prev_done = np.zeros(num_envs, bool)
+    for i in range(warmup):
+        _, _, te, tr, _ = vec.step(pool[i % 256])
+        prev_done = te | tr
+    vector_steps = max(1, -(-steps // num_envs))
+    real, episodes = 0, 0
+    t0 = time.perf_counter()
+    for i in range(vector_steps):
+        _, _, te, tr, _ = vec.step(pool[i % 256])
+        real += num_envs - int(prev_done.sum())  # next-step auto-reset: those only reset
+        prev_done = te | tr
+        episodes += int(prev_done.sum())
+    dt = time.perf_counter() - t0
+    return {"steps_per_s": real / dt, "timed_steps": real, "vector_steps": vector_steps,
+            "seconds": dt, "episodes": episodes}
+
+
+def _best(runs: list) -> dict:
+    best = dict(max(runs, key=lambda r: r["steps_per_s"]))
+    best["all_steps_per_s"] = [r["steps_per_s"] for r in runs]
+    return best
+
+
+def bench_rollout(args, env_id, obs_pmf, act_pmf) -> dict:
+    import gymnasium as gym
+    out: dict = {"vector": []}
+    raw = make_env(env_id, None, None, args.seed, wrap=False)
+    env = make_env(env_id, obs_pmf, act_pmf, args.seed)
+    raw_runs, runs = [], []
+    for _ in range(max(1, args.rollout_repeats)):  # alternate: both see the same load
+        raw_runs.append(_single_rollout(raw, args.rollout_steps, args.rollout_warmup, args.seed))
+        runs.append(_single_rollout(env, args.rollout_steps, args.rollout_warmup, args.seed))
+    raw.close()
+    env.close()
+    out["raw_single"], out["single"] = _best(raw_runs), _best(runs)
+    out["wrapper_us_per_step"] = 1e6 * (1 / out["single"]["steps_per_s"]
+                                        - 1 / out["raw_single"]["steps_per_s"])
+    print(f"  single env: raw {out['raw_single']['steps_per_s']:.0f}/s, delayed "
+          f"{out['single']['steps_per_s']:.0f}/s (wrapper {out['wrapper_us_per_step']:.1f} us/step)",
+          flush=True)
+    best = {"setting": "single", "steps_per_s": out["single"]["steps_per_s"]}
+    modes = [m.strip() for m in args.vector_modes.split(",") if m.strip()]
+    for mode in modes:
+        if mode not in ("sync", "async"):
+            raise ValueError(f"unknown vector mode {mode!r} (sync, async)")
+    for n in [int(x) for x in args.vector_sizes.split(",") if x.strip()]:
+        fns = [functools.partial(make_env, env_id, obs_pmf, act_pmf, args.seed + i) for i in range(n)]
+        for mode in modes:
+            if mode == "sync":
+                vec = gym.vector.SyncVectorEnv(fns)
+            else:
+                vec = gym.vector.AsyncVectorEnv(fns, context=args.async_context)
+            try:
+                r = _best([_vector_rollout(vec, n, args.rollout_steps, args.rollout_warmup, args.seed)
+                           for _ in range(max(1, args.rollout_repeats))])
+            finally:
+                vec.close()
+            r.update(mode=mode, num_envs=n)
+            out["vector"].append(r)
+            print(f"  {mode} x{n}: {r['steps_per_s']:.0f} env steps/s", flush=True)
+            if r["steps_per_s"] > best["steps_per_s"]:
+                best = {"setting": f"{mode} x{n}", "steps_per_s": r["steps_per_s"]}
+    out["best"] = best
+    return out
+
+
+def bench_sac(args, env_id, obs_pmf, act_pmf, net: str, threads: int) -> dict:
+    import torch
+    torch.set_num_threads(threads)
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    spec = NETS[net]
+    act_fn = {"gelu": torch.nn.GELU, "relu": torch.nn.ReLU}[spec["activation"]]
+    start = args.learning_starts + args.train_warmup
+    total = start + args.train_steps
+    if start < 1 or args.train_steps < 1:
+        raise ValueError("need --learning-starts + --train-warmup >= 1 and --train-steps >= 1")
+    marks: dict = {}
+
+    class Timer(BaseCallback):
+        def _on_step(self) -> bool:
+            n = self.num_timesteps
+            if n in (args.learning_starts, start, total):
+                marks[n] = (time.perf_counter(), self.model._n_updates)
+            return True
+
+    env = make_env(env_id, obs_pmf, act_pmf, args.seed)
+    model = SAC("MlpPolicy", env, learning_starts=args.learning_starts, train_freq=1,
+                gradient_steps=1, batch_size=args.batch_size, buffer_size=max(total + 10, 1000),
+                policy_kwargs=dict(net_arch=list(spec["net_arch"]), activation_fn=act_fn),
+                device="cpu", seed=args.seed, verbose=0)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=total, callback=Timer())
+    wall = time.perf_counter() - t0
+    env.close()
+    (t_s, u_s), (t_e, u_e) = marks[start], marks[total]
+    # Updates made between the two marks: each env step is followed by one update.
+    r = {"net": net, "torch_threads": torch.get_num_threads(), "net_arch": spec["net_arch"],
+         "activation": spec["activation"],
+         "steps_per_s": args.train_steps / (t_e - t_s), "updates_per_s": (u_e - u_s) / (t_e - t_s),
+         "timed_steps": args.train_steps, "timed_updates": u_e - u_s, "total_updates": model._n_updates,
+         "learn_wall_s": wall}
+    if args.learning_starts in marks and args.learning_starts > 0:
+        r["random_phase_steps_per_s"] = args.learning_starts / (marks[args.learning_starts][0] - t0)
+    print(f"  SB3 SAC {net}, {r['torch_threads']} torch thread(s): {r['steps_per_s']:.1f} env "
+          f"steps/s ({r['updates_per_s']:.1f} updates/s)", flush=True)
+    return r
+
+
+def _versions() -> dict:
+    out = {"python": platform.python_version()}
+    for pkg in ("gymnasium", "mujoco", "torch", "stable-baselines3", "numpy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def main(args) -> dict:
+    reason = missing_extra()
+    if reason:
+        print(f"peers section skipped: {reason}", flush=True)
+        return {"skipped": reason}
+    import torch
+
+    env_id = resolve_env_id(args.env_id)
+    obs_pmf, act_pmf = delay_pmf(args.delay), delay_pmf(args.action_delay)
+    cores = len(os.sched_getaffinity(0))
+    threads = [int(x) or cores for x in str(args.torch_threads).split(",") if x.strip()]
+    parts = {p.strip() for p in args.parts.split(",") if p.strip()}
+    results = {"env_id": env_id, "obs_delay": args.delay, "action_delay": args.action_delay,
+               "versions": _versions(), "cores": cores, "torch_threads": threads,
+               "torch_default_threads": torch.get_num_threads()}
+    print(f"peers: {env_id} obs_delay={args.delay} action_delay={args.action_delay} "
+          f"torch threads={threads} (default {torch.get_num_threads()}) {results['versions']}",
+          flush=True)
+    if "rollout" in parts:
+        results["rollout"] = bench_rollout(args, env_id, obs_pmf, act_pmf)
+    if "train" in parts:
+        nets = [n.strip() for n in args.nets.split(",") if n.strip()]
+        for n in nets:
+            if n not in NETS:
+                raise ValueError(f"unknown net {n!r}; choose from {list(NETS)}")
+        variants = {}
+        for n in nets:
+            runs = [bench_sac(args, env_id, obs_pmf, act_pmf, n, th) for th in threads]
+            best = dict(max(runs, key=lambda r: r["steps_per_s"]))
+            best["runs"] = runs
+            variants[n] = best
+        results["train"] = {"batch_size": args.batch_size, "learning_starts": args.learning_starts,
+                            "train_warmup": args.train_warmup, "train_steps": args.train_steps,
+                            "variants": variants}
+
+    print()
+    print(f"| peer ({env_id}, obs delay {args.delay}) | env steps/s |")
+    print("|---|---:|")
+    ro = results.get("rollout")
+    if ro:
+        print(f"| raw Gymnasium, 1 env | {ro['raw_single']['steps_per_s']:,.0f} |")
+        print(f"| delayed, 1 env | {ro['single']['steps_per_s']:,.0f} |")
+        for r in ro["vector"]:
+            print(f"| delayed, {r['mode']} x{r['num_envs']} | {r['steps_per_s']:,.0f} |")
+    for n, best in results.get("train", {}).get("variants", {}).items():
+        for r in best["runs"]:
+            print(f"| SB3 SAC {n}, 1 update/step, batch {args.batch_size}, "
+                  f"{r['torch_threads']} torch thread(s) | {r['steps_per_s']:,.1f} |")
+    return results

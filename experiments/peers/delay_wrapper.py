@@ -1,0 +1,269 @@
+"""Random observation and action delays for Gymnasium envs, in plain Python.
+
+:class:`DelayedEnv` is the peer-side counterpart of :class:`envs.delay.DelayWrapper`
+(the jittable Brax transform) and follows the same delivery rules (DESIGN.md
+section 3). Per agent step ``t`` (``t = 0, 1, ...`` within an episode):
+
+1. The agent's action ``a_t`` becomes a packet with delay ``d_a ~ P_a`` that
+   reaches the simulator at step ``t + d_a``.
+2. The simulator applies the newest arrived action (largest send step); if no
+   newer one arrived it keeps the previous one; before the episode's first
+   action arrives it applies zeros.
+3. Physics advances one env step. Once the inner env has terminated or been
+   truncated, physics is frozen: the inner env is not stepped again and the
+   env reward is 0.
+4. The simulator sends an observation packet (observation, the step's env
+   reward, terminated and truncated flags) with delay ``d_o ~ P_o``; while
+   frozen it re-sends a copy of its final packet, each copy with its own delay.
+5. The agent holds the newest arrived packet (largest creation step); a packet
+   older than the held one is dropped when it arrives; if nothing newer
+   arrived it keeps the held one. Its reward is the difference of the
+   cumulative rewards of the new and the old held packet, computed as the sum
+   of the env rewards of the packets created in between (all still buffered),
+   so over each episode the agent's rewards sum to the env's rewards.
+6. The agent's episode ends (``terminated`` / ``truncated`` returned) at the
+   step it receives a packet carrying a flag; ``reset`` then resets the inner
+   env, both queues and all counters.
+
+At ``reset`` the initial observation is delivered at once (it counts as
+created at step -1; the zero action counts as sent at step -1), so
+``obs_age`` / ``action_age`` in ``info`` follow the same conventions as the
+JAX transform. ``truncated`` is reported only when ``terminated`` is not (the
+convention of Brax's ``EpisodeWrapper``).
+
+Delays: each stream's PMF (index = delay in agent steps) comes from ``None``
+(no delay), an int ``k`` (fixed delay), a probability vector, or any object
+with a ``.pmf`` attribute (e.g. a :class:`dadac_jax.delays.DelayDistribution`).
+Each step draws the action delay, then the observation delay, by inverse CDF
+from one ``Generator.random()`` each (no draw for a deterministic stream).
+``delay_source`` replaces the draws with a callable returning
+``(action_delay, obs_delay)``: a way to replay a recorded delay sequence.
+
+Only numpy and gymnasium are imported here: this module works without JAX.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Optional, Tuple
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["DelayedEnv", "as_pmf", "SUM_TOLERANCE"]
+
+#: Tolerance on ``sum(pmf) == 1`` (the same as :mod:`dadac_jax.delays`).
+SUM_TOLERANCE = 1e-3
+
+
+def as_pmf(delay: Any) -> np.ndarray:
+    """A validated float64 PMF (index = delay), trailing zeros trimmed, sum 1.
+
+    Accepts ``None`` (no delay), an int ``k >= 0`` (fixed delay), a 1-D
+    vector of probabilities, or an object with a ``.pmf`` attribute.
+    """
+    if delay is None:
+        return np.ones(1)
+    if isinstance(delay, (bool, np.bool_)):
+        raise ValueError(f"delay must be None, an int, a PMF or have .pmf, got {delay!r}")
+    if isinstance(delay, (int, np.integer)):
+        if delay < 0:
+            raise ValueError(f"a fixed delay must be >= 0, got {delay}")
+        p = np.zeros(int(delay) + 1)
+        p[-1] = 1.0
+        return p
+    if isinstance(delay, str):
+        raise ValueError(f"delay names need dadac_jax.delays: pass delays.get({delay!r}).pmf")
+    probs = getattr(delay, "pmf", delay)
+    try:
+        p = np.asarray(probs, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"delay PMF must be a vector of numbers, got {probs!r}") from e
+    if p.ndim != 1 or p.size == 0:
+        raise ValueError(f"delay PMF must be a non-empty 1-D vector (index = delay), got {probs!r}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"delay PMF has a non-finite entry: {p.tolist()}")
+    if np.any(p < 0):
+        raise ValueError(f"delay PMF has a negative entry: {p.tolist()}")
+    total = float(p.sum())
+    if abs(total - 1.0) > SUM_TOLERANCE:
+        raise ValueError(f"delay PMF sums to {total}, not 1: {p.tolist()}")
+    nz = np.nonzero(p > 0)[0]
+    return p[: nz[-1] + 1] / total
+
+
+class _Stream:
+    """One delayed stream: a PMF, its inverse-CDF table and its max delay."""
+
+    __slots__ = ("pmf", "max_delay", "size", "cdf", "fixed")
+
+    def __init__(self, delay):
+        self.pmf = as_pmf(delay)
+        self.max_delay = self.pmf.shape[0] - 1
+        self.size = self.max_delay + 1
+        self.fixed = int(np.count_nonzero(self.pmf > 0)) == 1
+        self.cdf = np.cumsum(self.pmf)[:-1]
+
+    def draw(self, rng: np.random.Generator) -> int:
+        if self.fixed:
+            return self.max_delay
+        # P(sum(u >= cdf) = k) = pmf[k], as in envs.delay.DelayWrapper._draw.
+        return int(np.searchsorted(self.cdf, rng.random(), side="right"))
+
+
+class DelayedEnv(gym.Wrapper):
+    """Delays the observations and/or actions of a Gymnasium env.
+
+    Args:
+      env: the simulator (with its own time limit, e.g. from ``gym.make``).
+      obs_delay, action_delay: see :func:`as_pmf`.
+      seed: seed of the delay ``numpy.random.Generator`` (``reset(seed=s)``
+        reseeds it with ``s``).
+      delay_source: optional callable ``() -> (action_delay, obs_delay)``
+        used instead of drawing; each value must lie in ``0..max_delay`` of
+        its stream.
+      record_delays: also put the delays of each step into ``info``.
+
+    ``info`` after every step: ``obs_age``, ``action_age``, ``env_reward``
+    (the simulator's reward this step, 0 while frozen), ``true_obs`` (the
+    simulator's current observation), and with ``record_delays`` also
+    ``obs_delay_sample`` and ``action_delay_sample``.
+    """
+
+    def __init__(self, env: gym.Env, obs_delay=None, action_delay=None, *,
+                 seed: Optional[int] = None,
+                 delay_source: Optional[Callable[[], Tuple[int, int]]] = None,
+                 record_delays: bool = False):
+        super().__init__(env)
+        self._obs = _Stream(obs_delay)
+        self._act = _Stream(action_delay)
+        self._rng = np.random.default_rng(seed)
+        self._delay_source = delay_source
+        self.record_delays = bool(record_delays)
+        space = env.action_space
+        if not isinstance(space, gym.spaces.Box):
+            raise TypeError(f"DelayedEnv needs a Box action space, got {space!r}")
+        self._zero_action = np.zeros(space.shape, space.dtype)
+        self._t = None  # None until reset
+
+    # ------------------------------------------------------------------ API
+    @property
+    def obs_delay_pmf(self) -> np.ndarray:
+        return self._obs.pmf.copy()
+
+    @property
+    def action_delay_pmf(self) -> np.ndarray:
+        return self._act.pmf.copy()
+
+    @property
+    def total_delay_pmf(self) -> np.ndarray:
+        """PMF of obs delay + action delay (the learner's target PMF)."""
+        return np.convolve(self._obs.pmf, self._act.pmf)
+
+    def __repr__(self) -> str:
+        return (f"DelayedEnv({self.env!r}, obs_max_delay={self._obs.max_delay}, "
+                f"action_max_delay={self._act.max_delay})")
+
+    # --------------------------------------------------------------- reset
+    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        obs, _ = self.env.reset(seed=seed, options=options)
+        obs = np.array(obs, copy=True)
+        ka, ko = self._act.size, self._obs.size
+        self._t = 0
+        # action stream (ring buffer indexed by send step % size)
+        self._act_buf = [self._zero_action] * ka
+        self._act_sent = [-1] * ka
+        self._act_arrive = [0] * ka
+        self._applied = self._zero_action
+        self._applied_sent = -1
+        # observation stream (ring buffer indexed by creation step % size)
+        self._obs_buf = [obs] * ko
+        self._obs_sent = [-1] * ko
+        self._obs_arrive = [0] * ko
+        self._obs_reward = [0.0] * ko
+        self._obs_term = [False] * ko
+        self._obs_trunc = [False] * ko
+        self._held_obs = obs
+        self._held_sent = -1
+        self._held_term = False
+        self._held_trunc = False
+        # simulator
+        self._sim_obs = obs
+        self._sim_term = False
+        self._sim_trunc = False
+        self._frozen = False
+        return obs, self._info(0.0, 0, 0)
+
+    # ---------------------------------------------------------------- step
+    def _draw(self) -> Tuple[int, int]:
+        if self._delay_source is not None:
+            d_a, d_o = self._delay_source()
+            d_a, d_o = int(d_a), int(d_o)
+            if not (0 <= d_a <= self._act.max_delay and 0 <= d_o <= self._obs.max_delay):
+                raise ValueError(f"delay_source gave (action {d_a}, obs {d_o}); allowed "
+                                 f"0..{self._act.max_delay} and 0..{self._obs.max_delay}")
+            return d_a, d_o
+        return self._act.draw(self._rng), self._obs.draw(self._rng)
+
+    def step(self, action):
+        if self._t is None:
+            raise RuntimeError("DelayedEnv.step called before reset")
+        t = self._t
+        d_a, d_o = self._draw()
+
+        # 1-2. action packet in, newest arrived action applied.
+        a = np.array(action, dtype=self._zero_action.dtype, copy=True).reshape(self._zero_action.shape)
+        i = t % self._act.size
+        self._act_buf[i], self._act_sent[i], self._act_arrive[i] = a, t, t + d_a
+        best, pick = self._applied_sent, -1
+        for j, s in enumerate(self._act_sent):
+            if s > best and self._act_arrive[j] <= t:
+                best, pick = s, j
+        if pick >= 0:
+            self._applied, self._applied_sent = self._act_buf[pick], best
+
+        # 3. physics, frozen once the simulator is done.
+        if self._frozen:
+            env_reward = 0.0
+        else:
+            obs, r, term, trunc, _ = self.env.step(self._applied)
+            self._sim_obs = np.array(obs, copy=True)
+            env_reward = float(r)
+            self._sim_term = bool(term)
+            self._sim_trunc = bool(trunc) and not self._sim_term
+            self._frozen = self._sim_term or self._sim_trunc
+
+        # 4. observation packet out.
+        i = t % self._obs.size
+        self._obs_buf[i], self._obs_sent[i], self._obs_arrive[i] = self._sim_obs, t, t + d_o
+        self._obs_reward[i], self._obs_term[i], self._obs_trunc[i] = \
+            env_reward, self._sim_term, self._sim_trunc
+
+        # 5. the agent takes the newest arrived packet.
+        old = self._held_sent
+        best, pick = old, -1
+        for j, s in enumerate(self._obs_sent):
+            if s > best and self._obs_arrive[j] <= t:
+                best, pick = s, j
+        reward = 0.0
+        if pick >= 0:
+            self._held_obs = self._obs_buf[pick]
+            self._held_term, self._held_trunc = self._obs_term[pick], self._obs_trunc[pick]
+            self._held_sent = best
+            # cum(new) - cum(old) == sum of the rewards of the packets in between.
+            for j, s in enumerate(self._obs_sent):
+                if old < s <= best:
+                    reward += self._obs_reward[j]
+        self._t = t + 1
+        return (self._held_obs, reward, self._held_term, self._held_trunc,
+                self._info(env_reward, d_o, d_a))
+
+    def _info(self, env_reward: float, d_o: int, d_a: int) -> dict:
+        t_now = self._t - 1  # index of the step just taken (-1 at reset)
+        info = {"obs_age": t_now - self._held_sent, "action_age": t_now - self._applied_sent,
+                "env_reward": env_reward, "true_obs": self._sim_obs}
+        if self.record_delays:
+            info["obs_delay_sample"] = d_o
+            info["action_delay_sample"] = d_a
+        return info
