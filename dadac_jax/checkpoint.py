@@ -20,6 +20,8 @@ from pathlib import Path
 from typing import Any, Optional
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 __all__ = [
@@ -108,7 +110,7 @@ def save(directory: str | os.PathLike, step: int, state: Any, meta: dict, keep: 
     if target.exists():  # a stale folder without its json from an interrupted save
         shutil.rmtree(target)
     checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(target, state)
+    checkpointer.save(target, _nonempty_leaves(state))
     checkpointer.wait_until_finished()
     checkpointer.close()
     _write_json_atomic(d / f"step_{int(step)}.json", dict(meta, step=int(step)))
@@ -132,8 +134,27 @@ def restore(directory: str | os.PathLike, step: int, like: Any) -> Any:
         sharding = getattr(x, "sharding", None)
         return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
 
+    leaves, treedef = jax.tree.flatten(like)
     checkpointer = ocp.StandardCheckpointer()
     try:
-        return checkpointer.restore(target, jax.tree.map(abstract, like))
+        stored = checkpointer.restore(target, _nonempty_leaves(jax.tree.unflatten(
+            treedef, [abstract(x) for x in leaves])))
     finally:
         checkpointer.close()
+    out = [stored.get(_leaf_name(i)) if _size(x) else jnp.zeros(x.shape, x.dtype)
+           for i, x in enumerate(leaves)]
+    return jax.tree.unflatten(treedef, out)
+
+
+def _size(x) -> int:
+    return int(np.prod(x.shape, dtype=np.int64))
+
+
+def _leaf_name(i: int) -> str:
+    return f"leaf_{i:05d}"
+
+
+def _nonempty_leaves(tree) -> dict:
+    """The leaves of ``tree`` by flat index, without zero-size arrays (which
+    orbax cannot store; MJX states have some). Restore refills them."""
+    return {_leaf_name(i): x for i, x in enumerate(jax.tree.leaves(tree)) if _size(x)}

@@ -29,9 +29,11 @@ One update, for a batch of windows ``t .. t+W-1`` (``W = window``):
 3. mean targets ``y_k`` (and DSAC-T's sampled-return targets ``z_k``);
 4. the critic loss (DSAC-T or expected-value) on ``Q(obs_t, action_t)``,
    computed once per sample, masked mean over samples with a valid offset;
-5. every ``policy_delay``-th call (``step % policy_delay == 0``, via
-   ``lax.cond``): actor and temperature steps on ``obs_t`` and a Polyak
-   update of the target critic.
+5. every ``policy_delay``-th call (``step % policy_delay == policy_delay - 1``,
+   via ``lax.cond``): actor and temperature steps on ``obs_t`` and a Polyak
+   update of the target critic (so the ``policy_delay`` critic updates of a
+   cycle share one actor, temperature and target critic; ``update_cycle``
+   uses that to batch their target networks).
 
 Hyperparameters that may change without recompiling (learning rates,
 ``gamma``, ``tau``, ``tau_b``, target entropy) live in ``state.hparams`` as
@@ -237,17 +239,26 @@ class Learner(NamedTuple):
 
     Attributes:
       init: ``init(key, hparams=None) -> LearnerState``.
-      update: ``update(state, batch, key) -> (state, metrics)``; one critic
-        update (and every ``policy_delay``-th call an actor, temperature and
-        target update). ``batch`` is a :class:`~dadac_jax.types.Batch` with
-        window >= ``window`` (extra positions are ignored).
+      update: ``update(state, batch, key, do_policy=None) -> (state,
+        metrics)``; one critic update (and every ``policy_delay``-th call,
+        ``state.step % policy_delay == policy_delay - 1``, an actor,
+        temperature and target update, after the critic step). ``batch`` is a :class:`~dadac_jax.types.Batch` with window
+        >= ``window`` (extra positions are ignored). ``do_policy`` overrides
+        the schedule with a bool; pass an *unbatched* one when vmapping over
+        seeds (e.g. from a shared update counter, ``in_axes=(0, 0, 0,
+        None)``): a predicate batched by vmap turns the ``lax.cond`` into a
+        select that runs the policy half on every call.
       acting_params: ``acting_params(state) -> Params``, what ``act`` takes.
+      update_cycle: ``update_cycle(state, batches, key) -> (state, metrics)``:
+        ``policy_delay`` calls of ``update`` in one (``batches`` stacked
+        ``[policy_delay, B, W, ...]``), with the target networks batched over
+        the whole cycle; the same maths, faster when matmuls are small.
       critic_step: ``critic_step(state, batch, key) -> (state, metrics)``,
         the critic half of ``update`` (no step increment; for benchmarks and
         custom schedules).
       policy_step: ``policy_step(state, batch, key) -> state``, the actor,
         temperature and target half (``update`` runs it when
-        ``step % policy_delay == 0``).
+        ``step % policy_delay == policy_delay - 1``).
       act: ``act(params, obs, key, deterministic=False) -> action`` on
         unbatched ``[P]`` or batched ``[..., P]`` actor input (``P`` =
         ``policy_input_size``); ``deterministic`` may be a Python or traced
@@ -267,6 +278,7 @@ class Learner(NamedTuple):
     update: Callable
     act: Callable
     acting_params: Callable
+    update_cycle: Callable
     critic_step: Callable
     policy_step: Callable
     config: LearnerConfig
@@ -402,41 +414,49 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         out = critic.apply(critic_params, next_obs, a_next)
         return out.mean, out.std, alpha * log_prob
 
-    def critic_step(state: LearnerState, batch: Batch, key: jax.Array):
-        """Steps 1-4: one critic update (and the running b, omega)."""
-        batch = _check_batch(batch)
-        hp = state.hparams
-        params = state.params
-        k_next, k_z = jax.random.split(key)
-        alpha = jnp.exp(params.log_alpha)
+    def _prepare(state: LearnerState, batch: Batch, k_next: jax.Array) -> dict:
+        """Step 1: offset weights, and the target networks' inputs for one batch."""
         pmf = jnp.asarray(pmf_np)
-
-        # 1. Offset weights per sample.
         weights, valid = jax.vmap(
             lambda te, tr, m: targets.offset_weights(pmf, te, tr, in_buffer=m)
         )(batch.terminated, batch.truncated, batch.mask)
-
         # Positions that do not enter the loss may hold anything (unwritten
         # buffer, the next episode): zero them so not even a NaN reaches a
         # gradient (a masked-out NaN still poisons backprop through a net).
         used = weights > 0  # [B, W]
-        next_obs = _zero_where_not(used, batch.next_obs)
         next_input = _zero_where_not(used, policy_input(
             batch.next_obs, _extras_at(batch.extras, None, nxt=True)))
-        reward = _zero_where_not(used, batch.reward)
+        return dict(
+            weights=weights, valid=valid,
+            reward=_zero_where_not(used, batch.reward),
+            next_obs=_zero_where_not(used, batch.next_obs),
+            next_input=next_input,
+            noise=jax.random.normal(k_next, batch.reward.shape + (action_size,)),
+        )
 
-        # 2. Next actions and the target critic at all offsets at once: the
-        # networks map over the leading [B, W] axes, so every layer is one
-        # [B * W]-row matmul (what vmap over samples and offsets lowers to,
-        # without the head/offset transposes a nested vmap puts around the
-        # twin-head batch axis).
-        noise = jax.random.normal(k_next, next_obs.shape[:2] + (action_size,))
+    def _target_values(state: LearnerState, next_input, next_obs, noise):
+        """Step 2: ``a'_k ~ pi(.|s'_k)`` and the target twin critic at every offset.
+
+        The networks map over all leading axes (``[B, W]``, or ``[cycle, B,
+        W]`` in :func:`update_cycle`), so every layer is one matmul over all
+        samples and offsets: what ``vmap`` over samples and offsets lowers
+        to, without the head/offset transposes a nested ``vmap`` puts around
+        the twin-head axis. Returns ``mean, std [..., 2]`` (std None for
+        expected-value critics) and ``alpha log pi [...]``, all without
+        gradient.
+        """
+        alpha = jnp.exp(state.params.log_alpha)
         t_mean, t_std, ent = jax.lax.stop_gradient(_soft_next(
-            params.actor, state.target_critic, alpha, next_input, next_obs, noise))
-        # t_mean, t_std: [2, B, W] (t_std None for expected-value critics); ent: [B, W]
-        t_mean = jnp.moveaxis(t_mean, 0, -1)  # [B, W, 2]: small
+            state.params.actor, state.target_critic, alpha, next_input, next_obs, noise))
+        t_mean = jnp.moveaxis(t_mean, 0, -1)  # heads last: small arrays
         t_std = None if t_std is None else jnp.moveaxis(t_std, 0, -1)
+        return t_mean, t_std, ent
 
+    def _critic_update(state: LearnerState, batch: Batch, prep: dict, t_mean, t_std, ent,
+                       k_z: jax.Array):
+        """Steps 3-4: targets y_k (and z_k), then one critic step."""
+        hp = state.hparams
+        weights, valid, reward = prep["weights"], prep["valid"], prep["reward"]
         # 3. Mean targets y_k (min over twin target means) and sampled z_k.
         y = jax.vmap(targets.offset_targets, in_axes=(0, 0, 0, None, None))(
             reward, jnp.min(t_mean, axis=-1) - ent, batch.terminated, hp.gamma, mode)
@@ -479,6 +499,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
             mean_q = losses.masked_mean(jnp.mean(out.mean, axis=0), valid)
             return loss, (b, omega, mean_sigma, mean_q)
 
+        params = state.params
         (critic_loss, (b, omega, mean_sigma, mean_q)), grads = jax.value_and_grad(
             critic_loss_fn, has_aux=True)(params.critic)
         critic_params, critic_opt = _adam_step(params.critic, grads, state.critic_opt,
@@ -494,6 +515,15 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
             "valid_fraction": jnp.mean(valid.astype(jnp.float32)),
         }
         return state, metrics
+
+    def critic_step(state: LearnerState, batch: Batch, key: jax.Array):
+        """Steps 1-4: one critic update (and the running b, omega); no step increment."""
+        batch = _check_batch(batch)
+        k_next, k_z = jax.random.split(key)
+        prep = _prepare(state, batch, k_next)
+        t_mean, t_std, ent = _target_values(state, prep["next_input"], prep["next_obs"],
+                                            prep["noise"])
+        return _critic_update(state, batch, prep, t_mean, t_std, ent, k_z)
 
     def policy_step(state: LearnerState, batch: Batch, key: jax.Array):
         """Step 5: actor and temperature updates on obs_t, Polyak target update."""
@@ -528,20 +558,58 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
                               target_critic=target_critic, actor_opt=actor_opt,
                               alpha_opt=alpha_opt, last_policy=last)
 
-    def update(state: LearnerState, batch: Batch, key: jax.Array):
+    def _finish(state: LearnerState, metrics: dict):
+        state = state._replace(step=state.step + 1)
+        metrics = dict(metrics,
+                       actor_loss=state.last_policy.actor_loss,
+                       alpha_loss=state.last_policy.alpha_loss,
+                       entropy=state.last_policy.entropy,
+                       alpha=jnp.exp(state.params.log_alpha))
+        return state, metrics
+
+    def update(state: LearnerState, batch: Batch, key: jax.Array, do_policy=None):
         k_critic, k_policy = jax.random.split(key)
         batch = _check_batch(batch)
-        do_policy = state.step % policy_delay == 0
+        if do_policy is None:
+            do_policy = state.step % policy_delay == policy_delay - 1
         state, metrics = critic_step(state, batch, k_critic)
         state = jax.lax.cond(do_policy, policy_step, lambda s, b, k: s, state, batch, k_policy)
-        state = state._replace(step=state.step + 1)
-        metrics.update(
-            actor_loss=state.last_policy.actor_loss,
-            alpha_loss=state.last_policy.alpha_loss,
-            entropy=state.last_policy.entropy,
-            alpha=jnp.exp(state.params.log_alpha),
-        )
-        return state, metrics
+        return _finish(state, metrics)
+
+    def update_cycle(state: LearnerState, batches: Batch, key: jax.Array):
+        """``policy_delay`` updates in one call: the same maths as
+        ``update(state, batches[i], keys[i])`` for ``i < policy_delay`` with
+        ``keys = jax.random.split(key, policy_delay)``, when ``state.step``
+        is a multiple of ``policy_delay``.
+
+        Within a cycle the actor, temperature and target critic do not change
+        until its last update, so the target networks run once on the
+        next observations of all its batches (``policy_delay`` times larger
+        matmuls); the critic updates then run in order. ``batches`` has a
+        leading ``[policy_delay]`` axis; metrics come back stacked ``[policy_delay]``
+        (as from ``lax.scan`` over ``update``).
+        """
+        lead = jax.tree.leaves(batches)[0].shape[0]
+        if lead != policy_delay:
+            raise ValueError(f"update_cycle takes {policy_delay} stacked batches "
+                             f"(policy_delay), got {lead}")
+        subs = [_check_batch(jax.tree.map(lambda x: x[i], batches)) for i in range(lead)]
+        keys = jax.random.split(key, lead)
+        k_critic, k_policy = zip(*(jax.random.split(k) for k in keys))
+        k_next, k_z = zip(*(jax.random.split(k) for k in k_critic))
+        preps = [_prepare(state, b, k) for b, k in zip(subs, k_next)]
+        stack = lambda name: jnp.stack([p[name] for p in preps])  # noqa: E731
+        t_mean, t_std, ent = _target_values(state, stack("next_input"), stack("next_obs"),
+                                            stack("noise"))
+        out = []
+        for i in range(lead):
+            state, metrics = _critic_update(state, subs[i], preps[i], t_mean[i],
+                                            None if t_std is None else t_std[i], ent[i], k_z[i])
+            if i == lead - 1:
+                state = policy_step(state, subs[i], k_policy[i])
+            state, metrics = _finish(state, metrics)
+            out.append(metrics)
+        return state, jax.tree.map(lambda *m: jnp.stack(m), *out)
 
     def act(params: Params, obs: jax.Array, key: jax.Array, deterministic=False) -> jax.Array:
         mean, log_std = actor.apply(params.actor, obs)
@@ -557,7 +625,8 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         return state.params
 
     return Learner(init=init, update=update, act=act, acting_params=acting_params,
-                   critic_step=critic_step, policy_step=policy_step, config=config, window=window,
+                   update_cycle=update_cycle, critic_step=critic_step,
+                   policy_step=policy_step, config=config, window=window,
                    pmf=pmf_np, delay=delay, obs_size=obs_size, action_size=action_size,
                    policy_input_size=policy_input_size, replay_fields=replay_fields,
                    policy_input=policy_input, actor=actor, critic=critic)

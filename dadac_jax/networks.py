@@ -8,7 +8,8 @@
   ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))`` (distrax's Tanh).
 * :class:`TwinCritic`: two independent heads evaluated in one call (their
   parameters stacked on a leading axis of size 2, via ``nn.vmap``). Each head
-  is an MLP on ``concat(obs, action)`` with either an expected-value output
+  is an MLP on ``concat(obs, action)`` (the first layer split into an obs and
+  an action matmul, same function) with either an expected-value output
   ``Q`` or a Gaussian return distribution ``(mean, std)``,
   ``std = softplus(raw) + min_std``.
 
@@ -147,8 +148,14 @@ class CriticHead(nn.Module):
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array):
-        x = jnp.concatenate([obs, action], axis=-1)
-        out = MLP(self.hidden_sizes, 2 if self.distributional else 1, self.activation,
+        # First layer on concat(obs, action), written as two matmuls: the same
+        # function, but the actor's gradient through the critic then only
+        # computes the [.., A] action part of the input gradient, not [.., O + A].
+        act = get_activation(self.activation)
+        width = self.hidden_sizes[0]
+        x = act(nn.Dense(width, name="obs_in")(obs)
+                + nn.Dense(width, use_bias=False, name="action_in")(action))
+        out = MLP(self.hidden_sizes[1:], 2 if self.distributional else 1, self.activation,
                   name="mlp")(x)
         if not self.distributional:
             return out[..., 0], None

@@ -32,8 +32,9 @@
 Every packet arrives within ``max_delay`` steps, so each stream is a ring
 buffer of ``max_delay + 1`` slots indexed by creation step modulo the size;
 "newest arrived" is a masked argmax over it. All per-step work is O(max_delay)
-elementwise work on small arrays (no Python loops over time, no scatter or
-gather: slot writes and reads are one-hot selects).
+work on small arrays (no Python loops over time): a slot write is an
+in-place dynamic update, a read one dynamic index (a batched scatter/gather
+under ``vmap``; measured cheaper than one-hot selects over the whole buffer).
 
 Conventions (``t`` = index of the step being taken, the reset state is "step
 -1"): the initial observation counts as created at step -1 and delivered at
@@ -88,9 +89,14 @@ from jax import lax
 
 from dadac_jax import delays as delays_lib
 
-__all__ = ["DelayWrapper", "DelayState", "DelayQueues", "canonicalize", "SIM_RESET_MODES"]
+__all__ = ["DelayWrapper", "DelayState", "DelayQueues", "canonicalize", "SIM_RESET_MODES",
+           "PAYLOAD_FIELDS"]
 
 SIM_RESET_MODES = ("fresh", "cached")
+
+#: Queue fields holding packet contents. On an episode reset they are not
+#: cleared: the slots are marked empty and their rows can never be read.
+PAYLOAD_FIELDS = ("act_buf", "obs_buf", "obs_reward", "obs_term", "obs_trunc")
 
 _F32 = jnp.float32
 _I32 = jnp.int32
@@ -170,24 +176,16 @@ def _where(c, x, y):
     return jax.tree.map(lambda a, b: jnp.where(c, a, b), x, y)
 
 
-def _select_slot(onehot, buf):
-    """Reads the slot marked by a one-hot mask (all False -> zeros)."""
-    m = jnp.reshape(onehot, onehot.shape + (1,) * (buf.ndim - 1))
-    return jnp.sum(jnp.where(m, buf, jnp.zeros((), buf.dtype)), axis=0).astype(buf.dtype)
-
-
-def _write_slot(onehot, buf, value):
-    m = jnp.reshape(onehot, onehot.shape + (1,) * (buf.ndim - 1))
-    return jnp.where(m, jnp.asarray(value, buf.dtype)[None], buf)
-
-
 def _newest_arrived(sent, arrive, t, held_sent):
-    """Masked argmax: the newest packet that has arrived by ``t`` and is newer
-    than the held one. Returns (one-hot mask, found?, its send step)."""
+    """Masked argmax over a ring buffer: the newest packet that has arrived by
+    ``t`` and is newer than the held one (older late arrivals are dropped).
+    Returns (its slot, found?, its send step or ``held_sent``)."""
     ok = (arrive <= t) & (sent > held_sent)
-    best = jnp.max(jnp.where(ok, sent, jnp.int32(-2)))
+    score = jnp.where(ok, sent, jnp.int32(-2))
+    slot = jnp.argmax(score).astype(_I32)
+    best = score[slot]
     found = best > held_sent
-    return ok & (sent == best) & found, found, jnp.where(found, best, held_sent)
+    return slot, found, jnp.where(found, best, held_sent)
 
 
 class DelayWrapper(Env):
@@ -388,12 +386,12 @@ class DelayWrapper(Env):
 
         # 1-2. action packet in, newest arrived action applied.
         ka = self._action_delay.max_delay + 1
-        slot_a = jnp.arange(ka, dtype=_I32) == (t % ka)
-        act_buf = _write_slot(slot_a, q.act_buf, a)
+        slot_a = jnp.arange(ka, dtype=_I32) == t % ka  # small metadata: one-hot writes
+        act_buf = q.act_buf.at[t % ka].set(a)          # payload: in-place row write
         act_sent = jnp.where(slot_a, t, q.act_sent)
         act_arrive = jnp.where(slot_a, t + d_a, q.act_arrive)
-        pick_a, found_a, applied_sent = _newest_arrived(act_sent, act_arrive, t, q.applied_sent)
-        applied = jnp.where(found_a, _select_slot(pick_a, act_buf), q.applied)
+        i_a, found_a, applied_sent = _newest_arrived(act_sent, act_arrive, t, q.applied_sent)
+        applied = jnp.where(found_a, act_buf[i_a], q.applied)
 
         # 3. physics (frozen once the simulator is done).
         sim_prev = self._sim_state(state.pipeline_state, q)
@@ -406,8 +404,8 @@ class DelayWrapper(Env):
 
         # 4. observation packet out.
         ko = self._obs_delay.max_delay + 1
-        slot_o = jnp.arange(ko, dtype=_I32) == (t % ko)
-        obs_buf = _write_slot(slot_o, q.obs_buf, sim.obs)
+        slot_o = jnp.arange(ko, dtype=_I32) == t % ko
+        obs_buf = q.obs_buf.at[t % ko].set(sim.obs)
         obs_sent = jnp.where(slot_o, t, q.obs_sent)
         obs_arrive = jnp.where(slot_o, t + d_o, q.obs_arrive)
         obs_reward = jnp.where(slot_o, env_reward, q.obs_reward)
@@ -415,11 +413,10 @@ class DelayWrapper(Env):
         obs_trunc = jnp.where(slot_o, trunc, q.obs_trunc)
 
         # 5. the agent takes the newest arrived packet.
-        pick_o, found_o, held_sent = _newest_arrived(obs_sent, obs_arrive, t, q.held_sent)
-        sel = lambda buf, old: jnp.where(found_o, _select_slot(pick_o, buf), old)
-        held_obs = sel(obs_buf, q.held_obs)
-        held_term = sel(obs_term, q.held_term)
-        held_trunc = sel(obs_trunc, q.held_trunc)
+        i_o, found_o, held_sent = _newest_arrived(obs_sent, obs_arrive, t, q.held_sent)
+        held_obs = jnp.where(found_o, obs_buf[i_o], q.held_obs)
+        held_term = jnp.where(found_o, obs_term[i_o], q.held_term)
+        held_trunc = jnp.where(found_o, obs_trunc[i_o], q.held_trunc)
         # cum(new) - cum(old) == sum of the rewards of packets created in between.
         between = (obs_sent > q.held_sent) & (obs_sent <= held_sent)
         reward = jnp.sum(jnp.where(between, obs_reward, jnp.zeros((), _F32)))
@@ -448,7 +445,15 @@ class DelayWrapper(Env):
             new_sim = self._sim_reset(keys[2]) if fresh else q.sim_init
             rq = self._init_queues(new_sim, key, None)
             pipeline_state = _where(done, new_sim.pipeline_state, pipeline_state)
-            nq = _where(done, rq, nq.replace(sim_init=None)).replace(sim_init=q.sim_init)
+            # Queues are reset by marking every slot empty (sent = -1). Payload
+            # rows of empty slots are unreachable (every read is masked by the
+            # metadata) and are overwritten before they become reachable, so
+            # they are not cleared: that would cost a pass over the buffers.
+            keep = dict(act_buf=nq.act_buf, obs_buf=nq.obs_buf, obs_reward=nq.obs_reward,
+                        obs_term=nq.obs_term, obs_trunc=nq.obs_trunc, sim_init=None)
+            nq = _where(done, rq.replace(**keep), nq.replace(**keep))
+            nq = nq.replace(act_buf=act_buf, obs_buf=obs_buf, obs_reward=obs_reward,
+                            obs_term=obs_term, obs_trunc=obs_trunc, sim_init=q.sim_init)
 
         info = self._info(nq, env_reward=env_reward, terminated=held_term, truncated=held_trunc,
                           next_obs=held_obs, next_true_obs=sim.obs, next_history=history,

@@ -8,7 +8,10 @@ delayed env (``envs.make``, ``jax.vmap`` of its step) are rolled out with a
 jitted ``lax.scan`` of ``--steps`` steps with the same actions (random
 uniform in [-1, 1] drawn inside the scan, or zeros). The first call compiles
 and is not timed; each timed call is checked to reuse that compilation
-(``_cache_size() == 1``). Reported: the best of ``--repeats`` timed calls.
+(``_cache_size() == 1``). Timed calls of the two alternate, so both see the
+same machine load. Reported: env steps/s of the best wall-clock call, and the
+ratio of the median process CPU time per call (``time.process_time``, all
+threads), which stays meaningful when other jobs share the machine.
 """
 
 from __future__ import annotations
@@ -62,14 +65,15 @@ def _compile(name, rollout, state, key):
     state, key, r = rollout(state, key)
     jax.block_until_ready((state, r))
     return dict(name=name, rollout=rollout, state=state, key=key,
-                first_call_s=time.perf_counter() - t0, times=[])
+                first_call_s=time.perf_counter() - t0, times=[], cpu_times=[])
 
 
 def _time_once(m) -> None:
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     m["state"], m["key"], r = m["rollout"](m["state"], m["key"])
     jax.block_until_ready((m["state"], r))
     m["times"].append(time.perf_counter() - t0)
+    m["cpu_times"].append(time.process_time() - c0)
 
 
 def _summary(m, num_envs, steps) -> dict:
@@ -77,10 +81,12 @@ def _summary(m, num_envs, steps) -> dict:
     if n_compiles != 1:
         raise RuntimeError(f"{m['name']}: rollout compiled {n_compiles} times; timings would "
                            "include recompiles (reset/step pytrees differ in dtype or structure)")
-    times = sorted(m["times"])
+    times, cpu = sorted(m["times"]), sorted(m["cpu_times"])
     return dict(steps_per_s=num_envs * steps / times[0],
                 median_steps_per_s=num_envs * steps / times[len(times) // 2],
-                times_s=m["times"], first_call_s=m["first_call_s"], compiles=n_compiles)
+                steps_per_cpu_s=num_envs * steps / cpu[len(cpu) // 2],
+                times_s=m["times"], cpu_times_s=m["cpu_times"], first_call_s=m["first_call_s"],
+                compiles=n_compiles)
 
 
 def main(args) -> dict:
@@ -124,6 +130,7 @@ def main(args) -> dict:
         row["delayed"] = _summary(d_m, n, args.steps)
         del raw_m, d_m, raw_state, d_state
         row["ratio"] = row["delayed"]["steps_per_s"] / row["raw"]["steps_per_s"]
+        row["cpu_ratio"] = row["delayed"]["steps_per_cpu_s"] / row["raw"]["steps_per_cpu_s"]
         results["rows"].append(row)
         print(f"  num_envs={n}: raw {row['raw']['steps_per_s']:.0f}/s "
               f"(first call {row['raw']['first_call_s']:.1f}s), delayed "
@@ -131,9 +138,13 @@ def main(args) -> dict:
               f"{row['delayed']['first_call_s']:.1f}s)", flush=True)
 
     print()
-    print(f"| num_envs | raw Brax steps/s | delayed ({obs_delay.name}) steps/s | delayed/raw |")
-    print("|---:|---:|---:|---:|")
+    print(f"| num_envs | raw Brax steps/s | delayed ({obs_delay.name}) steps/s | delayed/raw "
+          "| delayed/raw, CPU time |")
+    print("|---:|---:|---:|---:|---:|")
     for row in results["rows"]:
         print(f"| {row['num_envs']} | {row['raw']['steps_per_s']:,.0f} | "
-              f"{row['delayed']['steps_per_s']:,.0f} | {row['ratio']:.3f} |")
+              f"{row['delayed']['steps_per_s']:,.0f} | {row['ratio']:.3f} | "
+              f"{row['cpu_ratio']:.3f} |")
+    print("steps/s: best wall-clock call; CPU-time ratio: median process CPU seconds per call "
+          "(robust when other processes share the machine).")
     return results

@@ -128,15 +128,47 @@ def bench_variant(algo, args, delay, hidden, counter, matmul) -> dict:
     # see the same machine (other processes' load) in the same proportion.
     upd_t = mm_t = 0.0
     mm_n = 0
+    best_upd = best_mm = 0.0  # best block rates: the least disturbed by other load
+    mm_flops = 2.0 * args.matmul_size ** 3
     with jax.log_compiles(True):
         while upd_t < args.seconds or box["n"] < args.min_updates:
+            n0 = box["n"]
             _, dt = _timed_block(run_updates, args.block)
             upd_t += dt
+            best_upd = max(best_upd, (box["n"] - n0) / dt)
             reps, dt = _timed_block(matmul, args.block)
             mm_n, mm_t = mm_n + reps, mm_t + dt
+            best_mm = max(best_mm, mm_flops * reps / dt / 1e9)
+    # update_cycle: policy_delay updates per call, target networks batched.
+    batches = jax.tree.map(lambda x: jnp.stack([x] * cfg.policy_delay), batch)
+    cycle = jax.jit(learner.update_cycle, donate_argnums=0).lower(
+        box["state"], batches, key).compile()
+    cycle_flops = _flops(cycle) / cfg.policy_delay
+    cbox = {"state": box["state"], "n": 0}
+
+    def run_cycles():
+        st = cbox["state"]
+        for _ in range(2):
+            st, _ = cycle(st, batches, keys[cbox["n"] % len(keys)])
+            cbox["n"] += cfg.policy_delay
+        jax.block_until_ready(st)
+        cbox["state"] = st
+
+    run_cycles()
+    cbox["n"] = 0
+    cyc_t, best_cyc = 0.0, 0.0
+    with jax.log_compiles(True):
+        while cyc_t < args.seconds / 2:
+            n0 = cbox["n"]
+            _, dt = _timed_block(run_cycles, args.block)
+            cyc_t += dt
+            best_cyc = max(best_cyc, (cbox["n"] - n0) / dt)
+            reps, dt = _timed_block(matmul, args.block)
+            mm_n, mm_t = mm_n + reps, mm_t + dt
+            best_mm = max(best_mm, mm_flops * reps / dt / 1e9)
     recompiles = counter.count - before
     n, dt, metrics = box["n"], upd_t, box["metrics"]
-    matmul_rate = 2.0 * args.matmul_size ** 3 * mm_n / mm_t / 1e9
+    matmul_rate = mm_flops * mm_n / mm_t / 1e9
     finite = bool(all(np.isfinite(float(v)) for v in metrics.values()))
     return {
         "algo": algo,
@@ -149,6 +181,15 @@ def bench_variant(algo, args, delay, hidden, counter, matmul) -> dict:
         "gflop_per_s": flops * n / dt / 1e9,
         "matmul_gflop_per_s": matmul_rate,
         "fraction_of_matmul": flops * n / dt / 1e9 / matmul_rate,
+        "best_block_updates_per_s": best_upd,
+        "best_block_gflop_per_s": best_upd * flops / 1e9,
+        "best_block_matmul_gflop_per_s": best_mm,
+        "best_block_fraction_of_matmul": best_upd * flops / 1e9 / best_mm,
+        "cycle_updates_per_s": cbox["n"] / cyc_t,
+        "cycle_gflop_per_update": cycle_flops / 1e9,
+        "cycle_fraction_of_matmul": cycle_flops * cbox["n"] / cyc_t / 1e9 / matmul_rate,
+        "best_block_cycle_updates_per_s": best_cyc,
+        "best_block_cycle_fraction_of_matmul": best_cyc * cycle_flops / 1e9 / best_mm,
         "compile_s": compile_s,
         "timed_updates": n,
         "recompiles_while_timing": recompiles,
@@ -172,12 +213,22 @@ def main(args) -> dict:
           f"nets {hidden} {args.activation}")
     matmul = _make_matmul(args.matmul_size)
     rows = [bench_variant(algo, args, delay, hidden, counter, matmul) for algo in algos]
-    print(f"{'algo':8s} {'W':>3s} {'updates/s':>10s} {'ms/upd':>8s} {'GFLOP/upd':>10s} "
-          f"{'GFLOP/s':>8s} {'matmul':>7s} {'ratio':>6s} {'compile s':>9s} {'recompiles':>10s}")
+    print("update(): one critic update per call; cycle: update_cycle(), policy_delay updates "
+          "per call (target networks batched over the cycle)")
+    print(f"{'':11s} {'--- mean over all blocks ---------------------':46s}  "
+          f"{'--- best block (least disturbed) ---':36s}")
+    print(f"{'algo':7s} {'W':>2s} {'upd/s':>6s} {'GFLOP/upd':>9s} {'GFLOP/s':>7s} {'matmul':>6s} "
+          f"{'ratio':>5s} {'cycle':>6s} {'ratio':>5s}  {'upd/s':>6s} {'ratio':>5s} {'cycle':>6s} "
+          f"{'ratio':>5s} {'matmul':>6s}  {'compile s':>9s} {'recompiles':>10s}")
     for r in rows:
-        print(f"{r['algo']:8s} {r['window']:3d} {r['updates_per_s']:10.1f} {r['ms_per_update']:8.2f} "
-              f"{r['gflop_per_update']:10.2f} {r['gflop_per_s']:8.1f} "
-              f"{r['matmul_gflop_per_s']:7.1f} {100 * r['fraction_of_matmul']:5.0f}% "
+        print(f"{r['algo']:7s} {r['window']:2d} {r['updates_per_s']:6.1f} {r['gflop_per_update']:9.2f} "
+              f"{r['gflop_per_s']:7.1f} {r['matmul_gflop_per_s']:6.1f} "
+              f"{100 * r['fraction_of_matmul']:4.0f}% {r['cycle_updates_per_s']:6.1f} "
+              f"{100 * r['cycle_fraction_of_matmul']:4.0f}%  {r['best_block_updates_per_s']:6.1f} "
+              f"{100 * r['best_block_fraction_of_matmul']:4.0f}% "
+              f"{r['best_block_cycle_updates_per_s']:6.1f} "
+              f"{100 * r['best_block_cycle_fraction_of_matmul']:4.0f}% "
+              f"{r['best_block_matmul_gflop_per_s']:6.1f}  "
               f"{r['compile_s']:9.1f} {r['recompiles_while_timing']:10d}")
     try:
         load = " (load average %.1f %.1f %.1f)" % os.getloadavg()

@@ -11,7 +11,7 @@ from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper
 
 import envs
 from dadac_jax import delays
-from envs.delay import DelayWrapper, canonicalize
+from envs.delay import PAYLOAD_FIELDS, DelayWrapper, canonicalize
 from envs.pendulum import Pendulum
 
 BASE_INFO = {"obs_age", "action_age", "true_obs", "env_reward", "terminated", "truncated",
@@ -251,7 +251,10 @@ def test_no_leakage_across_episodes():
             q = s.delay
             sim = env._sim_state(s.pipeline_state, q)
             clean = env._init_queues(sim, q.key, q.sim_init)
-            jax.tree.map(np.testing.assert_array_equal, q, clean)
+            # Every slot is marked empty and all counters are reset; packet
+            # payload rows of empty slots are not cleared (unreachable).
+            meta = {f: None for f in PAYLOAD_FIELDS}
+            jax.tree.map(np.testing.assert_array_equal, q.replace(**meta), clean.replace(**meta))
             assert int(q.t) == 0 and int(q.held_sent) == -1
             assert int(s.info["obs_age"]) == 0 and int(s.info["action_age"]) == 0
             np.testing.assert_array_equal(s.info["action_history"], 0.0)
@@ -262,11 +265,13 @@ def test_no_leakage_across_episodes():
             assert not np.array_equal(s.info["next_obs"], s.obs)
             # The key kept advancing: delay draws are not reused.
             assert not np.array_equal(q.key, prev_key)
-            # A clean state with this key behaves identically from here on.
+            # A fully clean state (payload zeroed too) with this key behaves
+            # identically from here on: nothing of the old episode is reachable.
             c = s.replace(delay=clean)
             for _ in range(15):
                 s2, c = step(s, jnp.full((1,), -0.3)), step(c, jnp.full((1,), -0.3))
-                jax.tree.map(np.testing.assert_array_equal, s2, c)
+                strip = lambda x: x.replace(delay=x.delay.replace(**meta))
+                jax.tree.map(np.testing.assert_array_equal, strip(s2), strip(c))
                 s = s2
     assert seen >= 3
 

@@ -139,6 +139,12 @@ def test_update_vmapped_over_seeds_matches_single_seed():
     for a, b in zip(jax.tree.leaves(one(vs)), jax.tree.leaves(s1)):
         np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-6)
     np.testing.assert_allclose(vm["critic_loss"][1], m1["critic_loss"], rtol=1e-5)
+    # An unbatched schedule flag keeps the policy cond a real branch under vmap.
+    # (lowered only: compiling it would double this test's time)
+    flagged = jax.jit(jax.vmap(learner.update, in_axes=(0, 0, 0, None)))
+    assert "stablehlo.case" in flagged.lower(states, batches, keys, jnp.bool_(True)).as_text()
+    assert "stablehlo.case" not in jax.jit(jax.vmap(learner.update)).lower(
+        states, batches, keys).as_text()
     # seeds differ
     assert not np.allclose(vs.params.critic["params"]["heads"]["mlp"]["out"]["kernel"][0],
                            vs.params.critic["params"]["heads"]["mlp"]["out"]["kernel"][1])
@@ -149,19 +155,41 @@ def test_policy_delay_schedule():
     update = jitted_update(learner)
     s0 = learner.init(jax.random.key(0))
     batch = random_batch(jax.random.key(1), learner.window)
-    s1, m1 = update(s0, batch, jax.random.key(2))  # step 0: critic + policy
-    s2, m2 = update(s1, batch, jax.random.key(3))  # step 1: critic only
-    s3, _ = update(s2, batch, jax.random.key(4))   # step 2: critic + policy
+    s1, m1 = update(s0, batch, jax.random.key(2))  # step 0: critic only
+    s2, m2 = update(s1, batch, jax.random.key(3))  # step 1: critic, then actor/alpha/target
+    s3, m3 = update(s2, batch, jax.random.key(4))  # step 2: critic only
     changed = lambda a, b: not leaves_equal(a, b)  # noqa: E731
-    assert changed(s0.params.actor, s1.params.actor) and changed(s0.target_critic, s1.target_critic)
-    assert changed(s0.params.log_alpha, s1.params.log_alpha)
-    assert not changed(s1.params.actor, s2.params.actor)
-    assert not changed(s1.target_critic, s2.target_critic)
-    assert not changed(s1.params.log_alpha, s2.params.log_alpha)
-    assert changed(s1.params.critic, s2.params.critic)
-    assert changed(s2.params.actor, s3.params.actor)
+    for a, b in ((s0, s1), (s2, s3)):
+        assert changed(a.params.critic, b.params.critic)
+        assert not changed(a.params.actor, b.params.actor)
+        assert not changed(a.target_critic, b.target_critic)
+        assert not changed(a.params.log_alpha, b.params.log_alpha)
+    assert changed(s1.params.actor, s2.params.actor) and changed(s1.target_critic, s2.target_critic)
+    assert changed(s1.params.log_alpha, s2.params.log_alpha)
     # policy metrics are carried over on critic-only steps
-    assert float(m2["actor_loss"]) == float(m1["actor_loss"])
+    assert float(m3["actor_loss"]) == float(m2["actor_loss"]) != float(m1["actor_loss"])
+
+
+@pytest.mark.parametrize("algo", ["dadac", "sac"])
+def test_update_cycle_equals_sequential_updates(algo):
+    learner = make(algo)
+    state = learner.init(jax.random.key(0))
+    batches = jax.vmap(lambda k: random_batch(k, learner.window))(
+        jax.random.split(jax.random.key(1), 2))
+    key = jax.random.key(5)
+    cs, cm = jax.jit(learner.update_cycle)(state, batches, key)
+    s = state
+    keys = jax.random.split(key, 2)
+    update = jitted_update(learner)
+    seq = []
+    for i in range(2):
+        s, m = update(s, jax.tree.map(lambda x: x[i], batches), keys[i])
+        seq.append(m)
+    assert int(cs.step) == int(s.step) == 2
+    for a, b in zip(jax.tree.leaves(cs), jax.tree.leaves(s)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    for name in cm:
+        np.testing.assert_allclose(cm[name], [float(m[name]) for m in seq], rtol=1e-4, atol=1e-6)
 
 
 def test_hyperparameters_are_traced():
