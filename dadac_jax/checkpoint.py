@@ -35,8 +35,10 @@ __all__ = [
 ]
 
 #: Config fields a resumed run may change: budgets and host-side schedules.
+#: (``replay_size`` is compared through the derived ``replay_capacity_per_env``,
+#: the size the saved replay actually has.)
 RESUMABLE_FIELDS = frozenset({"total_steps", "eval_every", "eval_episodes", "checkpoint_every",
-                              "chunk_steps"})
+                              "chunk_steps", "replay_size"})
 
 _STEP = re.compile(r"^step_(\d+)$")
 

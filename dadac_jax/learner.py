@@ -25,7 +25,7 @@ One update, for a batch of windows ``t .. t+W-1`` (``W = window``):
    (:func:`dadac_jax.targets.offset_weights`, episode ends and buffer mask);
 2. ``a'_k ~ pi(.|next_obs_{t+k})`` and the target twin critic at every offset,
    all offsets at once (the MLPs see one ``[B * W, ...]`` matmul per layer);
-   the per-offset target maths is ``jax.vmap``-ed over samples and offsets;
+   the per-offset target maths is ``jax.vmap``-ed over offsets and samples;
 3. mean targets ``y_k`` (and DSAC-T's sampled-return targets ``z_k``);
 4. the critic loss (DSAC-T or expected-value) on ``Q(obs_t, action_t)``,
    computed once per sample, masked mean over samples with a valid offset;
@@ -462,9 +462,9 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
             reward, jnp.min(t_mean, axis=-1) - ent, batch.terminated, hp.gamma, mode)
         y_bar = jnp.sum(jnp.where(weights > 0, weights * y, 0.0), axis=-1)
         if distributional:
-            pick = jnp.argmin(t_mean, axis=-1)[..., None]  # the head giving the min mean
-            m_sel = jnp.take_along_axis(t_mean, pick, axis=-1)[..., 0]
-            s_sel = jnp.take_along_axis(t_std, pick, axis=-1)[..., 0]
+            first_head = t_mean[..., 0] <= t_mean[..., 1]  # the head giving the min mean
+            m_sel = jnp.where(first_head, t_mean[..., 0], t_mean[..., 1])
+            s_sel = jnp.where(first_head, t_std[..., 0], t_std[..., 1])
             z = jax.vmap(targets.sampled_offset_targets,
                          in_axes=(0, 0, 0, 0, 0, 0, None, None))(
                 reward, m_sel, s_sel, jax.random.normal(k_z, m_sel.shape), ent,

@@ -40,6 +40,7 @@ __all__ = [
     "offset_valid",
     "offset_weights",
     "offset_discounts",
+    "one_step_target",
     "offset_targets",
     "sampled_offset_targets",
     "corrected_target",
@@ -138,7 +139,8 @@ def offset_discounts(max_delay: int, gamma, mode: str = "offset") -> jax.Array:
 
 def offset_targets(reward: jax.Array, next_value: jax.Array, terminated: jax.Array,
                    gamma, discount_mode: str = "offset") -> jax.Array:
-    """One-step targets at every offset, float ``[K+1]``.
+    """One-step targets at every offset, float ``[K+1]`` (:func:`one_step_target`
+    vmapped over ``k``).
 
     ``y_k = r_{t+k} + g_k (1 - terminated_{t+k}) next_value_k``.
 
@@ -152,9 +154,16 @@ def offset_targets(reward: jax.Array, next_value: jax.Array, terminated: jax.Arr
     """
     reward = jnp.asarray(reward, jnp.float32)
     g = offset_discounts(reward.shape[0] - 1, gamma, discount_mode)
-    # Select rather than multiply: a terminal next value may be anything.
-    bootstrap = jnp.where(jnp.asarray(terminated, bool), 0.0, g * next_value)
-    return reward + bootstrap
+    return jax.vmap(one_step_target)(reward, next_value, jnp.asarray(terminated, bool), g)
+
+
+def one_step_target(reward, next_value, terminated, discount) -> jax.Array:
+    """``r + discount (1 - terminated) next_value`` for one offset (scalars).
+
+    A terminal next value is selected away, not multiplied by 0, so it may
+    be anything (NaN included).
+    """
+    return reward + jnp.where(terminated, 0.0, discount * next_value)
 
 
 def sampled_offset_targets(reward: jax.Array, next_mean: jax.Array, next_std: jax.Array,

@@ -9,9 +9,10 @@ jitted ``lax.scan`` of ``--steps`` steps with the same actions (random
 uniform in [-1, 1] drawn inside the scan, or zeros). The first call compiles
 and is not timed; each timed call is checked to reuse that compilation
 (``_cache_size() == 1``). Timed calls of the two alternate, so both see the
-same machine load. Reported: env steps/s of the best wall-clock call, and the
-ratio of the median process CPU time per call (``time.process_time``, all
-threads), which stays meaningful when other jobs share the machine.
+same machine load. Reported: env steps/s of the best wall-clock call of each,
+the median over back-to-back pairs of the wall-time ratio, and the ratio of
+the median process CPU time per call (``time.process_time``, all threads);
+the last two stay meaningful when other jobs share the machine.
 """
 
 from __future__ import annotations
@@ -131,6 +132,9 @@ def main(args) -> dict:
         del raw_m, d_m, raw_state, d_state
         row["ratio"] = row["delayed"]["steps_per_s"] / row["raw"]["steps_per_s"]
         row["cpu_ratio"] = row["delayed"]["steps_per_cpu_s"] / row["raw"]["steps_per_cpu_s"]
+        # Median over the alternating pairs of raw time / delayed time.
+        pairs = sorted(r / d for r, d in zip(row["raw"]["times_s"], row["delayed"]["times_s"]))
+        row["paired_ratio"] = pairs[len(pairs) // 2]
         results["rows"].append(row)
         print(f"  num_envs={n}: raw {row['raw']['steps_per_s']:.0f}/s "
               f"(first call {row['raw']['first_call_s']:.1f}s), delayed "
@@ -139,12 +143,14 @@ def main(args) -> dict:
 
     print()
     print(f"| num_envs | raw Brax steps/s | delayed ({obs_delay.name}) steps/s | delayed/raw "
-          "| delayed/raw, CPU time |")
-    print("|---:|---:|---:|---:|---:|")
+          "| paired | CPU time |")
+    print("|---:|---:|---:|---:|---:|---:|")
     for row in results["rows"]:
         print(f"| {row['num_envs']} | {row['raw']['steps_per_s']:,.0f} | "
               f"{row['delayed']['steps_per_s']:,.0f} | {row['ratio']:.3f} | "
-              f"{row['cpu_ratio']:.3f} |")
-    print("steps/s: best wall-clock call; CPU-time ratio: median process CPU seconds per call "
-          "(robust when other processes share the machine).")
+              f"{row['paired_ratio']:.3f} | {row['cpu_ratio']:.3f} |")
+    print("steps/s and delayed/raw: best wall-clock call of each; paired: median over "
+          "back-to-back (raw, delayed) calls of the wall-time ratio; CPU time: ratio of median "
+          "process CPU seconds per call. The last two stay meaningful when other jobs share "
+          "the machine.")
     return results

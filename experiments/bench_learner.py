@@ -1,14 +1,23 @@
 """Learner throughput: updates/s and GFLOP/s of the four variants.
 
-For each algorithm, one compiled ``update`` (jit, state donated) is timed on a
+For each algorithm, the compiled ``update`` (jit, state donated) is timed on a
 fixed synthetic batch with humanoid-sized inputs (obs 244, action 17 by
-default). FLOPs come from XLA's cost analysis of the compiled programs: the
+default), and so is ``update_cycle`` (``policy_delay`` updates per call, the
+target networks batched over the cycle). Each is compiled twice: with XLA's
+default CPU options, and with YNNPACK fusions off
+(``xla_cpu_experimental_ynn_fusion_type=""``, dots then go to Eigen), which
+is faster for these shapes on the 2-core CPU this project targets; a caller
+opts in with ``jax.jit(..., compiler_options=NO_YNN)``.
+
+FLOPs per update come from XLA's cost analysis of the compiled programs: the
 critic half every call plus the policy half every ``policy_delay``-th call
 (XLA counts a ``lax.cond`` as its costlier branch, so the whole update is not
-used for this). A 2048^3 float32 matmul is timed in the same run, in short
-blocks interleaved with the variant's update blocks (so both see the same
-machine load); ratios are against it. ``jax.log_compiles`` guards the timed loops: any compile there is
-reported (and makes the numbers invalid).
+used), and ``update_cycle``'s own count divided by ``policy_delay``. A
+2048^3 float32 matmul (both compiler settings, the faster counts) is timed in
+short blocks interleaved with the update blocks, so both see the same load
+from other processes; ratios are against it. The "best" columns use the
+fastest block of each, the least disturbed by other load. ``jax.log_compiles``
+guards the timed loops: any compile there is counted and reported.
 """
 
 from __future__ import annotations
@@ -22,6 +31,9 @@ import jax.numpy as jnp
 import numpy as np
 
 ALGOS = ("sac", "sac_vc", "dsac", "dadac")
+#: XLA CPU options: YNNPACK fusions off (Eigen dots); faster here, see module doc.
+NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
+COMPILERS = (("default", {}), ("no_ynn", NO_YNN))
 
 
 def add_arguments(parser) -> None:
@@ -33,12 +45,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--action-size", type=int, default=17)
     parser.add_argument("--hidden", default="256,256,256", help="hidden sizes")
     parser.add_argument("--activation", default="gelu")
-    parser.add_argument("--seconds", type=float, default=10.0,
-                        help="timed seconds per variant (at least --min-updates updates)")
-    parser.add_argument("--min-updates", type=int, default=20)
+    parser.add_argument("--seconds", type=float, default=4.0,
+                        help="timed seconds per variant and mode")
+    parser.add_argument("--block", type=float, default=0.3,
+                        help="seconds per interleaved timing block")
     parser.add_argument("--matmul-size", type=int, default=2048)
-    parser.add_argument("--block", type=float, default=0.5,
-                        help="seconds per interleaved block of updates / matmuls")
 
 
 class _CompileCounter(logging.Handler):
@@ -47,8 +58,7 @@ class _CompileCounter(logging.Handler):
         self.count = 0
 
     def emit(self, record):
-        msg = record.getMessage()
-        if "Compiling" in msg or "compiling" in msg:
+        if "ompiling" in record.getMessage():
             self.count += 1
 
 
@@ -57,25 +67,6 @@ def _flops(compiled) -> float:
     if isinstance(cost, (list, tuple)):
         cost = cost[0]
     return float(cost.get("flops", float("nan")))
-
-
-def _make_matmul(n: int):
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
-    f = jax.jit(jnp.matmul).lower(a, b).compile()
-    f(a, b).block_until_ready()
-    return lambda: f(a, b).block_until_ready()
-
-
-def _timed_block(fn, seconds: float) -> tuple:
-    """Runs ``fn()`` repeatedly for about ``seconds``; returns (calls, seconds)."""
-    reps, t0 = 0, time.perf_counter()
-    while True:
-        fn()
-        reps += 1
-        dt = time.perf_counter() - t0
-        if dt >= seconds:
-            return reps, dt
 
 
 def _synthetic_batch(key, batch_size, window, obs_size, action_size):
@@ -93,108 +84,124 @@ def _synthetic_batch(key, batch_size, window, obs_size, action_size):
     )
 
 
-def bench_variant(algo, args, delay, hidden, counter, matmul) -> dict:
+class _Timer:
+    """A callable block of work, its accumulated time and its best rate."""
+
+    def __init__(self, run, units_per_run):
+        self.run, self.units = run, units_per_run
+        self.total_units = 0.0
+        self.total_s = 0.0
+        self.best = 0.0
+
+    def block(self, seconds):
+        units, t0 = 0, time.perf_counter()
+        while True:
+            self.run()
+            units += self.units
+            dt = time.perf_counter() - t0
+            if dt >= seconds:
+                break
+        self.total_units += units
+        self.total_s += dt
+        self.best = max(self.best, units / dt)
+
+    @property
+    def mean(self):
+        return self.total_units / self.total_s if self.total_s else float("nan")
+
+
+def _matmul_timer(n, options):
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    f = jax.jit(jnp.matmul, compiler_options=options or None).lower(a, a).compile()
+    f(a, a).block_until_ready()
+    return _Timer(lambda: f(a, a).block_until_ready(), 2.0 * n ** 3 / 1e9)
+
+
+def bench_variant(algo, args, delay, hidden, counter, matmuls) -> dict:
     from dadac_jax.learner import LearnerConfig, make_learner
     cfg = LearnerConfig(algo=algo, hidden_sizes=hidden, activation=args.activation,
                         batch_size=args.batch_size)
     learner = make_learner(cfg, args.obs_size, args.action_size, delay)
+    d = cfg.policy_delay
     state = learner.init(jax.random.key(0))
     batch = _synthetic_batch(jax.random.key(1), args.batch_size, learner.window,
                              args.obs_size, args.action_size)
+    batches = jax.tree.map(lambda x: jnp.stack([x] * d), batch)
     key = jax.random.key(2)
+    keys = list(jax.random.split(key, 4 * d))  # a list: no indexing ops while timing
 
-    t0 = time.perf_counter()
-    update = jax.jit(learner.update, donate_argnums=0).lower(state, batch, key).compile()
-    compile_s = time.perf_counter() - t0
     critic_flops = _flops(jax.jit(learner.critic_step).lower(state, batch, key).compile())
     policy_flops = _flops(jax.jit(learner.policy_step).lower(state, batch, key).compile())
-    flops = critic_flops + policy_flops / cfg.policy_delay
+    flops = critic_flops + policy_flops / d  # per update, as the schedule mixes them
 
-    keys = list(jax.random.split(key, 4 * cfg.policy_delay))  # no indexing ops while timing
-    box = {"state": state, "n": 0, "metrics": None}
+    timers, info = {}, {}
+    for cname, options in COMPILERS:
+        t0 = time.perf_counter()
+        update = jax.jit(learner.update, donate_argnums=0,
+                         compiler_options=options or None).lower(state, batch, key).compile()
+        compile_s = time.perf_counter() - t0
+        cycle = jax.jit(learner.update_cycle, donate_argnums=0,
+                        compiler_options=options or None).lower(state, batches, key).compile()
+        info[cname] = {"update_compile_s": compile_s,
+                       "cycle_gflop_per_update": _flops(cycle) / d / 1e9}
 
-    def run_updates():  # whole policy_delay cycles, so the two branches mix as in training
-        st = box["state"]
-        for _ in range(2 * cfg.policy_delay):
-            st, box["metrics"] = update(st, batch, keys[box["n"] % len(keys)])
-            box["n"] += 1
-        jax.block_until_ready(st)
-        box["state"] = st
+        def make_update_run(update=update):
+            box = {"state": jax.tree.map(jnp.copy, state), "i": 0, "metrics": None}
 
-    run_updates()  # warm-up: both branches of the policy cond
-    box["n"] = 0
+            def run():  # whole cycles, so both branches of the policy cond mix as in training
+                st = box["state"]
+                for _ in range(2 * d):
+                    st, box["metrics"] = update(st, batch, keys[box["i"] % len(keys)])
+                    box["i"] += 1
+                jax.block_until_ready(st)
+                box["state"] = st
+            return run, box
+
+        def make_cycle_run(cycle=cycle):
+            box = {"state": jax.tree.map(jnp.copy, state), "i": 0}
+
+            def run():
+                st = box["state"]
+                for _ in range(2):
+                    st, _ = cycle(st, batches, keys[box["i"] % len(keys)])
+                    box["i"] += 1
+                jax.block_until_ready(st)
+                box["state"] = st
+            return run, box
+
+        run, box = make_update_run()
+        run()  # warm-up
+        timers[f"update/{cname}"] = _Timer(run, 2 * d)
+        info[cname]["update_box"] = box
+        run, _ = make_cycle_run()
+        run()
+        timers[f"cycle/{cname}"] = _Timer(run, 2 * d)
+
     before = counter.count
-    # Interleave short blocks of updates and of the reference matmul, so both
-    # see the same machine (other processes' load) in the same proportion.
-    upd_t = mm_t = 0.0
-    mm_n = 0
-    best_upd = best_mm = 0.0  # best block rates: the least disturbed by other load
-    mm_flops = 2.0 * args.matmul_size ** 3
     with jax.log_compiles(True):
-        while upd_t < args.seconds or box["n"] < args.min_updates:
-            n0 = box["n"]
-            _, dt = _timed_block(run_updates, args.block)
-            upd_t += dt
-            best_upd = max(best_upd, (box["n"] - n0) / dt)
-            reps, dt = _timed_block(matmul, args.block)
-            mm_n, mm_t = mm_n + reps, mm_t + dt
-            best_mm = max(best_mm, mm_flops * reps / dt / 1e9)
-    # update_cycle: policy_delay updates per call, target networks batched.
-    batches = jax.tree.map(lambda x: jnp.stack([x] * cfg.policy_delay), batch)
-    cycle = jax.jit(learner.update_cycle, donate_argnums=0).lower(
-        box["state"], batches, key).compile()
-    cycle_flops = _flops(cycle) / cfg.policy_delay
-    cbox = {"state": box["state"], "n": 0}
-
-    def run_cycles():
-        st = cbox["state"]
-        for _ in range(2):
-            st, _ = cycle(st, batches, keys[cbox["n"] % len(keys)])
-            cbox["n"] += cfg.policy_delay
-        jax.block_until_ready(st)
-        cbox["state"] = st
-
-    run_cycles()
-    cbox["n"] = 0
-    cyc_t, best_cyc = 0.0, 0.0
-    with jax.log_compiles(True):
-        while cyc_t < args.seconds / 2:
-            n0 = cbox["n"]
-            _, dt = _timed_block(run_cycles, args.block)
-            cyc_t += dt
-            best_cyc = max(best_cyc, (cbox["n"] - n0) / dt)
-            reps, dt = _timed_block(matmul, args.block)
-            mm_n, mm_t = mm_n + reps, mm_t + dt
-            best_mm = max(best_mm, mm_flops * reps / dt / 1e9)
+        spent = 0.0
+        while spent < args.seconds:
+            for t in list(timers.values()) + list(matmuls.values()):
+                t.block(args.block)
+            spent = min(t.total_s for t in timers.values())
     recompiles = counter.count - before
-    n, dt, metrics = box["n"], upd_t, box["metrics"]
-    matmul_rate = mm_flops * mm_n / mm_t / 1e9
+
+    metrics = info["default"]["update_box"]["metrics"]
     finite = bool(all(np.isfinite(float(v)) for v in metrics.values()))
-    return {
-        "algo": algo,
-        "window": learner.window,
-        "updates_per_s": n / dt,
-        "ms_per_update": 1e3 * dt / n,
-        "gflop_per_update": flops / 1e9,
-        "critic_gflop": critic_flops / 1e9,
-        "policy_gflop": policy_flops / 1e9,
-        "gflop_per_s": flops * n / dt / 1e9,
-        "matmul_gflop_per_s": matmul_rate,
-        "fraction_of_matmul": flops * n / dt / 1e9 / matmul_rate,
-        "best_block_updates_per_s": best_upd,
-        "best_block_gflop_per_s": best_upd * flops / 1e9,
-        "best_block_matmul_gflop_per_s": best_mm,
-        "best_block_fraction_of_matmul": best_upd * flops / 1e9 / best_mm,
-        "cycle_updates_per_s": cbox["n"] / cyc_t,
-        "cycle_gflop_per_update": cycle_flops / 1e9,
-        "cycle_fraction_of_matmul": cycle_flops * cbox["n"] / cyc_t / 1e9 / matmul_rate,
-        "best_block_cycle_updates_per_s": best_cyc,
-        "best_block_cycle_fraction_of_matmul": best_cyc * cycle_flops / 1e9 / best_mm,
-        "compile_s": compile_s,
-        "timed_updates": n,
-        "recompiles_while_timing": recompiles,
-        "metrics_finite": finite,
-    }
+    mm_mean = max(t.mean for t in matmuls.values())
+    mm_best = max(t.best for t in matmuls.values())
+    row = {"algo": algo, "window": learner.window, "gflop_per_update": flops / 1e9,
+           "critic_gflop": critic_flops / 1e9, "policy_gflop": policy_flops / 1e9,
+           "matmul_gflop_per_s": mm_mean, "best_matmul_gflop_per_s": mm_best,
+           "recompiles_while_timing": recompiles, "metrics_finite": finite}
+    for name, t in timers.items():
+        kind, cname = name.split("/")
+        f = flops if kind == "update" else info[cname]["cycle_gflop_per_update"] * 1e9
+        row[name] = {"updates_per_s": t.mean, "gflop_per_s": t.mean * f / 1e9,
+                     "ratio": t.mean * f / 1e9 / mm_mean,
+                     "best_updates_per_s": t.best, "best_ratio": t.best * f / 1e9 / mm_best}
+    row["compile_s"] = {c: info[c]["update_compile_s"] for c, _ in COMPILERS}
+    return row
 
 
 def main(args) -> dict:
@@ -211,30 +218,24 @@ def main(args) -> dict:
     print(f"device: {jax.devices()[0].device_kind}  delay: {delay.name} (K = {delay.max_delay})  "
           f"batch {args.batch_size}  obs {args.obs_size}  action {args.action_size}  "
           f"nets {hidden} {args.activation}")
-    matmul = _make_matmul(args.matmul_size)
-    rows = [bench_variant(algo, args, delay, hidden, counter, matmul) for algo in algos]
-    print("update(): one critic update per call; cycle: update_cycle(), policy_delay updates "
-          "per call (target networks batched over the cycle)")
-    print(f"{'':11s} {'--- mean over all blocks ---------------------':46s}  "
-          f"{'--- best block (least disturbed) ---':36s}")
-    print(f"{'algo':7s} {'W':>2s} {'upd/s':>6s} {'GFLOP/upd':>9s} {'GFLOP/s':>7s} {'matmul':>6s} "
-          f"{'ratio':>5s} {'cycle':>6s} {'ratio':>5s}  {'upd/s':>6s} {'ratio':>5s} {'cycle':>6s} "
-          f"{'ratio':>5s} {'matmul':>6s}  {'compile s':>9s} {'recompiles':>10s}")
+    matmuls = {c: _matmul_timer(args.matmul_size, o) for c, o in COMPILERS}
+    rows = [bench_variant(a, args, delay, hidden, counter, matmuls) for a in algos]
+
+    modes = [f"{k}/{c}" for k in ("update", "cycle") for c, _ in COMPILERS]
+    print("updates/s (ratio = achieved GFLOP/s / 2048^3 matmul GFLOP/s); "
+          "mean over all blocks [best block]")
+    print(f"{'algo':7s} {'W':>2s} {'GFLOP/upd':>9s} "
+          + " ".join(f"{m:>22s}" for m in modes) + f" {'matmul':>13s} {'recompiles':>10s}")
     for r in rows:
-        print(f"{r['algo']:7s} {r['window']:2d} {r['updates_per_s']:6.1f} {r['gflop_per_update']:9.2f} "
-              f"{r['gflop_per_s']:7.1f} {r['matmul_gflop_per_s']:6.1f} "
-              f"{100 * r['fraction_of_matmul']:4.0f}% {r['cycle_updates_per_s']:6.1f} "
-              f"{100 * r['cycle_fraction_of_matmul']:4.0f}%  {r['best_block_updates_per_s']:6.1f} "
-              f"{100 * r['best_block_fraction_of_matmul']:4.0f}% "
-              f"{r['best_block_cycle_updates_per_s']:6.1f} "
-              f"{100 * r['best_block_cycle_fraction_of_matmul']:4.0f}% "
-              f"{r['best_block_matmul_gflop_per_s']:6.1f}  "
-              f"{r['compile_s']:9.1f} {r['recompiles_while_timing']:10d}")
+        cells = " ".join(
+            f"{r[m]['updates_per_s']:6.1f} {100 * r[m]['ratio']:3.0f}% "
+            f"[{r[m]['best_updates_per_s']:5.1f} {100 * r[m]['best_ratio']:3.0f}%]" for m in modes)
+        print(f"{r['algo']:7s} {r['window']:2d} {r['gflop_per_update']:9.2f} {cells} "
+              f"{r['matmul_gflop_per_s']:5.0f} [{r['best_matmul_gflop_per_s']:5.0f}] "
+              f"{r['recompiles_while_timing']:10d}")
     try:
-        load = " (load average %.1f %.1f %.1f)" % os.getloadavg()
+        print("load average at the end: %.1f %.1f %.1f" % os.getloadavg())
     except OSError:
-        load = ""
-    print(f"matmul {args.matmul_size}^3 float32 interleaved with each variant{load}; "
-          f"ratio = achieved update GFLOP/s / that matmul GFLOP/s")
+        pass
     return {"delay": delay.name, "batch_size": args.batch_size, "obs_size": args.obs_size,
             "action_size": args.action_size, "hidden": list(hidden), "variants": rows}
