@@ -242,8 +242,9 @@ class Learner(NamedTuple):
       update: ``update(state, batch, key, do_policy=None) -> (state,
         metrics)``; one critic update (and every ``policy_delay``-th call,
         ``state.step % policy_delay == policy_delay - 1``, an actor,
-        temperature and target update, after the critic step). ``batch`` is a :class:`~dadac_jax.types.Batch` with window
-        >= ``window`` (extra positions are ignored). ``do_policy`` overrides
+        temperature and target update, after the critic step). ``batch`` is
+        a :class:`~dadac_jax.types.Batch` with window >= ``window`` (extra
+        positions are ignored). ``do_policy`` overrides
         the schedule with a bool; pass an *unbatched* one when vmapping over
         seeds (e.g. from a shared update counter, ``in_axes=(0, 0, 0,
         None)``): a predicate batched by vmap turns the ``lax.cond`` into a

@@ -99,7 +99,8 @@ def action_distribution(mean: jax.Array, log_std: jax.Array) -> distrax.Distribu
     return distrax.Transformed(base, distrax.Block(distrax.Tanh(), ndims=1))
 
 
-def sample_action(mean: jax.Array, log_std: jax.Array, key: jax.Array) -> Tuple[jax.Array, jax.Array]:
+def sample_action(mean: jax.Array, log_std: jax.Array,
+                  key: jax.Array) -> Tuple[jax.Array, jax.Array]:
     """Reparameterised ``a = tanh(mean + std * eps)`` and ``log pi(a)`` ``[...]``.
 
     The log-prob is evaluated at the pre-squash sample (no ``atanh``), so it

@@ -101,14 +101,16 @@ def stored_dtype(dtype) -> np.dtype:
 
 def _check_example(example) -> Transition:
     if not isinstance(example, Transition):
-        raise TypeError(f"the example must be a dadac_jax.types.Transition, got {type(example).__name__}")
+        raise TypeError(f"the example must be a dadac_jax.types.Transition, "
+                        f"got {type(example).__name__}")
     return example
 
 
 def bytes_per_transition(example: Transition) -> int:
     """Bytes one stored transition takes (all fields, stored dtypes)."""
     _check_example(example)
-    return int(sum(int(np.prod(np.shape(x), dtype=np.int64)) * stored_dtype(jnp.result_type(x)).itemsize
+    return int(sum(int(np.prod(np.shape(x), dtype=np.int64))
+                   * stored_dtype(jnp.result_type(x)).itemsize
                    for x in jax.tree.leaves(example)))
 
 
@@ -141,7 +143,8 @@ def make_replay(capacity_per_env: int, num_envs: int, window: int) -> Replay:
     def init(example: Transition) -> ReplayState:
         _check_example(example)
         data = jax.tree.map(
-            lambda x: jnp.zeros((n_envs, cap) + tuple(np.shape(x)), stored_dtype(jnp.result_type(x))),
+            lambda x: jnp.zeros((n_envs, cap) + tuple(np.shape(x)),
+                                stored_dtype(jnp.result_type(x))),
             example)
         return ReplayState(data=data, pos=jnp.zeros((n_envs,), jnp.int32),
                            count=jnp.zeros((n_envs,), jnp.int32))
@@ -156,7 +159,8 @@ def make_replay(capacity_per_env: int, num_envs: int, window: int) -> Replay:
         for x, d in zip(leaves, jax.tree.leaves(state.data)):
             if tuple(x.shape) != (rows,) + tuple(d.shape[2:]):
                 raise ValueError(f"a transition leaf has shape {tuple(x.shape)}, expected "
-                                 f"{(rows,) + tuple(d.shape[2:])} (one step for each of {rows} rows)")
+                                 f"{(rows,) + tuple(d.shape[2:])} "
+                                 f"(one step for each of {rows} rows)")
         idx = jnp.arange(rows)
         data = jax.tree.map(lambda d, x: d.at[idx, state.pos].set(x.astype(d.dtype)),
                             state.data, transitions)

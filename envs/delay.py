@@ -32,9 +32,17 @@
 Every packet arrives within ``max_delay`` steps, so each stream is a ring
 buffer of ``max_delay + 1`` slots indexed by creation step modulo the size;
 "newest arrived" is a masked argmax over it. All per-step work is O(max_delay)
-work on small arrays (no Python loops over time): a slot write is an
-in-place dynamic update, a read one dynamic index (a batched scatter/gather
-under ``vmap``; measured cheaper than one-hot selects over the whole buffer).
+work on small arrays (no Python loops over time): payload rows (observations,
+actions) are written with an in-place dynamic update and read with one
+dynamic index (a batched scatter/gather under ``vmap``, measured cheaper than
+one-hot selects over the whole buffer); the small per-slot metadata (send
+step, arrival step, reward, flags) uses one-hot selects. On an episode reset
+every slot is marked empty (``sent = -1``); payload rows of empty slots are
+never read and are overwritten before they can be, so they are not cleared.
+
+Delays are drawn per env and per packet from the key in the state (inverse
+CDF of one uniform per packet; the key is split every step): identical keys
+give identical runs, vmapped envs with different keys draw independently.
 
 Conventions (``t`` = index of the step being taken, the reset state is "step
 -1"): the initial observation counts as created at step -1 and delivered at
@@ -52,7 +60,7 @@ once ``t >= k - 1`` under a fixed delay ``k``) and ``action_age`` is
   ``terminated``   float32  flag in the delivered packet (agent side)
   ``truncated``    float32  time-limit flag in the delivered packet (agent side)
   ``next_obs``     float32  delivered observation before any auto-reset
-  ``next_true_obs``float32  simulator observation before any auto-reset
+  ``next_true_obs`` float32 simulator observation before any auto-reset
   ``action_history`` float32 [H, action_size] last H actions sent, oldest
                    first (after step t it ends with a_t), only when H > 0
   ``next_action_history`` the same before any auto-reset, only when H > 0

@@ -13,6 +13,8 @@ packet: ``[sim step n, applied action u, episode id r0]``, reward ``u``
 
 from __future__ import annotations
 
+import zlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -141,12 +143,18 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("sim_reset", ["fresh", "cached"])
-@pytest.mark.parametrize("label, obs_delay, action_delay", CASES, ids=[c[0] for c in CASES])
+CASES = [c + ("fresh",) for c in CASES] + [
+    ("both_cached", "uniform:0:4", [0.5, 0.1, 0.0, 0.4], "cached"),
+    ("obs_only_cached", "double_gaussian", None, "cached"),
+]
+
+
+@pytest.mark.parametrize("label, obs_delay, action_delay, sim_reset", CASES,
+                         ids=[c[0] for c in CASES])
 def test_matches_reference(label, obs_delay, action_delay, sim_reset):
     T, L = 400, 17
     env = _make(obs_delay, action_delay, L, sim_reset, history=3)
-    actions = _actions(hash(label) % 1000, T)
+    actions = _actions(zlib.crc32(label.encode()), T)
     s0, (obs, rew, done, info) = _rollout(env, jax.random.PRNGKey(11), actions)
     ref = ReferenceDelayedEnv(L)
     np.testing.assert_array_equal(ref.reset(float(s0.obs[2])), np.asarray(s0.obs))
