@@ -154,9 +154,16 @@ def from_pmf(probs, name: str = "custom") -> DelayDistribution:
     return DelayDistribution(pmf=np.asarray(p, dtype=np.float32), name=name)
 
 
+def _whole(v) -> bool:
+    """True for a non-negative whole number (int, or a float like 3.0)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        return False
+    return bool(np.isfinite(v)) and float(v).is_integer() and v >= 0
+
+
 def fixed(k: int) -> DelayDistribution:
     """A constant delay of ``k`` agent steps; ``fixed(0)`` is the undelayed MDP."""
-    if isinstance(k, bool) or int(k) != k or k < 0:
+    if not _whole(k):
         raise ValueError(f"fixed delay must be a non-negative integer, got {k!r}")
     k = int(k)
     p = np.zeros(k + 1)
@@ -167,7 +174,7 @@ def fixed(k: int) -> DelayDistribution:
 def uniform(lo: int, hi: int) -> DelayDistribution:
     """Uniform over the integer delays ``lo..hi`` inclusive."""
     for v in (lo, hi):
-        if isinstance(v, bool) or int(v) != v or v < 0:
+        if not _whole(v):
             raise ValueError(f"uniform delay bounds must be non-negative integers, got {v!r}")
     lo, hi = int(lo), int(hi)
     if hi < lo:
