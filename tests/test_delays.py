@@ -162,11 +162,11 @@ def test_bad_specs(spec):
     assert spec in str(e.value)
 
 
-@pytest.mark.parametrize("k", [-1, 1.5, True, math.nan])
+@pytest.mark.parametrize("k", [-1, 1.5, True, math.nan, "3"])
 def test_bad_fixed(k):
-    with pytest.raises((ValueError, TypeError)) as e:
+    with pytest.raises(ValueError) as e:
         delays.fixed(k)
-    assert repr(k) in str(e.value) or "nan" in str(e.value).lower()
+    assert repr(k) in str(e.value)
 
 
 def test_bad_uniform():
