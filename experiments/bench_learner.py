@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 ALGOS = ("sac", "sac_vc", "dsac", "dadac")
+_CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 #: XLA CPU options: YNNPACK fusions off (Eigen dots); faster here, see module doc.
 NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
 COMPILERS = (("default", {}), ("no_ynn", NO_YNN))
@@ -91,10 +92,11 @@ class _Timer:
         self.run, self.units = run, units_per_run
         self.total_units = 0.0
         self.total_s = 0.0
+        self.total_cpu_s = 0.0
         self.best = 0.0
 
     def block(self, seconds):
-        units, t0 = 0, time.perf_counter()
+        units, t0, c0 = 0, time.perf_counter(), time.process_time()
         while True:
             self.run()
             units += self.units
@@ -103,7 +105,14 @@ class _Timer:
                 break
         self.total_units += units
         self.total_s += dt
+        self.total_cpu_s += time.process_time() - c0
         self.best = max(self.best, units / dt)
+
+    @property
+    def per_cpu(self):
+        """Rate per CPU-second of this process, times the core count: the rate
+        had it had all cores (an estimate on a machine shared with others)."""
+        return self.total_units / self.total_cpu_s * _CORES if self.total_cpu_s else float("nan")
 
     @property
     def mean(self):
@@ -190,16 +199,20 @@ def bench_variant(algo, args, delay, hidden, counter, matmuls) -> dict:
     finite = bool(all(np.isfinite(float(v)) for v in metrics.values()))
     mm_mean = max(t.mean for t in matmuls.values())
     mm_best = max(t.best for t in matmuls.values())
+    mm_cpu = max(t.per_cpu for t in matmuls.values())
     row = {"algo": algo, "window": learner.window, "gflop_per_update": flops / 1e9,
            "critic_gflop": critic_flops / 1e9, "policy_gflop": policy_flops / 1e9,
            "matmul_gflop_per_s": mm_mean, "best_matmul_gflop_per_s": mm_best,
+           "cpu_normalised_matmul_gflop_per_s": mm_cpu,
            "recompiles_while_timing": recompiles, "metrics_finite": finite}
     for name, t in timers.items():
         kind, cname = name.split("/")
         f = flops if kind == "update" else info[cname]["cycle_gflop_per_update"] * 1e9
         row[name] = {"updates_per_s": t.mean, "gflop_per_s": t.mean * f / 1e9,
                      "ratio": t.mean * f / 1e9 / mm_mean,
-                     "best_updates_per_s": t.best, "best_ratio": t.best * f / 1e9 / mm_best}
+                     "best_updates_per_s": t.best, "best_ratio": t.best * f / 1e9 / mm_best,
+                     "cpu_normalised_updates_per_s": t.per_cpu,
+                     "cpu_normalised_ratio": t.per_cpu * f / 1e9 / mm_cpu}
     row["compile_s"] = {c: info[c]["update_compile_s"] for c, _ in COMPILERS}
     return row
 
@@ -233,6 +246,13 @@ def main(args) -> dict:
         print(f"{r['algo']:7s} {r['window']:2d} {r['gflop_per_update']:9.2f} {cells} "
               f"{r['matmul_gflop_per_s']:5.0f} [{r['best_matmul_gflop_per_s']:5.0f}] "
               f"{r['recompiles_while_timing']:10d}")
+    print(f"CPU-time normalised (rate per CPU-second of this process x {_CORES} cores: "
+          "an estimate of the unshared rate): updates/s and ratio")
+    print(f"{'algo':7s} " + " ".join(f"{m:>15s}" for m in modes) + f" {'matmul':>7s}")
+    for r in rows:
+        print(f"{r['algo']:7s} " + " ".join(
+            f"{r[m]['cpu_normalised_updates_per_s']:9.1f} {100 * r[m]['cpu_normalised_ratio']:3.0f}%"
+            for m in modes) + f" {r['cpu_normalised_matmul_gflop_per_s']:7.0f}")
     try:
         print("load average at the end: %.1f %.1f %.1f" % os.getloadavg())
     except OSError:
