@@ -123,32 +123,28 @@ def main(args) -> dict:
             print(f"| {algo} | {cold['first_update_s']:.1f} | {warm['first_update_s']:.1f} | "
                   f"{warm['steps_per_s_per_seed']:.1f} |", flush=True)
 
-    if "seeds" in sections:
-        counts = [int(s) for s in args.seeds.split(",")]
-        print(f"\n## seeds in one program (aggregate env steps/s)\n")
-        print("| algo | " + " | ".join(f"{s} seed(s)" for s in counts) + f" | {counts[-1]} vs 1 |")
+    def scaling_table(name, title, counts, unit, measure):
+        """One row per algo: aggregate env steps/s at each count, last vs first."""
+        print(f"\n## {title}\n")
+        print("| algo | " + " | ".join(f"{c} {unit}" for c in counts) + f" | {counts[-1]} vs {counts[0]} |")
         print("|---|" + "---|" * (len(counts) + 1))
         for algo in algos:
-            row = {}
-            for s in counts:
-                row[s] = _run(dict(base, algo=algo, seeds=s, num_envs=args.num_envs, cache_dir=warm_cache))
-            results["seeds"][algo] = row
-            agg = [row[s]["aggregate_steps_per_s"] for s in counts]
+            row = {c: measure(algo, c) for c in counts}
+            results[name][algo] = row
+            agg = [row[c]["aggregate_steps_per_s"] for c in counts]
             print(f"| {algo} | " + " | ".join(f"{a:.1f}" for a in agg) + f" | {agg[-1] / agg[0]:.2f}x |",
                   flush=True)
 
+    if "seeds" in sections:
+        scaling_table("seeds", "seeds in one program (aggregate env steps/s)",
+                      [int(s) for s in args.seeds.split(",")], "seed(s)",
+                      lambda algo, s: _run(dict(base, algo=algo, seeds=s, num_envs=args.num_envs,
+                                                cache_dir=warm_cache)))
     if "devices" in sections:
         counts = [int(d) for d in args.devices.split(",")]
         n = max(args.num_envs, max(counts))
-        print(f"\n## host devices ({n} envs, sharded over devices; env steps/s)\n")
-        print("| algo | " + " | ".join(f"{d} device(s)" for d in counts) + f" | {counts[-1]} vs {counts[0]} |")
-        print("|---|" + "---|" * (len(counts) + 1))
-        for algo in algos:
-            row = {}
-            for d in counts:
-                row[d] = _run(dict(base, algo=algo, seeds=1, num_envs=n, cache_dir=warm_cache), devices=d)
-            results["devices"][algo] = row
-            sps = [row[d]["aggregate_steps_per_s"] for d in counts]
-            print(f"| {algo} | " + " | ".join(f"{x:.1f}" for x in sps) + f" | {sps[-1] / sps[0]:.2f}x |",
-                  flush=True)
+        scaling_table("devices", f"host devices ({n} envs, sharded over devices; env steps/s)",
+                      counts, "device(s)",
+                      lambda algo, d: _run(dict(base, algo=algo, seeds=1, num_envs=n,
+                                                cache_dir=warm_cache), devices=d))
     return results
