@@ -253,7 +253,9 @@ class Learner(NamedTuple):
       update_cycle: ``update_cycle(state, batches, key) -> (state, metrics)``:
         ``policy_delay`` calls of ``update`` in one (``batches`` stacked
         ``[policy_delay, B, W, ...]``), with the target networks batched over
-        the whole cycle; the same maths, faster when matmuls are small.
+        the whole cycle; the same maths. On the 2-core CPU it measured a few
+        per cent faster for sac/dsac (window 1) and slower for K = 10
+        windows (bigger target matmuls, no gain): use ``update`` there.
       critic_step: ``critic_step(state, batch, key) -> (state, metrics)``,
         the critic half of ``update`` (no step increment; for benchmarks and
         custom schedules).
@@ -360,6 +362,10 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
     else:
         pmf_np = np.ones((1,), np.float32)
     window = int(pmf_np.shape[0])
+    support = np.nonzero(pmf_np > 0)[0]  # static: offsets that can carry weight
+    full_support = len(support) == window
+    if support[-1] - support[0] + 1 == len(support):  # contiguous: slices, not gathers
+        support = slice(int(support[0]), int(support[-1]) + 1)
     distributional = config.distributional
     mode = config.discount_mode
     policy_delay = config.policy_delay
@@ -427,13 +433,25 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         used = weights > 0  # [B, W]
         next_input = _zero_where_not(used, policy_input(
             batch.next_obs, _extras_at(batch.extras, None, nxt=True)))
+        next_obs = _zero_where_not(used, batch.next_obs)
+        # Offsets with p_k = 0 never enter a target (offset 0 for the paper's
+        # delays): the target networks run on the support only.
+        on_support = lambda x: x if full_support else x[:, support]  # noqa: E731
         return dict(
             weights=weights, valid=valid,
             reward=_zero_where_not(used, batch.reward),
-            next_obs=_zero_where_not(used, batch.next_obs),
-            next_input=next_input,
-            noise=jax.random.normal(k_next, batch.reward.shape + (action_size,)),
+            next_obs=on_support(next_obs),
+            next_input=on_support(next_input),
+            # drawn for the whole window, so skipping offsets changes no number
+            noise=on_support(jax.random.normal(k_next, batch.reward.shape + (action_size,))),
         )
+
+    def _to_window(x):
+        """``[B, S, ...]`` values on the support -> ``[B, W, ...]`` (0 elsewhere)."""
+        if full_support:
+            return x
+        out = jnp.zeros((x.shape[0], window) + x.shape[2:], x.dtype)
+        return out.at[:, support].set(x)
 
     def _target_values(state: LearnerState, next_input, next_obs, noise):
         """Step 2: ``a'_k ~ pi(.|s'_k)`` and the target twin critic at every offset.
@@ -458,6 +476,8 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         """Steps 3-4: targets y_k (and z_k), then one critic step."""
         hp = state.hparams
         weights, valid, reward = prep["weights"], prep["valid"], prep["reward"]
+        t_mean, ent = _to_window(t_mean), _to_window(ent)
+        t_std = None if t_std is None else _to_window(t_std)
         # 3. Mean targets y_k (min over twin target means) and sampled z_k.
         y = jax.vmap(targets.offset_targets, in_axes=(0, 0, 0, None, None))(
             reward, jnp.min(t_mean, axis=-1) - ent, batch.terminated, hp.gamma, mode)

@@ -260,6 +260,29 @@ def test_unused_positions_never_reach_the_update(algo):
     assert float(m_nan["valid_fraction"]) == (B - 1) / B
 
 
+@pytest.mark.parametrize("pmf, near", [
+    ([0.0, 0.5, 0.5], [1e-9, 0.5, 0.5 - 1e-9]),   # contiguous support 1..K (sliced)
+    ([0.5, 0.0, 0.5], [0.5, 1e-9, 0.5 - 1e-9]),   # a hole in the support (gathered)
+])
+def test_zero_probability_offsets_are_skipped_exactly(pmf, near):
+    """Target networks run on the PMF's support only; same result as keeping them.
+
+    (No episode ends in the batch: with an end, a near-zero offset could be
+    the only valid one and would then get all the weight.)"""
+    batch = random_batch(jax.random.key(1), 3)
+    batch = batch._replace(terminated=jnp.zeros_like(batch.terminated),
+                           truncated=jnp.zeros_like(batch.truncated))
+    out = []
+    for p in (pmf, near):
+        learner = make("dadac", delay=delays.from_pmf(p))
+        state = learner.init(jax.random.key(0))
+        s, m = jax.jit(learner.critic_step)(state, batch, jax.random.key(2))
+        m.pop("mean_valid_offsets")  # counts offsets with p_k > 0: 2 vs 3
+        out.append((s, m))
+    for a, b in zip(jax.tree.leaves(out[0]), jax.tree.leaves(out[1])):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
 def test_longer_batch_window_is_trimmed_and_short_is_refused():
     sac = make("sac")  # a sac learner takes a DADAC replay's windows
     state = sac.init(jax.random.key(0))
