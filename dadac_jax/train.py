@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import time
 from typing import Any, Callable, NamedTuple, Optional
 
 import jax
@@ -199,7 +200,6 @@ class ChunkMetrics(NamedTuple):
 class Components(NamedTuple):
     config: TrainConfig
     env: Any
-    eval_env: Any
     learner: Any
     replay: Any
     example_transition: Any
@@ -208,12 +208,11 @@ class Components(NamedTuple):
 def build(config: TrainConfig, env=None) -> Components:
     """Builds the env, learner and replay a config describes."""
     env = env if env is not None else config.make_env()
-    eval_env = env
     learner = learner_lib.make_learner(config.learner, env.observation_size, env.action_size,
                                        env.total_delay)
     replay = replay_lib.make_replay(config.replay_per_env, config.num_envs, learner.window)
     example = example_transition(learner, env)
-    return Components(config, env, eval_env, learner, replay, example)
+    return Components(config, env, learner, replay, example)
 
 
 def transition_from_step(learner, state, action, next_state) -> Transition:
@@ -470,13 +469,6 @@ def check_memory(c: Components, fraction: float = 0.7) -> None:
             f"{have / 2**30:.1f} GiB ({fraction:.0%} usable): lower --replay-size, --seeds or --steps")
 
 
-class Policy(NamedTuple):
-    """What :func:`train` returns for acting: ``act(params, obs, key)``."""
-
-    act: Callable
-    policy_input: Callable
-
-
 def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = None,
           resume: bool = False, progress: bool = True, devices=None, log_fn=None):
     """Trains and returns ``(make_policy, params, metrics)``.
@@ -555,7 +547,6 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
     last_eval = next((r["return_mean"] for r in reversed(rows) if r["kind"] == "eval"), None)
     bar = Progress(config.total_steps, initial=step, enabled=progress,
                    desc=f"{config.learner.algo} {config.env}")
-    import time
     try:
         while step < config.total_steps:
             t0 = time.perf_counter()
