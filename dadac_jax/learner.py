@@ -41,11 +41,22 @@ float32 scalars: replace them for a sweep, or ``vmap`` ``init`` over
 different :class:`Hyperparams`. Shapes (network sizes, window) and modes are
 static fields of :class:`LearnerConfig`.
 
-Hooks for the baselines (not implemented here): ``replay_fields`` names the
-env ``info`` fields the replay must store as ``Batch.extras``; the actor's
-input is ``policy_input(obs, info)`` (default: ``obs``) where ``info`` is the
-dict of extras of the same transition (for ``next_obs`` the learner passes
-the extras stored as ``"next_<name>"`` under ``<name>``, when present).
+The baselines (DESIGN.md section 5, :mod:`dadac_jax.baselines`) run the same
+code with expected-value critics and a one-step target, on the *critic view*
+of the batch their module defines:
+
+| algo            | actor input                 | critic state               | window |
+|-----------------|-----------------------------|----------------------------|--------|
+| "state_aug_mlp" | obs + last K actions sent   | true (undelayed) obs       | 1      |
+| "bpql"          | obs + last d actions sent   | obs delivered d steps later | d + 1 |
+
+Their inputs come from the env's ``info`` through replay: ``replay_fields``
+names the fields the replay must store as ``Batch.extras`` and
+``action_history`` how many past actions the env must keep in ``info``.
+For the other algorithms these are hooks: the actor's input is
+``policy_input(obs, info)`` (default: ``obs``) where ``info`` is the dict of
+extras of the same transition (for ``next_obs`` the learner passes the
+extras stored as ``"next_<name>"`` under ``<name>``, when present).
 """
 
 from __future__ import annotations
@@ -59,6 +70,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from dadac_jax import baselines
 from dadac_jax import delays as delays_lib
 from dadac_jax import losses
 from dadac_jax import targets
@@ -78,10 +90,12 @@ __all__ = [
     "default_policy_input",
 ]
 
-#: Valid ``LearnerConfig.algo`` values.
-ALGOS = ("dadac", "dsac", "sac_vc", "sac")
-_DISTRIBUTIONAL = {"dadac": True, "dsac": True, "sac_vc": False, "sac": False}
-_VALUE_CORRECTION = {"dadac": True, "dsac": False, "sac_vc": True, "sac": False}
+#: Valid ``LearnerConfig.algo`` values: DADAC, its ablations, the baselines.
+ALGOS = ("dadac", "dsac", "sac_vc", "sac") + baselines.BASELINES
+_DISTRIBUTIONAL = {"dadac": True, "dsac": True, "sac_vc": False, "sac": False,
+                   "state_aug_mlp": False, "bpql": False}
+_VALUE_CORRECTION = {"dadac": True, "dsac": False, "sac_vc": True, "sac": False,
+                     "state_aug_mlp": False, "bpql": False}
 
 
 class Hyperparams(NamedTuple):
@@ -107,7 +121,9 @@ class LearnerConfig:
     Static (fix shapes and code paths): ``algo``, ``hidden_sizes``,
     ``activation``, ``batch_size`` (for the caller's sampler; the update
     accepts any batch size), ``policy_delay``, ``discount_mode``,
-    ``dsac_eps``, ``clip_scale``, ``min_std``, ``adam_eps``.
+    ``dsac_eps``, ``clip_scale``, ``min_std``, ``adam_eps``, ``bpql_delay``
+    (BPQL's assumed constant delay; None: the rounded mean of the total
+    delay).
     Traced (copied into ``LearnerState.hparams`` by ``init``): ``critic_lr``,
     ``actor_lr``, ``alpha_lr``, ``gamma``, ``tau``, ``tau_b``,
     ``target_entropy`` (None: ``-action_size``). ``init_alpha`` sets the
@@ -132,6 +148,7 @@ class LearnerConfig:
     clip_scale: float = 3.0
     min_std: float = 1e-3
     adam_eps: float = 1e-8
+    bpql_delay: Optional[int] = None
 
     def __post_init__(self):
         if self.algo not in ALGOS:
@@ -165,6 +182,16 @@ class LearnerConfig:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
         targets.check_discount_mode(self.discount_mode)
+        if self.bpql_delay is not None and (
+                isinstance(self.bpql_delay, bool) or not isinstance(self.bpql_delay, (int, np.integer))
+                or self.bpql_delay < 0):
+            raise ValueError(f"bpql_delay must be None or a non-negative int, got {self.bpql_delay!r}")
+
+    def action_history(self, delay: delays_lib.DelayLike) -> int:
+        """How many past actions the actor's input holds for the total ``delay``
+        (``K`` for state_aug_mlp, BPQL's ``d``, else 0): the env's ``action_history``."""
+        delay = delays_lib.resolve(delay)
+        return baselines.history_length(self.algo, delay.max_delay, delay.mean, self.bpql_delay)
 
     @property
     def distributional(self) -> bool:
@@ -267,12 +294,16 @@ class Learner(NamedTuple):
         ``policy_input_size``); ``deterministic`` may be a Python or traced
         bool.
       config: the :class:`LearnerConfig`.
-      window: ``K + 1`` for value-correction variants, 1 for sac/dsac; the
+      window: ``K + 1`` for value-correction variants, ``d + 1`` for bpql, 1
+        for sac/dsac/state_aug_mlp; the
         replay must sample windows at least this long.
-      pmf: float32 numpy ``[window]``, the PMF used in the target.
+      pmf: float32 numpy, the PMF used in the target (length ``window`` but
+        for the baselines, whose one-step target has length 1).
       delay: the total-delay distribution given.
       obs_size, action_size, policy_input_size: ints.
       replay_fields: info fields the replay must store (default none).
+      action_history: past actions the env must keep in ``info``
+        (``envs.make(..., action_history=...)``; 0 unless a baseline).
       policy_input: ``policy_input(obs, info) -> actor input``.
       actor, critic: the flax modules.
     """
@@ -292,6 +323,7 @@ class Learner(NamedTuple):
     action_size: int
     policy_input_size: int
     replay_fields: Tuple[str, ...]
+    action_history: int
     policy_input: Callable
     actor: Any
     critic: Any
@@ -348,22 +380,32 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         raise TypeError(f"config must be a LearnerConfig, got {type(config).__name__}")
     obs_size = _positive_int("obs_size", obs_size)
     action_size = _positive_int("action_size", action_size)
-    policy_input_size = obs_size if policy_input_size is None else _positive_int(
+    delay = delays_lib.resolve(delay)
+    algo = config.algo
+    history = config.action_history(delay)
+    if algo in baselines.BASELINES:  # augmented actor input, fields for the critic's view
+        default_input, default_size = baselines.augment, obs_size + history * action_size
+        replay_fields = tuple(replay_fields) + baselines.replay_fields(algo, history)
+    else:
+        default_input, default_size = default_policy_input, obs_size
+    policy_input_size = default_size if policy_input_size is None else _positive_int(
         "policy_input_size", policy_input_size)
-    policy_input = default_policy_input if policy_input is None else policy_input
-    replay_fields = tuple(replay_fields)
+    policy_input = default_input if policy_input is None else policy_input
+    replay_fields = tuple(dict.fromkeys(replay_fields))
     for f in replay_fields:
         if not isinstance(f, str) or not f:
             raise ValueError(f"replay_fields must be non-empty strings, got {f!r}")
-    delay = delays_lib.resolve(delay)
 
     if config.value_correction:
         pmf_np = np.asarray(delay.pmf, np.float32)
     else:
         pmf_np = np.ones((1,), np.float32)
-    window = int(pmf_np.shape[0])
+    # The replay window; the targets run on the critic's view of it, whose
+    # window is len(pmf_np) (the baselines view one step of a longer window).
+    target_window = int(pmf_np.shape[0])
+    window = history + 1 if algo == "bpql" else target_window
     support = np.nonzero(pmf_np > 0)[0]  # static: offsets that can carry weight
-    full_support = len(support) == window
+    full_support = len(support) == target_window
     if support[-1] - support[0] + 1 == len(support):  # contiguous: slices, not gathers
         support = slice(int(support[0]), int(support[-1]) + 1)
     distributional = config.distributional
@@ -402,7 +444,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         w = batch.reward.shape[1]
         if w < window:
             raise ValueError(f"batch window {w} is shorter than the learner's window {window} "
-                             f"(K + 1 for delay {delay.name!r}); sample longer windows")
+                             f"({algo} with delay {delay.name!r}); sample longer windows")
         if batch.obs.shape[-1] != obs_size or batch.action.shape[-1] != action_size:
             raise ValueError(f"batch obs/action sizes {batch.obs.shape[-1]}/"
                              f"{batch.action.shape[-1]} do not match the learner's "
@@ -410,6 +452,18 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         if w == window:
             return batch
         return jax.tree.map(lambda x: x[:, :window], batch)
+
+    def view(batch: Batch) -> baselines.CriticView:
+        """The critic's window and the actor's inputs for one (checked) batch."""
+        if algo == "state_aug_mlp":
+            return baselines.state_aug_view(batch)
+        if algo == "bpql":
+            return baselines.bpql_view(batch, history)
+        return baselines.CriticView(
+            critic=batch,
+            actor_input=policy_input(batch.obs[:, 0], _extras_at(batch.extras, 0, nxt=False)),
+            next_actor_input=policy_input(batch.next_obs,
+                                          _extras_at(batch.extras, None, nxt=True)))
 
     def _soft_next(actor_params, critic_params, alpha, next_input, next_obs, noise):
         """Target twin critic at ``a' ~ pi(.|s')`` (any leading axes ``[...]``).
@@ -421,8 +475,9 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         out = critic.apply(critic_params, next_obs, a_next)
         return out.mean, out.std, alpha * log_prob
 
-    def _prepare(state: LearnerState, batch: Batch, k_next: jax.Array) -> dict:
+    def _prepare(state: LearnerState, v: baselines.CriticView, k_next: jax.Array) -> dict:
         """Step 1: offset weights, and the target networks' inputs for one batch."""
+        batch = v.critic
         pmf = jnp.asarray(pmf_np)
         weights, valid = jax.vmap(
             lambda te, tr, m: targets.offset_weights(pmf, te, tr, in_buffer=m)
@@ -431,8 +486,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         # buffer, the next episode): zero them so not even a NaN reaches a
         # gradient (a masked-out NaN still poisons backprop through a net).
         used = weights > 0  # [B, W]
-        next_input = _zero_where_not(used, policy_input(
-            batch.next_obs, _extras_at(batch.extras, None, nxt=True)))
+        next_input = _zero_where_not(used, v.next_actor_input)
         next_obs = _zero_where_not(used, batch.next_obs)
         # Offsets with p_k = 0 never enter a target (offset 0 for the paper's
         # delays): the target networks run on the support only.
@@ -450,7 +504,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         """``[B, S, ...]`` values on the support -> ``[B, W, ...]`` (0 elsewhere)."""
         if full_support:
             return x
-        out = jnp.zeros((x.shape[0], window) + x.shape[2:], x.dtype)
+        out = jnp.zeros((x.shape[0], target_window) + x.shape[2:], x.dtype)
         return out.at[:, support].set(x)
 
     def _target_values(state: LearnerState, next_input, next_obs, noise):
@@ -539,23 +593,22 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
 
     def critic_step(state: LearnerState, batch: Batch, key: jax.Array):
         """Steps 1-4: one critic update (and the running b, omega); no step increment."""
-        batch = _check_batch(batch)
+        v = view(_check_batch(batch))
         k_next, k_z = jax.random.split(key)
-        prep = _prepare(state, batch, k_next)
+        prep = _prepare(state, v, k_next)
         t_mean, t_std, ent = _target_values(state, prep["next_input"], prep["next_obs"],
                                             prep["noise"])
-        return _critic_update(state, batch, prep, t_mean, t_std, ent, k_z)
+        return _critic_update(state, v.critic, prep, t_mean, t_std, ent, k_z)
 
     def policy_step(state: LearnerState, batch: Batch, key: jax.Array):
         """Step 5: actor and temperature updates on obs_t, Polyak target update."""
-        batch = _check_batch(batch)
+        v = view(_check_batch(batch))
         hp = state.hparams
         params = state.params
         alpha = jnp.exp(params.log_alpha)
-        mask0 = batch.mask[:, 0]
-        obs0 = _zero_where_not(mask0, batch.obs[:, 0])
-        actor_input = _zero_where_not(mask0, policy_input(
-            batch.obs[:, 0], _extras_at(batch.extras, 0, nxt=False)))
+        mask0 = v.critic.mask[:, 0]
+        obs0 = _zero_where_not(mask0, v.critic.obs[:, 0])
+        actor_input = _zero_where_not(mask0, v.actor_input)
         critic_params = jax.lax.stop_gradient(params.critic)
 
         def actor_loss_fn(actor_params):
@@ -614,7 +667,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         if lead != policy_delay:
             raise ValueError(f"update_cycle takes {policy_delay} stacked batches "
                              f"(policy_delay), got {lead}")
-        subs = [_check_batch(jax.tree.map(lambda x: x[i], batches)) for i in range(lead)]
+        subs = [view(_check_batch(jax.tree.map(lambda x: x[i], batches))) for i in range(lead)]
         keys = jax.random.split(key, lead)
         k_critic, k_policy = zip(*(jax.random.split(k) for k in keys))
         k_next, k_z = zip(*(jax.random.split(k) for k in k_critic))
@@ -624,10 +677,10 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
                                             stack("noise"))
         out = []
         for i in range(lead):
-            state, metrics = _critic_update(state, subs[i], preps[i], t_mean[i],
+            state, metrics = _critic_update(state, subs[i].critic, preps[i], t_mean[i],
                                             None if t_std is None else t_std[i], ent[i], k_z[i])
             if i == lead - 1:
-                state = policy_step(state, subs[i], k_policy[i])
+                state = policy_step(state, jax.tree.map(lambda x: x[i], batches), k_policy[i])
             state, metrics = _finish(state, metrics)
             out.append(metrics)
         return state, jax.tree.map(lambda *m: jnp.stack(m), *out)
@@ -650,4 +703,5 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
                    policy_step=policy_step, config=config, window=window,
                    pmf=pmf_np, delay=delay, obs_size=obs_size, action_size=action_size,
                    policy_input_size=policy_input_size, replay_fields=replay_fields,
+                   action_history=history,
                    policy_input=policy_input, actor=actor, critic=critic)

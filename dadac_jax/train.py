@@ -158,9 +158,10 @@ class TrainConfig:
         return max(1, min(self.replay_size, self.total_steps) // self.num_envs)
 
     def make_env(self):
+        kwargs = dict(self.env_kwargs)
+        kwargs.setdefault("action_history", self.learner.action_history(self.total_delay()))
         return envs_lib.make(self.env, obs_delay=self.obs_delay, action_delay=self.action_delay,
-                             episode_length=self.episode_length,
-                             **dict(self.env_kwargs))
+                             episode_length=self.episode_length, **kwargs)
 
     def total_delay(self) -> delays_lib.DelayDistribution:
         return delays_lib.convolve(delays_lib.resolve(self.obs_delay), delays_lib.resolve(self.action_delay))
@@ -210,6 +211,11 @@ def build(config: TrainConfig, env=None) -> Components:
     env = env if env is not None else config.make_env()
     learner = learner_lib.make_learner(config.learner, env.observation_size, env.action_size,
                                        env.total_delay)
+    have = getattr(env, "action_history", 0)
+    if learner.action_history and have != learner.action_history:
+        raise ValueError(f"{config.learner.algo} acts on the last {learner.action_history} actions "
+                         f"sent but the env keeps {have} (envs.make(..., action_history="
+                         f"{learner.action_history}))")
     replay = replay_lib.make_replay(config.replay_per_env, config.num_envs, learner.window)
     example = example_transition(learner, env)
     return Components(config, env, learner, replay, example)
@@ -220,12 +226,15 @@ def transition_from_step(learner, state, action, next_state) -> Transition:
 
     ``obs`` is the delayed observation acted on, ``next_obs`` the one
     delivered after the step *before* any auto-reset. A learner's extra
-    field ``X`` is read from ``state.info[X]`` (its value when acting) and
-    ``next_X`` from ``next_state.info["next_X"]`` (pre-reset).
+    field ``X`` is read from ``state.info[X]`` (its value when acting), but
+    ``next_X`` and the keys that describe the step itself
+    (``envs.delay.STEP_INFO_KEYS``: ``env_reward``, ...) from
+    ``next_state.info`` (pre-reset).
     """
     extras = {}
     for name in learner.replay_fields:
-        src = next_state.info if name.startswith("next_") else state.info
+        after = name.startswith("next_") or name in envs_lib.STEP_INFO_KEYS
+        src = next_state.info if after else state.info
         extras[name] = src[name]
     return Transition(obs=state.obs, action=action, reward=next_state.reward,
                       next_obs=next_state.info["next_obs"],
@@ -306,15 +315,23 @@ def _make_train(c: Components):
         ep_length = jnp.where(done, 0, ep_length)
         return (next_state, replay_state, ep_return, ep_length, stats)
 
-    def do_updates(learner_state, replay_state, key):
-        def one(ls, k):
+    policy_delay = config.learner.policy_delay
+
+    def do_updates(learner_state, replay_state, key, updates):
+        """``updates_per_iter`` updates; ``updates`` (shared by all seeds, so
+        unbatched under the seeds vmap) schedules the policy half, keeping
+        its ``lax.cond`` a real branch (equal to ``learner_state.step``)."""
+        def one(ls, xs):
+            k, i = xs
             k_sample, k_update = jax.random.split(k)
-            ls, metrics = learner.update(ls, sample(replay_state, k_sample), k_update)
+            do_policy = (updates + i) % policy_delay == policy_delay - 1
+            ls, metrics = learner.update(ls, sample(replay_state, k_sample), k_update, do_policy)
             return ls, metrics
-        ls, metrics = jax.lax.scan(one, learner_state, jax.random.split(key, updates_per_iter))
+        xs = (jax.random.split(key, updates_per_iter), jnp.arange(updates_per_iter, dtype=jnp.int32))
+        ls, metrics = jax.lax.scan(one, learner_state, xs)
         return ls, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
-    def iteration_one(seed_state, learning):
+    def iteration_one(seed_state, learning, updates):
         learner_state, replay_state, env_state, key, ep_return, ep_length, stats, msum = seed_state
         key, k_env, k_upd = jax.random.split(key, 3)
         carry = (env_state, replay_state, ep_return, ep_length, stats)
@@ -322,10 +339,10 @@ def _make_train(c: Components):
         carry, _ = jax.lax.scan(lambda cr, k: (env_step(cr, k, params, learning), None),
                                 carry, jax.random.split(k_env, env_repeats))
         env_state, replay_state, ep_return, ep_length, stats = carry
-        metrics_shape = jax.eval_shape(do_updates, learner_state, replay_state, k_upd)[1]
+        metrics_shape = jax.eval_shape(do_updates, learner_state, replay_state, k_upd, updates)[1]
         learner_state, metrics = jax.lax.cond(
             learning,
-            lambda: do_updates(learner_state, replay_state, k_upd),
+            lambda: do_updates(learner_state, replay_state, k_upd, updates),
             lambda: (learner_state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), metrics_shape)))
         msum = jax.tree.map(lambda a, m: a + jnp.where(learning, m, 0.0), msum, metrics)
         return (learner_state, replay_state, env_state, key, ep_return, ep_length, stats, msum)
@@ -335,7 +352,7 @@ def _make_train(c: Components):
         stats0 = (jnp.zeros((s,), jnp.int32), jnp.zeros((s,), jnp.float32), jnp.zeros((s,), jnp.int32))
         one_ls = jax.tree.map(lambda x: x[0], state.learner)
         one_rs = jax.tree.map(lambda x: x[0], state.replay)
-        mshape = jax.eval_shape(do_updates, one_ls, one_rs, jax.random.PRNGKey(0))[1]
+        mshape = jax.eval_shape(do_updates, one_ls, one_rs, jax.random.PRNGKey(0), state.updates)[1]
         msum0 = jax.tree.map(lambda m: jnp.zeros((s,) + m.shape, jnp.float32), mshape)
         per_seed = (state.learner, state.replay, state.env, state.key, state.ep_return,
                     state.ep_length, stats0, msum0)
@@ -343,7 +360,7 @@ def _make_train(c: Components):
         def body(carry, _):
             per_seed, step, updates = carry
             learning = step >= config.warmup_steps
-            per_seed = jax.vmap(iteration_one, in_axes=(0, None))(per_seed, learning)
+            per_seed = jax.vmap(iteration_one, in_axes=(0, None, None))(per_seed, learning, updates)
             step = step + config.steps_per_iter
             updates = updates + jnp.where(learning, updates_per_iter, 0)
             return (per_seed, step, updates), learning

@@ -2,13 +2,14 @@
 
 Registered names (:func:`names`): the Brax MJX tasks ``humanoid``, ``ant``,
 ``halfcheetah``, ``hopper``, ``walker2d``, ``reacher`` (``brax.envs``,
-``backend='mjx'``) and ``pendulum`` (pure JAX, Gymnasium Pendulum-v1, see
-:mod:`envs.pendulum`). Each simulator is wrapped in Brax's ``EpisodeWrapper``
+``backend='mjx'``), ``pendulum`` (pure JAX, Gymnasium Pendulum-v1, see
+:mod:`envs.pendulum`) and ``point`` (pure JAX, a 1-D reach task for tests and
+quick comparisons, :mod:`envs.point`). Each simulator is wrapped in Brax's ``EpisodeWrapper``
 for its time limit (truncation), then in :class:`envs.delay.DelayWrapper`.
 
 Defaults: ``episode_length=None`` means the env's own default (1000 for the
-Brax tasks, 200 for pendulum). ``sim_reset=None`` means ``"fresh"`` for
-pendulum (a new random initial state each episode, cheap) and ``"cached"`` for
+Brax tasks, 200 for pendulum, 25 for point). ``sim_reset=None`` means ``"fresh"`` for
+the pure-JAX envs (a new random initial state each episode, cheap) and ``"cached"`` for
 the MJX tasks (Brax's approach: each env restores the initial state of its
 last explicit ``reset``; recomputing an MJX reset every step under ``vmap``
 would cost about as much as the step itself).
@@ -18,11 +19,12 @@ from __future__ import annotations
 
 from typing import Callable, Dict, Optional
 
-from envs.delay import SIM_RESET_MODES, DelayState, DelayWrapper, canonicalize
+from envs.delay import SIM_RESET_MODES, STEP_INFO_KEYS, DelayState, DelayWrapper, canonicalize
 from envs.pendulum import Pendulum
+from envs.point import PointReach
 
-__all__ = ["make", "make_simulator", "names", "DelayWrapper", "DelayState", "Pendulum",
-           "canonicalize", "BRAX_ENVS", "DEFAULT_EPISODE_LENGTH"]
+__all__ = ["make", "make_simulator", "names", "DelayWrapper", "DelayState", "Pendulum", "PointReach",
+           "canonicalize", "STEP_INFO_KEYS", "BRAX_ENVS", "DEFAULT_EPISODE_LENGTH"]
 
 #: Registered name -> the name in ``brax.envs``.
 BRAX_ENVS: Dict[str, str] = {
@@ -38,8 +40,11 @@ BRAX_ENVS: Dict[str, str] = {
 DEFAULT_EPISODE_LENGTH = 1000
 
 
-def _pendulum(**kwargs):
-    return Pendulum(**kwargs), Pendulum.episode_length, "fresh"
+def _pure_jax(cls) -> Callable:
+    def build(**kwargs):
+        return cls(**kwargs), cls.episode_length, "fresh"
+
+    return build
 
 
 def _brax(name: str) -> Callable:
@@ -52,7 +57,8 @@ def _brax(name: str) -> Callable:
     return build
 
 
-_REGISTRY: Dict[str, Callable] = {"pendulum": _pendulum, **{n: _brax(n) for n in BRAX_ENVS}}
+_REGISTRY: Dict[str, Callable] = {"pendulum": _pure_jax(Pendulum), "point": _pure_jax(PointReach),
+                                  **{n: _brax(n) for n in BRAX_ENVS}}
 
 
 def names() -> list[str]:
@@ -107,12 +113,12 @@ def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[
         ``"double_gaussian"``, ``"uniform"``, ``"fixed:3"``, ``"uniform:1:4"``),
         a PMF list (index = delay) or a ``DelayDistribution``.
       episode_length: the time limit in env steps; None = the env's default
-        (1000 for Brax tasks, 200 for pendulum).
+        (1000 for Brax tasks, 200 for pendulum, 25 for point).
       action_history: H >= 0, puts the last H actions sent in
         ``info['action_history']``.
       auto_reset: Brax-style reset in the step where the agent's episode ends.
       sim_reset: ``"fresh"`` or ``"cached"``; None = the env's default
-        (pendulum ``"fresh"``, MJX tasks ``"cached"``).
+        (pure-JAX envs ``"fresh"``, MJX tasks ``"cached"``).
       record_delays: put the per-step delay draws in ``info`` (for tests).
       **kwargs: passed to the env constructor.
     """

@@ -57,6 +57,10 @@ once ``t >= k - 1`` under a fixed delay ``k``) and ``action_age`` is
   ``action_age``   int32    steps since the applied action was sent
   ``true_obs``     float32  [obs_size] observation of the current simulator state
   ``env_reward``   float32  the simulator's reward this step (0 while frozen)
+  ``env_terminated``, ``env_truncated`` float32  the simulator's own flags after
+                   this step (undelayed; they stay 1 while it is frozen)
+  ``env_stepped``  float32  1 when physics advanced this step, 0 while frozen
+                   (and at reset): the undelayed transition is a real one
   ``terminated``   float32  flag in the delivered packet (agent side)
   ``truncated``    float32  time-limit flag in the delivered packet (agent side)
   ``next_obs``     float32  delivered observation before any auto-reset
@@ -70,7 +74,7 @@ once ``t >= k - 1`` under a fixed delay ``k``) and ``action_age`` is
 With auto-reset, ``obs``, ``obs_age``, ``action_age``, ``true_obs`` and
 ``action_history`` describe the state after the reset (the new episode's
 first observation, ages 0, zero history); ``reward``, ``done``,
-``env_reward``, ``terminated``, ``truncated`` and the ``next_*`` keys describe
+``env_reward``, the ``env_*`` flags, ``terminated``, ``truncated`` and the ``next_*`` keys describe
 the transition that just ended. When ``done`` is 0 the ``next_*`` keys equal
 their current counterparts.
 
@@ -137,6 +141,13 @@ def canonicalize(tree):
     wrapped envs (``state.info[...] = ...``) cannot reach the caller's copy.
     """
     return jax.tree.map(_canonical_leaf, tree)
+
+
+#: ``info`` keys describing the step just taken (not the state after it): a
+#: transition reads these, and every ``next_*`` key, from the state *after*
+#: the step, and the other keys from the state it acted in.
+STEP_INFO_KEYS = ("env_reward", "env_terminated", "env_truncated", "env_stepped", "terminated",
+                  "truncated", "obs_delay_sample", "action_delay_sample")
 
 
 @struct.dataclass
@@ -339,7 +350,7 @@ class DelayWrapper(Env):
     def _sim_state(pipeline_state, q: DelayQueues) -> State:
         return State(pipeline_state=pipeline_state, **q.sim)
 
-    def _info(self, q: DelayQueues, *, env_reward, terminated, truncated, next_obs,
+    def _info(self, q: DelayQueues, *, env_reward, env_flags, terminated, truncated, next_obs,
               next_true_obs, next_history, d_o, d_a) -> dict:
         t_now = q.t - 1  # index of the step just taken (-1 at reset)
         info = dict(
@@ -347,6 +358,9 @@ class DelayWrapper(Env):
             action_age=(t_now - q.applied_sent).astype(_I32),
             true_obs=jnp.asarray(q.sim["obs"], _F32),
             env_reward=jnp.asarray(env_reward, _F32),
+            env_terminated=jnp.asarray(env_flags[0], _F32),
+            env_truncated=jnp.asarray(env_flags[1], _F32),
+            env_stepped=jnp.asarray(env_flags[2], _F32),
             terminated=jnp.asarray(terminated, _F32),
             truncated=jnp.asarray(truncated, _F32),
             next_obs=jnp.asarray(next_obs, _F32),
@@ -371,7 +385,8 @@ class DelayWrapper(Env):
         q = self._init_queues(sim, delay_key, sim if cache else None)
         zero = jnp.zeros((), _F32)
         no_delay = jnp.zeros((), _I32)
-        info = self._info(q, env_reward=zero, terminated=zero, truncated=zero,
+        info = self._info(q, env_reward=zero, env_flags=(zero, zero, zero),
+                          terminated=zero, truncated=zero,
                           next_obs=q.held_obs, next_true_obs=sim.obs, next_history=q.history,
                           d_o=no_delay, d_a=no_delay)
         return DelayState(pipeline_state=sim.pipeline_state, obs=q.held_obs, reward=zero,
@@ -463,7 +478,8 @@ class DelayWrapper(Env):
             nq = nq.replace(act_buf=act_buf, obs_buf=obs_buf, obs_reward=obs_reward,
                             obs_term=obs_term, obs_trunc=obs_trunc, sim_init=q.sim_init)
 
-        info = self._info(nq, env_reward=env_reward, terminated=held_term, truncated=held_trunc,
+        info = self._info(nq, env_reward=env_reward, env_flags=(term, trunc, ~frozen),
+                          terminated=held_term, truncated=held_trunc,
                           next_obs=held_obs, next_true_obs=sim.obs, next_history=history,
                           d_o=d_o, d_a=d_a)
         return DelayState(pipeline_state=pipeline_state, obs=nq.held_obs, reward=reward,

@@ -1,4 +1,4 @@
-"""Learner throughput: updates/s and GFLOP/s of the four variants.
+"""Learner throughput: updates/s and GFLOP/s of every algorithm; update time against K.
 
 For each algorithm, the compiled ``update`` (jit, state donated) is timed on a
 fixed synthetic batch with humanoid-sized inputs (obs 244, action 17 by
@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-ALGOS = ("sac", "sac_vc", "dsac", "dadac")
+ALGOS = ("sac", "sac_vc", "dsac", "dadac", "state_aug_mlp", "bpql")
 _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 #: XLA CPU options: YNNPACK fusions off (Eigen dots); faster here, see module doc.
 NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
@@ -51,6 +51,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--block", type=float, default=0.3,
                         help="seconds per interleaved timing block")
     parser.add_argument("--matmul-size", type=int, default=2048)
+    parser.add_argument("--k-values", default="1,6,10,20",
+                        help="K-scaling table: update time against the largest delay K "
+                             "(delay uniform over 1..K) for --k-algos; empty to skip")
+    parser.add_argument("--k-algos", default="dadac,state_aug_mlp")
 
 
 class _CompileCounter(logging.Handler):
@@ -70,10 +74,18 @@ def _flops(compiled) -> float:
     return float(cost.get("flops", float("nan")))
 
 
-def _synthetic_batch(key, batch_size, window, obs_size, action_size):
+def _synthetic_batch(key, batch_size, window, obs_size, action_size, learner=None):
+    """Random humanoid-sized windows, with the extras ``learner.replay_fields`` names."""
     from dadac_jax.types import Batch
-    ks = jax.random.split(key, 5)
+    ks = jax.random.split(key, 6)
     done = jax.random.uniform(ks[4], (batch_size, window)) < 0.01
+    extras = {}
+    for i, name in enumerate(learner.replay_fields if learner is not None else ()):
+        shape = {"action_history": (learner.action_history, action_size), "true_obs": (obs_size,),
+                 "next_true_obs": (obs_size,)}.get(name, ())
+        x = jax.random.normal(jax.random.fold_in(ks[5], i), (batch_size, window) + shape)
+        extras[name] = jnp.ones_like(x) if name == "env_stepped" else (
+            jnp.zeros_like(x) if name in ("env_terminated", "env_truncated") else x)
     return Batch(
         obs=jax.random.normal(ks[0], (batch_size, window, obs_size)),
         action=jax.random.uniform(ks[1], (batch_size, window, action_size), minval=-1, maxval=1),
@@ -82,6 +94,7 @@ def _synthetic_batch(key, batch_size, window, obs_size, action_size):
         terminated=done,
         truncated=jnp.zeros((batch_size, window), bool),
         mask=jnp.ones((batch_size, window), bool),
+        extras=extras,
     )
 
 
@@ -134,7 +147,7 @@ def bench_variant(algo, args, delay, hidden, counter, matmuls) -> dict:
     d = cfg.policy_delay
     state = learner.init(jax.random.key(0))
     batch = _synthetic_batch(jax.random.key(1), args.batch_size, learner.window,
-                             args.obs_size, args.action_size)
+                             args.obs_size, args.action_size, learner)
     batches = jax.tree.map(lambda x: jnp.stack([x] * d), batch)
     key = jax.random.key(2)
     keys = list(jax.random.split(key, 4 * d))  # a list: no indexing ops while timing
@@ -217,6 +230,57 @@ def bench_variant(algo, args, delay, hidden, counter, matmuls) -> dict:
     return row
 
 
+def k_scaling(args, hidden, counter) -> dict:
+    """ms per update (default compiler, update() in whole policy cycles) against K."""
+    from dadac_jax import delays
+    from dadac_jax.learner import LearnerConfig, make_learner
+
+    ks = [int(k) for k in args.k_values.split(",") if k.strip()]
+    algos = [a.strip() for a in args.k_algos.split(",") if a.strip()]
+    table = {}
+    for k in ks:
+        delay = delays.uniform(1, k)
+        table[k] = {}
+        for algo in algos:
+            cfg = LearnerConfig(algo=algo, hidden_sizes=hidden, activation=args.activation,
+                                batch_size=args.batch_size)
+            learner = make_learner(cfg, args.obs_size, args.action_size, delay)
+            batch = _synthetic_batch(jax.random.key(1), args.batch_size, learner.window,
+                                     args.obs_size, args.action_size, learner)
+            state = learner.init(jax.random.key(0))
+            update = jax.jit(learner.update, donate_argnums=0)
+            keys = list(jax.random.split(jax.random.key(2), 2 * cfg.policy_delay))
+            box = {"state": update(state, batch, keys[0])[0]}
+
+            def run(box=box, update=update, batch=batch, keys=keys):
+                st = box["state"]
+                for kk in keys:
+                    st, _ = update(st, batch, kk)
+                box["state"] = jax.block_until_ready(st)
+
+            run()
+            timer = _Timer(run, len(keys))
+            before = counter.count
+            with jax.log_compiles(True):
+                while timer.total_s < args.seconds / 2:
+                    timer.block(args.block)
+            table[k][algo] = {"ms_per_update": 1e3 / timer.mean, "window": learner.window,
+                              "actor_input": learner.policy_input_size,
+                              "recompiles_while_timing": counter.count - before}
+    print(f"\nupdate time against the largest delay K (delay uniform over 1..K, batch "
+          f"{args.batch_size}, nets {hidden}): ms per update")
+    print("| K | " + " | ".join(f"{a} (window, actor input)" for a in algos)
+          + (f" | {algos[0]} / {algos[1]} |" if len(algos) == 2 else " |"))
+    print("|---|" + "---|" * (len(algos) + (len(algos) == 2)))
+    for k in ks:
+        cells = [f"{table[k][a]['ms_per_update']:.1f} ({table[k][a]['window']}, "
+                 f"{table[k][a]['actor_input']})" for a in algos]
+        if len(algos) == 2:
+            cells.append(f"{table[k][algos[0]]['ms_per_update'] / table[k][algos[1]]['ms_per_update']:.2f}x")
+        print(f"| {k} | " + " | ".join(cells) + " |", flush=True)
+    return {str(k): v for k, v in table.items()}
+
+
 def main(args) -> dict:
     from dadac_jax import delays
     delay = delays.resolve(args.delay)
@@ -233,6 +297,7 @@ def main(args) -> dict:
           f"nets {hidden} {args.activation}")
     matmuls = {c: _matmul_timer(args.matmul_size, o) for c, o in COMPILERS}
     rows = [bench_variant(a, args, delay, hidden, counter, matmuls) for a in algos]
+    k_table = k_scaling(args, hidden, counter) if args.k_values.strip() else {}
 
     modes = [f"{k}/{c}" for k in ("update", "cycle") for c, _ in COMPILERS]
     print("updates/s (ratio = achieved GFLOP/s / 2048^3 matmul GFLOP/s); "
@@ -258,4 +323,5 @@ def main(args) -> dict:
     except OSError:
         pass
     return {"delay": delay.name, "batch_size": args.batch_size, "obs_size": args.obs_size,
-            "action_size": args.action_size, "hidden": list(hidden), "variants": rows}
+            "action_size": args.action_size, "hidden": list(hidden), "variants": rows,
+            "k_scaling": k_table}

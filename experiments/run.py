@@ -22,9 +22,6 @@ import os
 import sys
 import time
 
-ALGOS = ("dadac", "dsac", "sac_vc", "sac")
-
-
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
     pass
 
@@ -34,8 +31,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
                                 formatter_class=_Formatter)
-    p.add_argument("--env", default="humanoid", help="environment (see envs.names())")
     p.add_argument("--algo", default="dadac", help=f"algorithm: one of {', '.join(presets.algos())}")
+    add_config_arguments(p)
+    p.add_argument("--out", default=None, help="run directory [runs/<env>-<algo>-<delay>]")
+    p.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue the run in DIR from its newest checkpoint (its config.json "
+                        "supplies every flag not given)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def add_config_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags that make a TrainConfig (shared with ``experiments.compare``)."""
+    from dadac_jax import presets
+
+    p.add_argument("--env", default="humanoid", help="environment (see envs.names())")
     p.add_argument("--delay", default=None,
                    help="observation delay (shorthand for --obs-delay): gamma, double_gaussian, "
                         "uniform, none, fixed:K, uniform:LO:HI [default: double_gaussian]")
@@ -55,17 +65,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="discount of offset k: gamma^max(k,1) (offset) or gamma (one) [offset]")
     p.add_argument("--warmup", type=int, default=None, help="random-action env steps before learning [paper: 10000]")
     p.add_argument("--batch-size", type=int, default=None, help="samples per update [paper: 256]")
+    p.add_argument("--lr", type=float, default=None,
+                   help="actor and critic learning rate [paper: 1e-4; fast: 1e-3]")
+    p.add_argument("--bpql-delay", type=int, default=None,
+                   help="BPQL's assumed constant delay [the rounded mean of the total delay]")
     p.add_argument("--hidden", default=None, help="hidden layer sizes, comma separated [paper: 256,256,256]")
     p.add_argument("--replay-size", type=int, default=None, help="replay capacity per seed [paper: 1000000]")
     p.add_argument("--episode-length", type=int, default=None, help="time limit (default: the env's own)")
     p.add_argument("--chunk-steps", type=int, default=None, help="env steps per compiled chunk [1000]")
     p.add_argument("--checkpoint-every", type=int, default=None, help="env steps between checkpoints [50000]")
-    p.add_argument("--out", default=None, help="run directory [runs/<env>-<algo>-<delay>]")
-    p.add_argument("--resume", default=None, metavar="DIR",
-                   help="continue the run in DIR from its newest checkpoint (its config.json "
-                        "supplies every flag not given)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return p
 
 
 def config_from_args(args, parser):
@@ -88,6 +96,10 @@ def config_from_args(args, parser):
         learner_changes["discount_mode"] = args.discount_mode
     if args.batch_size is not None:
         learner_changes["batch_size"] = args.batch_size
+    if args.lr is not None:
+        learner_changes.update(critic_lr=args.lr, actor_lr=args.lr)
+    if args.bpql_delay is not None:
+        learner_changes["bpql_delay"] = args.bpql_delay
     if args.hidden is not None:
         try:
             learner_changes["hidden_sizes"] = tuple(int(h) for h in args.hidden.split(","))

@@ -14,7 +14,8 @@ from dadac_jax import delays
 from envs.delay import PAYLOAD_FIELDS, DelayWrapper, canonicalize
 from envs.pendulum import Pendulum
 
-BASE_INFO = {"obs_age", "action_age", "true_obs", "env_reward", "terminated", "truncated",
+BASE_INFO = {"obs_age", "action_age", "true_obs", "env_reward", "env_terminated", "env_truncated",
+             "env_stepped", "terminated", "truncated",
              "next_obs", "next_true_obs"}
 
 

@@ -32,6 +32,19 @@ def random_batch(key, window, b=B, extras=None):
     )
 
 
+def random_extras(learner, key, window, b=B):
+    """Random values for the extras a learner's replay_fields name (the baselines')."""
+    shapes = {"action_history": (learner.action_history, ACT), "true_obs": (OBS,),
+              "next_true_obs": (OBS,), "env_reward": (), "env_terminated": (),
+              "env_truncated": (), "env_stepped": ()}
+    out = {}
+    for i, name in enumerate(learner.replay_fields):
+        x = jax.random.normal(jax.random.fold_in(key, i), (b, window) + shapes[name])
+        out[name] = (x > 1.5).astype(jnp.float32) if name in ("env_terminated", "env_truncated") \
+            else (x > -1.5).astype(jnp.float32) if name == "env_stepped" else x
+    return out
+
+
 def leaves_equal(a, b):
     return all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
@@ -102,7 +115,8 @@ def test_update_under_jit_is_finite_and_deterministic(algo):
     learner = make(algo)
     update = jitted_update(learner)
     state = learner.init(jax.random.key(0))
-    batch = random_batch(jax.random.key(1), learner.window)
+    batch = random_batch(jax.random.key(1), learner.window,
+                         extras=random_extras(learner, jax.random.key(4), learner.window))
     s1, m1 = update(state, batch, jax.random.key(2))
     s2, m2 = update(state, batch, jax.random.key(2))
     assert leaves_equal(s1, s2) and leaves_equal(m1, m2)  # fixed key: identical update

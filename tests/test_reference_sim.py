@@ -76,7 +76,8 @@ class ReferenceDelayedEnv:
             if sent > self.applied_sent:        # older arrivals are dropped
                 self.applied, self.applied_sent = act, sent
         # 3: physics, frozen once done.
-        if not self.frozen:
+        stepped = not self.frozen
+        if stepped:
             u = self.applied
             self.sim = [self.sim[0] + 1, u, self.sim[2]]
             env_reward = u
@@ -102,7 +103,9 @@ class ReferenceDelayedEnv:
         done = self.held["term"] or self.held["trunc"]
         out = dict(obs=list(self.held["obs"]), reward=reward, done=float(done),
                    obs_age=t - self.held["sent"], action_age=t - self.applied_sent,
-                   env_reward=env_reward, terminated=float(self.held["term"]),
+                   env_reward=env_reward, env_terminated=float(self.term),
+                   env_truncated=float(self.trunc), env_stepped=float(stepped),
+                   terminated=float(self.held["term"]),
                    truncated=float(self.held["trunc"]), true_obs=list(self.sim),
                    next_obs=list(self.held["obs"]), next_true_obs=list(self.sim))
         self.t += 1
@@ -169,7 +172,8 @@ def test_matches_reference(label, obs_delay, action_delay, sim_reset):
         np.testing.assert_array_equal(info["next_action_history"][t][:, 0], hist, err_msg=where)
         assert rew[t] == r["reward"], where
         assert done[t] == r["done"], where
-        for k in ("env_reward", "terminated", "truncated"):
+        for k in ("env_reward", "env_terminated", "env_truncated", "env_stepped", "terminated",
+                  "truncated"):
             assert info[k][t] == r[k], (where, k)
         if r["done"]:
             episodes += 1
@@ -189,6 +193,8 @@ def test_matches_reference(label, obs_delay, action_delay, sim_reset):
     assert episodes >= 10, episodes
     # Both kinds of episode end were exercised.
     assert info["terminated"].sum() > 0 and info["truncated"].sum() > 0
+    if obs_delay is not None:  # frozen steps (the final packet still in flight) happened
+        assert (info["env_stepped"] == 0).sum() > 0
 
 
 def test_fresh_reset_draws_new_episodes_cached_repeats():

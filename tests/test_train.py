@@ -117,6 +117,8 @@ def test_resume_refuses_other_config(tmp_path):
     (["--discount-mode", "half"], "half"),
     (["--hidden", "64,x"], "64,x"),
     (["--preset", "huge"], "huge"),
+    (["--lr", "0"], "critic_lr"),
+    (["--algo", "bpql", "--bpql-delay", "-2"], "bpql_delay"),
 ])
 def test_cli_bad_values_exit_2_with_message(args, message, capsys):
     from experiments import run

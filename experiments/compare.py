@@ -1,0 +1,196 @@
+"""Compare algorithms on one delayed task: every algorithm, seeds vmapped.
+
+  python -m experiments.compare --env pendulum --delay gamma \\
+      --algos dadac,dsac,sac_vc,sac,state_aug_mlp,bpql --seeds 8 --steps 50000
+
+Takes every flag of ``experiments.run`` that makes a config (env, delays,
+budget, network size, preset, ...) plus ``--algos``; runs each algorithm in
+turn with ``--seeds`` seeds vmapped in one program, each in its own run
+directory ``OUT/<algo>/`` (config, metrics, curve, checkpoints), and writes
+
+  OUT/results.md    table: final return and area under the curve (mean and
+                    std over seeds), env steps, wall time; plus the command
+                    and the machine
+  OUT/results.csv   the same numbers
+  OUT/curves.png    every algorithm's mean evaluation curve with a band of
+                    one standard deviation over seeds
+
+Resumable: run the same command again and finished algorithms are read
+back, an interrupted one continues from its newest checkpoint, the rest
+start. Exit code 2 means a bad flag or value.
+
+Area under the curve: per seed, the trapezoidal integral of the evaluation
+return over env steps divided by the steps spanned (so it is in return
+units: the mean return over training); then mean and std over seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from experiments import run as run_cli
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from dadac_jax import presets
+
+    p = argparse.ArgumentParser(prog="python -m experiments.compare", description=__doc__,
+                                formatter_class=run_cli._Formatter)
+    p.add_argument("--algos", default=",".join(presets.algos()),
+                   help="comma-separated algorithms to compare")
+    run_cli.add_config_arguments(p)
+    p.add_argument("--out", default=None,
+                   help="comparison directory [experiments/results/compare-<env>-<delay>-<steps>]")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def _read_rows(run_dir: Path) -> list[dict]:
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return []
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def _finished(run_dir: Path, total_steps: int) -> bool:
+    from dadac_jax import checkpoint
+
+    step = checkpoint.latest(run_dir / "checkpoints")
+    return step is not None and step >= total_steps
+
+
+def curve(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """``(steps [T], returns [T, seeds])`` of a run's evaluation rows (last row per step wins)."""
+    by_step = {r["step"]: r["returns"] for r in rows if r["kind"] == "eval"}
+    steps = np.asarray(sorted(by_step), float)
+    return steps, np.asarray([by_step[s] for s in sorted(by_step)], float).reshape(len(steps), -1)
+
+
+def summarize(steps: np.ndarray, returns: np.ndarray) -> dict:
+    """Final return and normalised area under the curve, per seed then mean/std."""
+    final = returns[-1]
+    if len(steps) > 1:
+        auc = np.trapezoid(returns, steps, axis=0) / (steps[-1] - steps[0])
+    else:
+        auc = returns[0]
+    return {"final_mean": float(final.mean()), "final_std": float(final.std()),
+            "auc_mean": float(auc.mean()), "auc_std": float(auc.std())}
+
+
+def _machine() -> str:
+    from experiments.bench_all import machine_info
+
+    m = machine_info()
+    return (f"{m.get('cpu_model', platform.processor())}, {m.get('cores_available')} cores, "
+            f"{m.get('memory_gib')} GiB, JAX {m.get('jax')} on {', '.join(m.get('jax_devices', []))}")
+
+
+def write_results(out: Path, results: list[dict], curves: dict, title: str, command: str) -> None:
+    from dadac_jax.run_log import plot_curves
+
+    fields = ["algo", "final_mean", "final_std", "auc_mean", "auc_std", "seeds", "steps",
+              "wall_s"]
+    tmp = out / "results.csv.tmp"
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for r in results:
+            w.writerow({k: r[k] for k in fields})
+    os.replace(tmp, out / "results.csv")
+    lines = [f"# {title}", "", f"Command: `{command}`", "", f"Machine: {_machine()}", "",
+             "| algo | final return (mean ± std) | area under curve (mean ± std) | seeds | env steps | wall |",
+             "|---|---|---|---|---|---|"]
+    for r in results:
+        lines.append(f"| {r['algo']} | {r['final_mean']:.1f} ± {r['final_std']:.1f} | "
+                     f"{r['auc_mean']:.1f} ± {r['auc_std']:.1f} | {r['seeds']} | {r['steps']} | "
+                     f"{r['wall_s'] / 60:.1f} min |")
+    lines += ["", "Final return: the last evaluation (deterministic policy, delayed env), "
+              "averaged over its episodes, then mean ± std over seeds. Area under the curve: "
+              "the mean evaluation return over training (trapezoid over env steps / steps spanned).",
+              ""]
+    tmp = out / "results.md.tmp"
+    tmp.write_text("\n".join(lines))
+    os.replace(tmp, out / "results.md")
+    plot_curves(curves, out / "curves.png", title=title)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from dadac_jax import compile_cache, delays, presets
+
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    bad = [a for a in algos if a not in presets.algos()]
+    if not algos or bad:
+        parser.error(f"unknown --algos {', '.join(bad) or args.algos!r}; valid: "
+                     f"{', '.join(presets.algos())}")
+    if len(set(algos)) != len(algos):
+        parser.error(f"--algos lists an algorithm twice: {args.algos!r}")
+    configs = {}
+    for algo in algos:
+        try:
+            configs[algo] = run_cli.config_from_args(
+                argparse.Namespace(**{**vars(args), "algo": algo, "resume": None}), parser)
+        except (ValueError, TypeError) as e:
+            parser.error(str(e))
+    first = configs[algos[0]]
+    if not first.eval_every:
+        parser.error("--eval-every 0 leaves no curve to compare; give a positive interval")
+    delay_name = delays.resolve(first.obs_delay).name.replace(":", "")
+    out = Path(args.out or f"experiments/results/compare-{first.env}-{delay_name}-{first.total_steps}")
+    out.mkdir(parents=True, exist_ok=True)
+    command = "python -m experiments.compare " + " ".join(shlex.quote(a) for a in (
+        argv if argv is not None else sys.argv[1:]))
+    compile_cache.enable()
+
+    from dadac_jax import train as train_lib
+    from dadac_jax.checkpoint import IncompatibleCheckpoint
+
+    title = f"{first.env}, obs delay {delays.resolve(first.obs_delay).name}"
+    if first.action_delay is not None:
+        title += f", action delay {delays.resolve(first.action_delay).name}"
+    title += f": {first.seeds} seeds, {first.total_steps} steps"
+    results, curves = [], {}
+    for i, algo in enumerate(algos):
+        config, run_dir = configs[algo], out / algo
+        resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
+        if _finished(run_dir, config.total_steps):
+            print(f"[{i + 1}/{len(algos)}] {algo}: finished, read from {run_dir}", file=sys.stderr)
+            rows = _read_rows(run_dir)
+        else:
+            print(f"[{i + 1}/{len(algos)}] {algo}: {'resuming' if resume else 'training'} in "
+                  f"{run_dir}", file=sys.stderr)
+            try:
+                _, _, rows = train_lib.train(config.env, config, out=str(run_dir), resume=resume,
+                                             progress=not args.no_progress)
+            except (IncompatibleCheckpoint, MemoryError) as e:
+                print(f"error: {algo}: {e}", file=sys.stderr)
+                return 2
+            except KeyboardInterrupt:
+                print("\ninterrupted; run the same command to continue", file=sys.stderr)
+                return 130
+        steps, returns = curve(rows)
+        if len(steps) == 0:
+            print(f"error: {algo}: no evaluation in {run_dir}", file=sys.stderr)
+            return 2
+        curves[algo] = (steps, returns)
+        wall = float(sum(r["seconds"] for r in rows if r["kind"] == "train"))
+        results.append(dict(algo=algo, seeds=returns.shape[1], steps=int(steps[-1]), wall_s=wall,
+                            **summarize(steps, returns)))
+        write_results(out, results, curves, title, command)  # refreshed after each algorithm
+    print((out / "results.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

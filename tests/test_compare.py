@@ -1,0 +1,65 @@
+"""experiments.compare end to end on the cheap env: table, CSV, figure, resume, errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from experiments import compare
+
+FLAGS = ["--env", "point", "--delay", "uniform:0:2", "--preset", "fast", "--seeds", "2",
+         "--steps", "400", "--warmup", "100", "--eval-every", "200", "--eval-episodes", "4",
+         "--chunk-steps", "100", "--hidden", "16", "--batch-size", "16", "--no-progress"]
+
+
+def test_compare_writes_table_csv_figure_and_resumes(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    assert compare.main([*FLAGS, "--algos", "sac", "--out", str(out)]) == 0
+    sac_metrics = (out / "sac" / "metrics.jsonl").read_text()
+    # Same command with one more algorithm: sac is read back (not retrained), bpql runs.
+    assert compare.main([*FLAGS, "--algos", "sac,bpql", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "sac: finished, read from" in err and "bpql: training" in err
+    assert (out / "sac" / "metrics.jsonl").read_text() == sac_metrics
+    with open(out / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["algo"] for r in rows] == ["sac", "bpql"]
+    for r in rows:
+        assert int(r["seeds"]) == 2 and int(r["steps"]) == 400
+    # The table's numbers are the run's own evaluations.
+    evals = [json.loads(line) for line in (out / "bpql" / "metrics.jsonl").read_text().splitlines()]
+    evals = [e for e in evals if e["kind"] == "eval"]
+    assert [e["step"] for e in evals] == [200, 400]
+    final = np.asarray(evals[-1]["returns"])
+    assert float(rows[1]["final_mean"]) == pytest.approx(final.mean(), rel=1e-6)
+    auc = (np.asarray(evals[0]["returns"]) + final) / 2  # trapezoid over two points
+    assert float(rows[1]["auc_mean"]) == pytest.approx(auc.mean(), rel=1e-6)
+    md = (out / "results.md").read_text()
+    assert "| bpql |" in md and "Command:" in md and "Machine:" in md
+    assert (out / "curves.png").stat().st_size > 1000
+
+
+def test_summarize_matches_a_hand_computation():
+    steps = np.array([0.0, 10.0, 30.0])
+    returns = np.array([[0.0, 2.0], [10.0, 4.0], [20.0, 4.0]])  # [T, seeds]
+    s = compare.summarize(steps, returns)
+    # seed 0: (0+10)/2*10 + (10+20)/2*20 = 350 -> /30; seed 1: 30 + 80 = 110 -> /30
+    auc = np.array([350.0, 110.0]) / 30
+    assert s["auc_mean"] == pytest.approx(auc.mean()) and s["auc_std"] == pytest.approx(auc.std())
+    assert s["final_mean"] == pytest.approx(12.0) and s["final_std"] == pytest.approx(8.0)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--algos", "sac,ppo"], "ppo"),
+    (["--algos", "sac,sac"], "twice"),
+    (["--eval-every", "0"], "eval-every"),
+    (["--delay", "gauss"], "gauss"),
+])
+def test_compare_bad_values_exit_2(args, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        compare.main([*FLAGS, "--out", str(tmp_path / "x"), *args])
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
