@@ -28,6 +28,9 @@ class PointReach(Env):
 
     #: Default time limit (applied by ``envs.make``).
     episode_length = 25
+    observation_size = 1
+    action_size = 1
+    backend = "jax"
 
     def __init__(self, speed: float = 0.25, bound: float = 2.0, start: float = 1.5):
         self.speed, self.bound, self.start = float(speed), float(bound), float(start)
@@ -43,15 +46,3 @@ class PointReach(Env):
         x = jnp.clip(state.pipeline_state[0] + self.speed * a, -self.bound, self.bound)
         return state.replace(pipeline_state=x[None].astype(_F32), obs=x[None].astype(_F32),
                              reward=(-jnp.abs(x)).astype(_F32), done=jnp.zeros((), _F32))
-
-    @property
-    def observation_size(self) -> int:
-        return 1
-
-    @property
-    def action_size(self) -> int:
-        return 1
-
-    @property
-    def backend(self) -> str:
-        return "jax"

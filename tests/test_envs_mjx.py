@@ -60,7 +60,8 @@ def test_hopper_shapes_info_and_compile_once(hopper):
         assert [(x.shape, x.dtype, x.weak_type) for x in jax.tree.leaves(s)] == leaves0
         assert s.obs.shape == (N, 11) and s.obs.dtype == jnp.float32
         assert s.reward.shape == (N,) and s.done.shape == (N,) and s.done.dtype == jnp.float32
-        assert set(s.info) == {"obs_age", "action_age", "true_obs", "env_reward", "terminated",
+        assert set(s.info) == {"obs_age", "action_age", "true_obs", "env_reward", "env_terminated",
+                               "env_truncated", "env_stepped", "terminated",
                                "truncated", "next_obs", "next_true_obs", "action_history",
                                "next_action_history"}
         assert s.info["true_obs"].shape == (N, 11)
