@@ -442,14 +442,16 @@ def shardings(state_shape: TrainState, mesh: jax.sharding.Mesh) -> TrainState:
     """
     P = jax.sharding.PartitionSpec
     rep = jax.sharding.NamedSharding(mesh, P())
+    # Zero-size leaves (an MJX model's empty fields, an empty action history)
+    # stay replicated: XLA hands them back unsharded whatever was asked.
     if mesh.axis_names == ("seed",):
         seeds = jax.sharding.NamedSharding(mesh, P("seed"))
-        split = lambda tree: jax.tree.map(lambda _: seeds, tree)  # noqa: E731
+        split = lambda tree: jax.tree.map(lambda x: seeds if x.size else rep, tree)  # noqa: E731
         return TrainState(learner=split(state_shape.learner), replay=split(state_shape.replay),
                           env=split(state_shape.env), key=seeds, ep_return=seeds,
                           ep_length=seeds, step=rep, updates=rep)
     rows = jax.sharding.NamedSharding(mesh, P(None, "env"))
-    per_row = lambda tree: jax.tree.map(lambda x: rows if x.ndim >= 2 else rep, tree)  # noqa: E731
+    per_row = lambda tree: jax.tree.map(lambda x: rows if x.ndim >= 2 and x.size else rep, tree)  # noqa: E731
     rep_tree = lambda tree: jax.tree.map(lambda _: rep, tree)  # noqa: E731
     return TrainState(
         learner=rep_tree(state_shape.learner), replay=per_row(state_shape.replay),
