@@ -117,17 +117,17 @@ def next_history(history: jax.Array, action: jax.Array) -> jax.Array:
     return jnp.concatenate([history[..., 1:, :], action[..., None, :]], axis=-2)
 
 
-def _next_augmented(batch: Batch, j: int) -> jax.Array:
+def _next_augmented(batch: Batch, j: int, policy_input=augment) -> jax.Array:
     """``x_{t+j+1}`` of every sample, ``[B, P]``, from window position ``j``."""
     if "action_history" not in batch.extras:
-        return batch.next_obs[:, j]
+        return policy_input(batch.next_obs[:, j], {})
     hist = next_history(batch.extras["action_history"][:, j], batch.action[:, j])
-    return augment(batch.next_obs[:, j], {"action_history": hist})
+    return policy_input(batch.next_obs[:, j], {"action_history": hist})
 
 
-def _augmented(batch: Batch, j: int) -> jax.Array:
-    return augment(batch.obs[:, j], {k: v[:, j] for k, v in batch.extras.items()
-                                     if k == "action_history"})
+def _augmented(batch: Batch, j: int, policy_input=augment) -> jax.Array:
+    return policy_input(batch.obs[:, j], {k: v[:, j] for k, v in batch.extras.items()
+                                          if k == "action_history"})
 
 
 def _one_step(obs, action, reward, next_obs, terminated, truncated, mask) -> Batch:
@@ -137,21 +137,26 @@ def _one_step(obs, action, reward, next_obs, terminated, truncated, mask) -> Bat
                  terminated=w1(terminated), truncated=w1(truncated), mask=w1(mask), extras={})
 
 
-def state_aug_view(batch: Batch) -> CriticView:
-    """State Augmentation-MLP: the oracle critic's one-step transition (window 1)."""
+def state_aug_view(batch: Batch, policy_input=augment) -> CriticView:
+    """State Augmentation-MLP: the oracle critic's one-step transition (window 1).
+
+    ``policy_input(obs, {"action_history": h})`` builds the actor's input
+    (default :func:`augment`)."""
     e = batch.extras
     critic = _one_step(e["true_obs"][:, 0], batch.action[:, 0], e["env_reward"][:, 0],
                        e["next_true_obs"][:, 0], e["env_terminated"][:, 0] > 0,
                        e["env_truncated"][:, 0] > 0,
                        batch.mask[:, 0] & (e["env_stepped"][:, 0] > 0))
-    return CriticView(critic, _augmented(batch, 0), _next_augmented(batch, 0)[:, None])
+    return CriticView(critic, _augmented(batch, 0, policy_input),
+                      _next_augmented(batch, 0, policy_input)[:, None])
 
 
-def bpql_view(batch: Batch, delay: int) -> CriticView:
+def bpql_view(batch: Batch, delay: int, policy_input=augment) -> CriticView:
     """BPQL: the beta critic's transition at window position ``delay`` (window ``delay + 1``)."""
     d = int(delay)
     ended_before = (batch.terminated[:, :d] | batch.truncated[:, :d]).any(axis=1)
     valid = batch.mask[:, :d + 1].all(axis=1) & ~ended_before
     critic = _one_step(batch.obs[:, d], batch.action[:, 0], batch.reward[:, d],
                        batch.next_obs[:, d], batch.terminated[:, d], batch.truncated[:, d], valid)
-    return CriticView(critic, _augmented(batch, 0), _next_augmented(batch, 0)[:, None])
+    return CriticView(critic, _augmented(batch, 0, policy_input),
+                      _next_augmented(batch, 0, policy_input)[:, None])

@@ -456,9 +456,9 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
     def view(batch: Batch) -> baselines.CriticView:
         """The critic's window and the actor's inputs for one (checked) batch."""
         if algo == "state_aug_mlp":
-            return baselines.state_aug_view(batch)
+            return baselines.state_aug_view(batch, policy_input)
         if algo == "bpql":
-            return baselines.bpql_view(batch, history)
+            return baselines.bpql_view(batch, history, policy_input)
         return baselines.CriticView(
             critic=batch,
             actor_input=policy_input(batch.obs[:, 0], _extras_at(batch.extras, 0, nxt=False)),
