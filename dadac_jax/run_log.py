@@ -37,6 +37,19 @@ def _clean(v):
     return v
 
 
+def read_rows(out: str | os.PathLike, up_to_step: Optional[int] = None) -> list[dict]:
+    """The logged rows of a run directory (``metrics.jsonl``; [] if none),
+    those with ``step <= up_to_step`` when given."""
+    path = Path(out) / "metrics.jsonl"
+    if not path.exists():
+        return []
+    with open(path) as f:
+        rows = [json.loads(line) for line in f if line.strip()]
+    if up_to_step is not None:
+        rows = [r for r in rows if r.get("step", 0) <= up_to_step]
+    return rows
+
+
 class RunLog:
     """Appends rows to the files of one run directory."""
 
@@ -46,10 +59,8 @@ class RunLog:
         self.out.mkdir(parents=True, exist_ok=True)
         self.title = title
         self.rows: list[dict] = []
-        jsonl = self.out / "metrics.jsonl"
-        if resume_step is not None and jsonl.exists():
-            with open(jsonl) as f:
-                self.rows = [r for r in map(json.loads, f) if r.get("step", 0) <= resume_step]
+        if resume_step is not None:
+            self.rows = read_rows(self.out, up_to_step=resume_step)
         else:
             for name in ("metrics.jsonl", "train.csv", "eval.csv"):
                 (self.out / name).unlink(missing_ok=True)

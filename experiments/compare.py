@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import os
 import platform
 import shlex
@@ -52,21 +51,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comparison directory [experiments/results/compare-<env>-<delay>-<steps>]")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
-
-
-def _read_rows(run_dir: Path) -> list[dict]:
-    path = run_dir / "metrics.jsonl"
-    if not path.exists():
-        return []
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
-
-
-def _finished(run_dir: Path, total_steps: int) -> bool:
-    from dadac_jax import checkpoint
-
-    step = checkpoint.latest(run_dir / "checkpoints")
-    return step is not None and step >= total_steps
 
 
 def curve(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
@@ -153,8 +137,9 @@ def main(argv=None) -> int:
         argv if argv is not None else sys.argv[1:]))
     compile_cache.enable()
 
+    from dadac_jax import checkpoint
     from dadac_jax import train as train_lib
-    from dadac_jax.checkpoint import IncompatibleCheckpoint
+    from dadac_jax.run_log import read_rows
 
     title = f"{first.env}, obs delay {delays.resolve(first.obs_delay).name}"
     if first.action_delay is not None:
@@ -163,17 +148,18 @@ def main(argv=None) -> int:
     results, curves = [], {}
     for i, algo in enumerate(algos):
         config, run_dir = configs[algo], out / algo
-        resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
-        if _finished(run_dir, config.total_steps):
+        saved = checkpoint.latest(run_dir / "checkpoints")  # newest complete checkpoint
+        resume = saved is not None
+        if resume and saved >= config.total_steps:
             print(f"[{i + 1}/{len(algos)}] {algo}: finished, read from {run_dir}", file=sys.stderr)
-            rows = _read_rows(run_dir)
+            rows = read_rows(run_dir)
         else:
             print(f"[{i + 1}/{len(algos)}] {algo}: {'resuming' if resume else 'training'} in "
                   f"{run_dir}", file=sys.stderr)
             try:
                 _, _, rows = train_lib.train(config.env, config, out=str(run_dir), resume=resume,
                                              progress=not args.no_progress)
-            except (IncompatibleCheckpoint, MemoryError) as e:
+            except (checkpoint.IncompatibleCheckpoint, MemoryError) as e:
                 print(f"error: {algo}: {e}", file=sys.stderr)
                 return 2
             except KeyboardInterrupt:

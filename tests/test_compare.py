@@ -17,7 +17,10 @@ FLAGS = ["--env", "point", "--delay", "uniform:0:2", "--preset", "fast", "--seed
 
 def test_compare_writes_table_csv_figure_and_resumes(tmp_path, capsys):
     out = tmp_path / "cmp"
+    # A stale folder from an interrupted save is not a checkpoint: sac starts afresh.
+    (out / "sac" / "checkpoints" / "step_300").mkdir(parents=True)
     assert compare.main([*FLAGS, "--algos", "sac", "--out", str(out)]) == 0
+    assert "sac: training" in capsys.readouterr().err
     sac_metrics = (out / "sac" / "metrics.jsonl").read_text()
     # Same command with one more algorithm: sac is read back (not retrained), bpql runs.
     assert compare.main([*FLAGS, "--algos", "sac,bpql", "--out", str(out)]) == 0
