@@ -503,8 +503,11 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
       devices: devices to shard envs and replay over (default: all local).
 
     Returns:
-      make_policy: ``make_policy(params, deterministic=True) -> f(obs, key)``
-        for one seed's params (index the seed axis of ``params``).
+      make_policy: ``make_policy(params, deterministic=True) -> f(obs, key=None,
+        info=None)`` for one seed's params (index the seed axis of
+        ``params``): the action for the delayed env state's ``obs``; the
+        baselines also read its ``info`` (the last actions sent), so pass
+        ``info=state.info`` there.
       params: the acting (actor) params of every seed, leading axis = seed.
       metrics: the list of logged rows (train and eval).
     """
@@ -611,9 +614,13 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
     acting = jax.vmap(learner.acting_params)(state.learner)
 
     def make_policy(params, deterministic: bool = True):
-        def policy(obs, key=None):
+        def policy(obs, key=None, info=None):
+            if learner.action_history and (info is None or "action_history" not in info):
+                raise ValueError(f"{config.learner.algo} acts on the observation and the last "
+                                 f"{learner.action_history} actions sent: pass info=state.info")
             key = jax.random.PRNGKey(0) if key is None else key
-            return learner.act(params, obs, key, deterministic=deterministic)
+            return learner.act(params, learner.policy_input(obs, info or {}), key,
+                               deterministic=deterministic)
         return policy
 
     return make_policy, acting, rows

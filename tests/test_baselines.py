@@ -209,9 +209,18 @@ def test_baseline_learns_the_delayed_point_task(algo):
     cfg = TrainConfig(env="point", obs_delay="uniform:0:2", num_envs=16, total_steps=8000,
                       warmup_steps=960, utd=0.25, replay_size=8000, chunk_steps=2000,
                       eval_every=8000, eval_episodes=64, learner=learner)
-    _, _, rows = train("point", cfg, progress=False)
+    make_policy, params, rows = train("point", cfg, progress=False)
     learned = [r["return_mean"] for r in rows if r["kind"] == "eval"][-1]
     c = build(cfg)
+    # The returned policy acts on an env state's obs and info, like the trainer.
+    policy = make_policy(jax.tree.map(lambda x: x[0], params))
+    s = jax.vmap(c.env.reset)(jax.random.split(jax.random.PRNGKey(5), 4))
+    want = c.learner.act(jax.tree.map(lambda x: x[0], params),
+                         jax.vmap(c.learner.policy_input)(s.obs, s.info), jax.random.PRNGKey(0),
+                         deterministic=True)
+    np.testing.assert_array_equal(policy(s.obs, info=s.info), want)
+    with pytest.raises(ValueError, match="info=state.info"):
+        policy(s.obs)
     evaluate = jax.jit(make_evaluate(cfg, c.env, c.learner))
     untrained = jax.vmap(c.learner.init)(jax.random.split(jax.random.PRNGKey(0), 1))
     frozen = float(evaluate(untrained, jax.random.PRNGKey(1)).mean())
