@@ -139,15 +139,20 @@ def _matmul_timer(n, options):
     return _Timer(lambda: f(a, a).block_until_ready(), 2.0 * n ** 3 / 1e9)
 
 
-def bench_variant(algo, args, delay, hidden, counter, matmuls) -> dict:
+def _setup(algo, args, delay, hidden):
+    """The learner for ``algo``, its initial state and a synthetic batch for it."""
     from dadac_jax.learner import LearnerConfig, make_learner
     cfg = LearnerConfig(algo=algo, hidden_sizes=hidden, activation=args.activation,
                         batch_size=args.batch_size)
     learner = make_learner(cfg, args.obs_size, args.action_size, delay)
-    d = cfg.policy_delay
-    state = learner.init(jax.random.key(0))
     batch = _synthetic_batch(jax.random.key(1), args.batch_size, learner.window,
                              args.obs_size, args.action_size, learner)
+    return learner, learner.init(jax.random.key(0)), batch
+
+
+def bench_variant(algo, args, delay, hidden, counter, matmuls) -> dict:
+    learner, state, batch = _setup(algo, args, delay, hidden)
+    d = learner.config.policy_delay
     batches = jax.tree.map(lambda x: jnp.stack([x] * d), batch)
     key = jax.random.key(2)
     keys = list(jax.random.split(key, 4 * d))  # a list: no indexing ops while timing
@@ -233,7 +238,6 @@ def bench_variant(algo, args, delay, hidden, counter, matmuls) -> dict:
 def k_scaling(args, hidden, counter) -> dict:
     """ms per update (default compiler, update() in whole policy cycles) against K."""
     from dadac_jax import delays
-    from dadac_jax.learner import LearnerConfig, make_learner
 
     ks = [int(k) for k in args.k_values.split(",") if k.strip()]
     algos = [a.strip() for a in args.k_algos.split(",") if a.strip()]
@@ -242,14 +246,9 @@ def k_scaling(args, hidden, counter) -> dict:
         delay = delays.uniform(1, k)
         table[k] = {}
         for algo in algos:
-            cfg = LearnerConfig(algo=algo, hidden_sizes=hidden, activation=args.activation,
-                                batch_size=args.batch_size)
-            learner = make_learner(cfg, args.obs_size, args.action_size, delay)
-            batch = _synthetic_batch(jax.random.key(1), args.batch_size, learner.window,
-                                     args.obs_size, args.action_size, learner)
-            state = learner.init(jax.random.key(0))
+            learner, state, batch = _setup(algo, args, delay, hidden)
             update = jax.jit(learner.update, donate_argnums=0)
-            keys = list(jax.random.split(jax.random.key(2), 2 * cfg.policy_delay))
+            keys = list(jax.random.split(jax.random.key(2), 2 * learner.config.policy_delay))
             box = {"state": update(state, batch, keys[0])[0]}
 
             def run(box=box, update=update, batch=batch, keys=keys):
