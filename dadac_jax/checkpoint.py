@@ -40,6 +40,10 @@ __all__ = [
 RESUMABLE_FIELDS = frozenset({"total_steps", "eval_every", "eval_episodes", "checkpoint_every",
                               "chunk_steps", "replay_size"})
 
+#: Config fields added after checkpoints were first written, with the value a
+#: config without the field means (an older checkpoint stays resumable).
+ADDED_FIELDS = {"learner.matmul_dtype": "float32"}
+
 _STEP = re.compile(r"^step_(\d+)$")
 
 
@@ -62,6 +66,7 @@ def check_compatible(saved: dict, current: dict, path: str = "") -> None:
     """Raises :class:`IncompatibleCheckpoint` naming each differing field."""
     normal = lambda d: json.loads(json.dumps(d, default=str))  # noqa: E731  (tuples -> lists)
     a, b = _flatten(normal(saved)), _flatten(normal(current))
+    a, b = {**ADDED_FIELDS, **a}, {**ADDED_FIELDS, **b}
     diffs = []
     for key in sorted(set(a) | set(b)):
         if key.split(".")[0] in RESUMABLE_FIELDS:

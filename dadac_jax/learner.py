@@ -75,7 +75,7 @@ from dadac_jax import delays as delays_lib
 from dadac_jax import losses
 from dadac_jax import targets
 from dadac_jax.networks import (CriticOutput, TanhGaussianActor, TwinCritic, action_from_noise,
-                                deterministic_action, get_activation)
+                                dense_dot_general, deterministic_action, get_activation)
 from dadac_jax.types import Batch
 
 __all__ = [
@@ -149,6 +149,7 @@ class LearnerConfig:
     min_std: float = 1e-3
     adam_eps: float = 1e-8
     bpql_delay: Optional[int] = None
+    matmul_dtype: str = "float32"
 
     def __post_init__(self):
         if self.algo not in ALGOS:
@@ -182,6 +183,7 @@ class LearnerConfig:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
         targets.check_discount_mode(self.discount_mode)
+        dense_dot_general(self.matmul_dtype)  # validates
         if self.bpql_delay is not None and (
                 isinstance(self.bpql_delay, bool) or not isinstance(self.bpql_delay, (int, np.integer))
                 or self.bpql_delay < 0):
@@ -413,8 +415,10 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
     policy_delay = config.policy_delay
     eps_dsac, clip_scale = config.dsac_eps, config.clip_scale
 
-    actor = TanhGaussianActor(action_size, config.hidden_sizes, config.activation)
-    critic = TwinCritic(config.hidden_sizes, config.activation, distributional, config.min_std)
+    actor = TanhGaussianActor(action_size, config.hidden_sizes, config.activation,
+                              matmul_dtype=config.matmul_dtype)
+    critic = TwinCritic(config.hidden_sizes, config.activation, distributional, config.min_std,
+                        matmul_dtype=config.matmul_dtype)
     adam = optax.scale_by_adam(eps=config.adam_eps)
 
     def init(key: jax.Array, hparams: Optional[Hyperparams] = None) -> LearnerState:

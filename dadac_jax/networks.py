@@ -15,6 +15,13 @@
 
 Defaults follow the paper: 3 x 256 hidden units, GELU, linear output. All
 modules accept any number of leading batch axes.
+
+``matmul_dtype`` (every module): the dtype the dense layers' matmul operands
+are rounded to, ``"float32"`` (default, exact float32) or ``"bfloat16"``
+(mixed precision: inputs and kernels rounded to bfloat16, products
+accumulated and returned in float32; parameters, biases, activations and
+everything else stay float32). On CPUs with AMX or AVX-512 BF16 units the
+bfloat16 matmuls run several times faster (see ``experiments.bench learner``).
 """
 
 from __future__ import annotations
@@ -29,6 +36,8 @@ import jax.numpy as jnp
 
 __all__ = [
     "ACTIVATIONS",
+    "MATMUL_DTYPES",
+    "dense_dot_general",
     "get_activation",
     "MLP",
     "TanhGaussianActor",
@@ -53,6 +62,30 @@ ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
 }
 
 
+MATMUL_DTYPES = ("float32", "bfloat16")
+
+
+def dense_dot_general(matmul_dtype: str = "float32") -> Optional[Callable]:
+    """The ``dot_general`` a dense layer uses for ``matmul_dtype`` (None: float32).
+
+    For ``"bfloat16"``: ``y = dot(round_bf16(x), round_bf16(W))`` accumulated
+    in float32 (``preferred_element_type``), so only the operands lose
+    precision (8 mantissa bits), not the sum.
+    """
+    if matmul_dtype not in MATMUL_DTYPES:
+        raise ValueError(f"unknown matmul_dtype {matmul_dtype!r}; valid: {list(MATMUL_DTYPES)}")
+    if matmul_dtype == "float32":
+        return None
+    dtype = jnp.dtype(matmul_dtype)
+
+    def dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+        del preferred_element_type  # always accumulate and return float32
+        return jax.lax.dot_general(lhs.astype(dtype), rhs.astype(dtype), dimension_numbers,
+                                   precision=precision, preferred_element_type=jnp.float32)
+
+    return dot_general
+
+
 def get_activation(name: str) -> Callable[[jax.Array], jax.Array]:
     if name not in ACTIVATIONS:
         raise ValueError(f"unknown activation {name!r}; valid: {sorted(ACTIVATIONS)}")
@@ -65,13 +98,15 @@ class MLP(nn.Module):
     hidden_sizes: Sequence[int]
     out_size: int
     activation: str = "gelu"
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = get_activation(self.activation)
+        dot = dense_dot_general(self.matmul_dtype)
         for i, width in enumerate(self.hidden_sizes):
-            x = act(nn.Dense(width, name=f"hidden_{i}")(x))
-        return nn.Dense(self.out_size, name="out")(x)
+            x = act(nn.Dense(width, dot_general=dot, name=f"hidden_{i}")(x))
+        return nn.Dense(self.out_size, dot_general=dot, name="out")(x)
 
 
 class TanhGaussianActor(nn.Module):
@@ -85,10 +120,12 @@ class TanhGaussianActor(nn.Module):
     activation: str = "gelu"
     log_std_min: float = -20.0
     log_std_max: float = 2.0
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> Tuple[jax.Array, jax.Array]:
-        out = MLP(self.hidden_sizes, 2 * self.action_size, self.activation, name="mlp")(obs)
+        out = MLP(self.hidden_sizes, 2 * self.action_size, self.activation, self.matmul_dtype,
+                  name="mlp")(obs)
         mean, log_std = jnp.split(out, 2, axis=-1)
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
@@ -146,6 +183,7 @@ class CriticHead(nn.Module):
     activation: str = "gelu"
     distributional: bool = False
     min_std: float = 1e-3
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array):
@@ -154,10 +192,11 @@ class CriticHead(nn.Module):
         # computes the [.., A] action part of the input gradient, not [.., O + A].
         act = get_activation(self.activation)
         width = self.hidden_sizes[0]
-        x = act(nn.Dense(width, name="obs_in")(obs)
-                + nn.Dense(width, use_bias=False, name="action_in")(action))
+        dot = dense_dot_general(self.matmul_dtype)
+        x = act(nn.Dense(width, dot_general=dot, name="obs_in")(obs)
+                + nn.Dense(width, use_bias=False, dot_general=dot, name="action_in")(action))
         out = MLP(self.hidden_sizes[1:], 2 if self.distributional else 1, self.activation,
-                  name="mlp")(x)
+                  self.matmul_dtype, name="mlp")(x)
         if not self.distributional:
             return out[..., 0], None
         return out[..., 0], jax.nn.softplus(out[..., 1]) + self.min_std
@@ -170,6 +209,7 @@ class TwinCritic(nn.Module):
     activation: str = "gelu"
     distributional: bool = False
     min_std: float = 1e-3
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> CriticOutput:
@@ -180,6 +220,7 @@ class TwinCritic(nn.Module):
             in_axes=None,
             out_axes=0,
             axis_size=2,
-        )(self.hidden_sizes, self.activation, self.distributional, self.min_std, name="heads")
+        )(self.hidden_sizes, self.activation, self.distributional, self.min_std,
+          self.matmul_dtype, name="heads")
         mean, std = heads(obs, action)
         return CriticOutput(mean, std)

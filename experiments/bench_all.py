@@ -40,14 +40,13 @@ SECTIONS = ("env", "learner", "train", "peers", "gpu")
 #: Smaller sizes for --quick (section flags; --<section>-args come after and win).
 QUICK = {
     "env": ["--num-envs", "1,64", "--steps", "50", "--repeats", "2"],
-    "learner": ["--algos", "sac,dadac", "--seconds", "2", "--min-updates", "5",
-                "--matmul-size", "1024"],
+    "learner": ["--algos", "sac,dadac", "--seconds", "2", "--matmul-size", "1024",
+                "--k-values", "1,10"],
     "train": ["--sections", "first", "--chunks", "2", "--chunk-steps", "32"],
     "peers": ["--rollout-steps", "1000", "--vector-sizes", "1,2,4", "--learning-starts", "100",
               "--train-warmup", "20", "--train-steps", "200", "--rollout-repeats", "1"],
     "gpu_env": ["--num-envs", "1024,4096", "--steps", "50", "--repeats", "2"],
-    "gpu_learner": ["--batch-size", "1024", "--algos", "sac,dadac", "--seconds", "2",
-                    "--min-updates", "5"],
+    "gpu_learner": ["--batch-size", "1024", "--algos", "sac,dadac", "--seconds", "2"],
 }
 #: The GPU section's sizes without --quick.
 GPU_FULL = {
@@ -282,14 +281,16 @@ def _md_learner(results, key="learner", title="learner") -> list:
     learner = _get(results, *key.split("."))
     out = []
     if _get(learner, "variants"):
-        out += [f"### {title} (batch {learner.get('batch_size')})", "",
-                "| algo | updates/s | GFLOP/update | GFLOP/s | matmul GFLOP/s |",
-                "|---|---:|---:|---:|---:|"]
-        mm = learner.get("matmul_gflops")
+        out += [f"### {title} (batch {learner.get('batch_size')}, fastest mode of each)", "",
+                "| algo | matmul dtype | mode | updates/s | GFLOP/update | GFLOP/s "
+                "| own-dtype matmul GFLOP/s | ratio | vs float32 matmul |",
+                "|---|---|---|---:|---:|---:|---:|---:|---:|"]
         for r in learner["variants"]:
-            m = r.get("matmul_gflop_per_s", mm if isinstance(mm, (int, float)) else None)
-            out.append(f"| {r['algo']} | {r['updates_per_s']:.1f} | {r['gflop_per_update']:.2f} | "
-                       f"{r['gflop_per_s']:.1f} | {_fmt(m)} |")
+            out.append(f"| {r['algo']} | {r.get('matmul_dtype', 'float32')} | "
+                       f"{r.get('fastest_mode', '')} | {r['updates_per_s']:.1f} | "
+                       f"{r['gflop_per_update']:.2f} | {r['gflop_per_s']:.0f} | "
+                       f"{_fmt(r['matmul_gflop_per_s'], 0)} | {100 * r['ratio']:.0f}% | "
+                       f"{100 * r['ratio_to_float32_matmul']:.0f}% |")
         out.append("")
     return out
 

@@ -1,23 +1,30 @@
 """Learner throughput: updates/s and GFLOP/s of every algorithm; update time against K.
 
-For each algorithm, the compiled ``update`` (jit, state donated) is timed on a
-fixed synthetic batch with humanoid-sized inputs (obs 244, action 17 by
-default), and so is ``update_cycle`` (``policy_delay`` updates per call, the
-target networks batched over the cycle). Each is compiled twice: with XLA's
+For each algorithm and matmul dtype (``--matmul-dtypes``: float32, and
+bfloat16 mixed precision, ``LearnerConfig.matmul_dtype``), the compiled
+``update`` (jit, state donated) is timed on a fixed synthetic batch with
+humanoid-sized inputs (obs 244, action 17 by default), and so is
+``update_cycle`` (``policy_delay`` updates per call, the target networks
+batched over the cycle). float32 programs are compiled twice: with XLA's
 default CPU options, and with YNNPACK fusions off
 (``xla_cpu_experimental_ynn_fusion_type=""``, dots then go to Eigen), which
 is faster for these shapes on the 2-core CPU this project targets; a caller
-opts in with ``jax.jit(..., compiler_options=NO_YNN)``.
+opts in with ``jax.jit(..., compiler_options=NO_YNN)``. bfloat16 programs use
+the default options only (YNNPACK is what runs bfloat16 dots on the AMX
+units; without it they are slower than float32).
 
 FLOPs per update come from XLA's cost analysis of the compiled programs: the
 critic half every call plus the policy half every ``policy_delay``-th call
 (XLA counts a ``lax.cond`` as its costlier branch, so the whole update is not
-used), and ``update_cycle``'s own count divided by ``policy_delay``. A
-2048^3 float32 matmul (both compiler settings, the faster counts) is timed in
-short blocks interleaved with the update blocks, so both see the same load
-from other processes; ratios are against it. The "best" columns use the
-fastest block of each, the least disturbed by other load. ``jax.log_compiles``
-guards the timed loops: any compile there is counted and reported.
+used), and ``update_cycle``'s own count divided by ``policy_delay``. A large
+square matmul (``--matmul-size``, float32 and, when bfloat16 is measured, a
+bfloat16 one accumulating in float32; each under both compiler settings, the
+faster counts) is timed in short blocks interleaved with the update blocks,
+so all see the same load from other processes. Each row's ratio is against
+the matmul of its own dtype; bfloat16 rows also give the ratio against the
+float32 matmul. The "best" columns use the fastest block of each, the least
+disturbed by other load. ``jax.log_compiles`` guards the timed loops: any
+compile there is counted and reported.
 """
 
 from __future__ import annotations
@@ -35,6 +42,8 @@ _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else o
 #: XLA CPU options: YNNPACK fusions off (Eigen dots); faster here, see module doc.
 NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
 COMPILERS = (("default", {}), ("no_ynn", NO_YNN))
+#: The compiler settings measured for each matmul dtype (see the module doc).
+COMPILERS_FOR = {"float32": COMPILERS, "bfloat16": COMPILERS[:1]}
 
 
 def add_arguments(parser) -> None:
@@ -46,6 +55,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--action-size", type=int, default=17)
     parser.add_argument("--hidden", default="256,256,256", help="hidden sizes")
     parser.add_argument("--activation", default="gelu")
+    parser.add_argument("--matmul-dtypes", default="float32,bfloat16",
+                        help="dense-layer matmul operand dtypes to measure (comma-separated): "
+                             "float32, bfloat16 (mixed precision, float32 accumulation)")
     parser.add_argument("--seconds", type=float, default=4.0,
                         help="timed seconds per variant and mode")
     parser.add_argument("--block", type=float, default=0.3,
@@ -132,26 +144,29 @@ class _Timer:
         return self.total_units / self.total_s if self.total_s else float("nan")
 
 
-def _matmul_timer(n, options):
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    f = jax.jit(jnp.matmul, compiler_options=options or None).lower(a, a).compile()
+def _matmul_timer(n, options, dtype="float32"):
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32).astype(dtype)
+    matmul = lambda x, y: jnp.matmul(x, y, preferred_element_type=jnp.float32)  # noqa: E731
+    f = jax.jit(matmul, compiler_options=options or None).lower(a, a).compile()
     f(a, a).block_until_ready()
     return _Timer(lambda: f(a, a).block_until_ready(), 2.0 * n ** 3 / 1e9)
 
 
-def _setup(algo, args, delay, hidden):
+def _setup(algo, args, delay, hidden, matmul_dtype="float32"):
     """The learner for ``algo``, its initial state and a synthetic batch for it."""
     from dadac_jax.learner import LearnerConfig, make_learner
     cfg = LearnerConfig(algo=algo, hidden_sizes=hidden, activation=args.activation,
-                        batch_size=args.batch_size)
+                        batch_size=args.batch_size, matmul_dtype=matmul_dtype)
     learner = make_learner(cfg, args.obs_size, args.action_size, delay)
     batch = _synthetic_batch(jax.random.key(1), args.batch_size, learner.window,
                              args.obs_size, args.action_size, learner)
     return learner, learner.init(jax.random.key(0)), batch
 
 
-def bench_variant(algo, args, delay, hidden, counter, matmuls) -> dict:
-    learner, state, batch = _setup(algo, args, delay, hidden)
+def bench_variant(algo, dtype, args, delay, hidden, counter, matmuls) -> dict:
+    """One algorithm at one matmul dtype; ``matmuls``: {(dtype, compiler): timer}."""
+    learner, state, batch = _setup(algo, args, delay, hidden, dtype)
+    compilers = COMPILERS_FOR[dtype]
     d = learner.config.policy_delay
     batches = jax.tree.map(lambda x: jnp.stack([x] * d), batch)
     key = jax.random.key(2)
@@ -162,7 +177,7 @@ def bench_variant(algo, args, delay, hidden, counter, matmuls) -> dict:
     flops = critic_flops + policy_flops / d  # per update, as the schedule mixes them
 
     timers, info = {}, {}
-    for cname, options in COMPILERS:
+    for cname, options in compilers:
         t0 = time.perf_counter()
         update = jax.jit(learner.update, donate_argnums=0,
                          compiler_options=options or None).lower(state, batch, key).compile()
@@ -215,10 +230,13 @@ def bench_variant(algo, args, delay, hidden, counter, matmuls) -> dict:
 
     metrics = info["default"]["update_box"]["metrics"]
     finite = bool(all(np.isfinite(float(v)) for v in metrics.values()))
-    mm_mean = max(t.mean for t in matmuls.values())
-    mm_best = max(t.best for t in matmuls.values())
-    mm_cpu = max(t.per_cpu for t in matmuls.values())
-    row = {"algo": algo, "window": learner.window, "gflop_per_update": flops / 1e9,
+    same = [t for (d, _), t in matmuls.items() if d == dtype]
+    mm_mean = max(t.mean for t in same)
+    mm_best = max(t.best for t in same)
+    mm_cpu = max(t.per_cpu for t in same)
+    mm_f32 = max(t.mean for (d, _), t in matmuls.items() if d == "float32")
+    row = {"algo": algo, "matmul_dtype": dtype, "window": learner.window,
+           "gflop_per_update": flops / 1e9,
            "critic_gflop": critic_flops / 1e9, "policy_gflop": policy_flops / 1e9,
            "matmul_gflop_per_s": mm_mean, "best_matmul_gflop_per_s": mm_best,
            "cpu_normalised_matmul_gflop_per_s": mm_cpu,
@@ -230,8 +248,14 @@ def bench_variant(algo, args, delay, hidden, counter, matmuls) -> dict:
                      "ratio": t.mean * f / 1e9 / mm_mean,
                      "best_updates_per_s": t.best, "best_ratio": t.best * f / 1e9 / mm_best,
                      "cpu_normalised_updates_per_s": t.per_cpu,
-                     "cpu_normalised_ratio": t.per_cpu * f / 1e9 / mm_cpu}
-    row["compile_s"] = {c: info[c]["update_compile_s"] for c, _ in COMPILERS}
+                     "cpu_normalised_ratio": t.per_cpu * f / 1e9 / mm_cpu,
+                     "ratio_to_float32_matmul": t.mean * f / 1e9 / mm_f32}
+    row["compile_s"] = {c: info[c]["update_compile_s"] for c, _ in compilers}
+    # The fastest way to run this variant (mean over blocks), for summaries.
+    fastest = max(timers, key=lambda m: row[m]["updates_per_s"])
+    row.update(fastest_mode=fastest, updates_per_s=row[fastest]["updates_per_s"],
+               gflop_per_s=row[fastest]["gflop_per_s"], ratio=row[fastest]["ratio"],
+               ratio_to_float32_matmul=row[fastest]["ratio_to_float32_matmul"])
     return row
 
 
@@ -285,6 +309,13 @@ def main(args) -> dict:
     delay = delays.resolve(args.delay)
     hidden = tuple(int(h) for h in args.hidden.split(","))
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    dtypes = [d.strip() for d in args.matmul_dtypes.split(",") if d.strip()]
+    for d in dtypes:
+        if d not in COMPILERS_FOR:
+            raise ValueError(f"unknown matmul dtype {d!r} in --matmul-dtypes; valid: "
+                             f"{sorted(COMPILERS_FOR)}")
+    if "float32" not in dtypes:
+        dtypes.insert(0, "float32")  # the reference every ratio is quoted against
 
     counter = _CompileCounter()
     for name in ("jax._src.dispatch", "jax._src.interpreters.pxla", "jax._src.compiler",
@@ -294,33 +325,47 @@ def main(args) -> dict:
     print(f"device: {jax.devices()[0].device_kind}  delay: {delay.name} (K = {delay.max_delay})  "
           f"batch {args.batch_size}  obs {args.obs_size}  action {args.action_size}  "
           f"nets {hidden} {args.activation}")
-    matmuls = {c: _matmul_timer(args.matmul_size, o) for c, o in COMPILERS}
-    rows = [bench_variant(a, args, delay, hidden, counter, matmuls) for a in algos]
+    matmuls = {(d, c): _matmul_timer(args.matmul_size, o, d) for d in dtypes for c, o in COMPILERS}
+    rows = [bench_variant(a, d, args, delay, hidden, counter, matmuls) for a in algos for d in dtypes]
     k_table = k_scaling(args, hidden, counter) if args.k_values.strip() else {}
 
     modes = [f"{k}/{c}" for k in ("update", "cycle") for c, _ in COMPILERS]
-    print("updates/s (ratio = achieved GFLOP/s / 2048^3 matmul GFLOP/s); "
-          "mean over all blocks [best block]")
-    print(f"{'algo':7s} {'W':>2s} {'GFLOP/upd':>9s} "
+    n = args.matmul_size
+    print(f"\nupdates/s (ratio = achieved GFLOP/s / {n}^3 matmul GFLOP/s of the row's dtype); "
+          "mean over all blocks [best block]; '-': not measured (see the module doc)")
+    print(f"{'algo':13s} {'dtype':8s} {'W':>2s} {'GFLOP/upd':>9s} "
           + " ".join(f"{m:>22s}" for m in modes) + f" {'matmul':>13s} {'recompiles':>10s}")
     for r in rows:
         cells = " ".join(
             f"{r[m]['updates_per_s']:6.1f} {100 * r[m]['ratio']:3.0f}% "
-            f"[{r[m]['best_updates_per_s']:5.1f} {100 * r[m]['best_ratio']:3.0f}%]" for m in modes)
-        print(f"{r['algo']:7s} {r['window']:2d} {r['gflop_per_update']:9.2f} {cells} "
+            f"[{r[m]['best_updates_per_s']:5.1f} {100 * r[m]['best_ratio']:3.0f}%]"
+            if m in r else f"{'-':>22s}" for m in modes)
+        print(f"{r['algo']:13s} {r['matmul_dtype']:8s} {r['window']:2d} "
+              f"{r['gflop_per_update']:9.2f} {cells} "
               f"{r['matmul_gflop_per_s']:5.0f} [{r['best_matmul_gflop_per_s']:5.0f}] "
               f"{r['recompiles_while_timing']:10d}")
-    print(f"CPU-time normalised (rate per CPU-second of this process x {_CORES} cores: "
+    print(f"\nCPU-time normalised (rate per CPU-second of this process x {_CORES} cores: "
           "an estimate of the unshared rate): updates/s and ratio")
-    print(f"{'algo':7s} " + " ".join(f"{m:>15s}" for m in modes) + f" {'matmul':>7s}")
+    print(f"{'algo':13s} {'dtype':8s} " + " ".join(f"{m:>15s}" for m in modes) + f" {'matmul':>7s}")
     for r in rows:
-        print(f"{r['algo']:7s} " + " ".join(
+        print(f"{r['algo']:13s} {r['matmul_dtype']:8s} " + " ".join(
             f"{r[m]['cpu_normalised_updates_per_s']:9.1f} {100 * r[m]['cpu_normalised_ratio']:3.0f}%"
-            for m in modes) + f" {r['cpu_normalised_matmul_gflop_per_s']:7.0f}")
+            if m in r else f"{'-':>15s}" for m in modes)
+            + f" {r['cpu_normalised_matmul_gflop_per_s']:7.0f}")
+    f32 = max(t.mean for (d, _), t in matmuls.items() if d == "float32")
+    print(f"\nfastest mode of each (mean over blocks); float32 {n}^3 matmul: {f32:.0f} GFLOP/s")
+    print("| algo | matmul dtype | mode | updates/s | GFLOP/s | vs own-dtype matmul "
+          "| vs float32 matmul |")
+    print("|---|---|---|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['algo']} | {r['matmul_dtype']} | {r['fastest_mode']} | "
+              f"{r['updates_per_s']:.1f} | {r['gflop_per_s']:.0f} | {100 * r['ratio']:.0f}% | "
+              f"{100 * r['ratio_to_float32_matmul']:.0f}% |")
     try:
         print("load average at the end: %.1f %.1f %.1f" % os.getloadavg())
     except OSError:
         pass
     return {"delay": delay.name, "batch_size": args.batch_size, "obs_size": args.obs_size,
             "action_size": args.action_size, "hidden": list(hidden), "variants": rows,
+            "matmul_gflop_per_s": {f"{d}/{c}": t.mean for (d, c), t in matmuls.items()},
             "k_scaling": k_table}

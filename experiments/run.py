@@ -70,6 +70,9 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bpql-delay", type=int, default=None,
                    help="BPQL's assumed constant delay [the rounded mean of the total delay]")
     p.add_argument("--hidden", default=None, help="hidden layer sizes, comma separated [paper: 256,256,256]")
+    p.add_argument("--matmul-dtype", default=None, choices=("float32", "bfloat16"),
+                   help="dense-layer matmul operands: float32, or bfloat16 with float32 "
+                        "accumulation (faster on CPUs with AMX / AVX-512 BF16) [float32]")
     p.add_argument("--replay-size", type=int, default=None, help="replay capacity per seed [paper: 1000000]")
     p.add_argument("--episode-length", type=int, default=None, help="time limit (default: the env's own)")
     p.add_argument("--chunk-steps", type=int, default=None, help="env steps per compiled chunk [1000]")
@@ -100,6 +103,8 @@ def config_from_args(args, parser):
         learner_changes.update(critic_lr=args.lr, actor_lr=args.lr)
     if args.bpql_delay is not None:
         learner_changes["bpql_delay"] = args.bpql_delay
+    if args.matmul_dtype is not None:
+        learner_changes["matmul_dtype"] = args.matmul_dtype
     if args.hidden is not None:
         try:
             learner_changes["hidden_sizes"] = tuple(int(h) for h in args.hidden.split(","))

@@ -42,3 +42,13 @@ def test_incompatible_config_names_every_difference():
     assert "env: checkpoint has 'hopper', this run has 'humanoid'" in msg
     assert "learner.algo" in msg and "hidden_sizes" not in msg and "total_steps" not in msg
     checkpoint.check_compatible(saved, dict(saved, total_steps=10**6))  # budgets may change
+
+
+def test_checkpoint_older_than_a_config_field_means_its_default():
+    saved = {"env": "hopper", "learner": {"algo": "dadac"}}  # before matmul_dtype existed
+    checkpoint.check_compatible(saved, {"env": "hopper", "learner": {"algo": "dadac",
+                                                                     "matmul_dtype": "float32"}})
+    with pytest.raises(checkpoint.IncompatibleCheckpoint, match="matmul_dtype: checkpoint has "
+                                                                 "'float32', this run has 'bfloat16'"):
+        checkpoint.check_compatible(saved, {"env": "hopper", "learner": {
+            "algo": "dadac", "matmul_dtype": "bfloat16"}})

@@ -72,6 +72,7 @@ def jitted_update(learner):
     (dict(activation="swish2"), "'swish2'"),
     (dict(batch_size=2.5), "batch_size.*2.5"),
     (dict(target_entropy=float("nan")), "target_entropy.*nan"),
+    (dict(matmul_dtype="float16"), "matmul_dtype.*'float16'"),
 ])
 def test_config_validation_names_the_bad_value(kwargs, needle):
     with pytest.raises(ValueError, match=needle):

@@ -80,9 +80,10 @@ def env_step(s: EnvState, action):
     return nxt, (reward, obs, done)
 
 
-def make_setup(algo, seed=0):
+def make_setup(algo, seed=0, matmul_dtype="float32"):
     cfg = LearnerConfig(algo=algo, hidden_sizes=(64, 64), batch_size=128, gamma=0.9,
-                        critic_lr=1e-3, actor_lr=1e-3, alpha_lr=1e-3, tau=0.01)
+                        critic_lr=1e-3, actor_lr=1e-3, alpha_lr=1e-3, tau=0.01,
+                        matmul_dtype=matmul_dtype)
     learner = make_learner(cfg, 1, 1, DELAY)
     replay = make_replay(4096, N_ENVS, learner.window)
     return learner, replay
@@ -163,9 +164,12 @@ def test_test_env_conserves_reward_and_ends_episodes():
     np.testing.assert_allclose(total_agent, total_env, rtol=1e-5)
 
 
-@pytest.mark.parametrize("algo", ["dadac", "dsac", "sac_vc", "sac"])
-def test_variant_learns(algo):
-    learner, replay = make_setup(algo)
+@pytest.mark.parametrize("algo, matmul_dtype", [
+    ("dadac", "float32"), ("dsac", "float32"), ("sac_vc", "float32"), ("sac", "float32"),
+    ("dadac", "bfloat16"),  # mixed precision learns too
+])
+def test_variant_learns(algo, matmul_dtype):
+    learner, replay = make_setup(algo, matmul_dtype=matmul_dtype)
     init_ls, ls, metrics = train(learner, replay, jax.random.key(0))
     for name, v in metrics.items():
         assert np.all(np.isfinite(np.asarray(v))), name
@@ -179,7 +183,7 @@ def test_variant_learns(algo):
     frozen_ret, _ = evaluate(
         lambda o, k: learner.act(init_ls.params, o, k, deterministic=True), k_eval)
     learned, random_ret, frozen_ret = float(learned), float(random_ret), float(frozen_ret)
-    print(f"{algo}: learned {learned:.2f}  random {random_ret:.2f}  frozen {frozen_ret:.2f}")
+    print(f"{algo} ({matmul_dtype}): learned {learned:.2f}  random {random_ret:.2f}  frozen {frozen_ret:.2f}")
     bound = -6.0
     assert random_ret < bound and frozen_ret < bound  # the bound is out of their reach
     assert learned > bound, (learned, random_ret, frozen_ret)

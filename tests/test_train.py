@@ -119,6 +119,7 @@ def test_resume_refuses_other_config(tmp_path):
     (["--preset", "huge"], "huge"),
     (["--lr", "0"], "critic_lr"),
     (["--algo", "bpql", "--bpql-delay", "-2"], "bpql_delay"),
+    (["--matmul-dtype", "float16"], "float16"),
 ])
 def test_cli_bad_values_exit_2_with_message(args, message, capsys):
     from experiments import run
