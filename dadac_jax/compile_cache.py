@@ -3,7 +3,9 @@
 MJX environments take 10-15 s to compile one humanoid step on CPU; the cache
 makes a second start (a resumed run, a rerun of the tests) skip that.
 Set ``DADAC_JAX_CACHE_DIR`` to move it, or ``DADAC_JAX_CACHE_DIR=off`` to
-disable it.
+disable it. Beside it, :func:`program_dir` holds the traced programs of
+:mod:`dadac_jax.program_cache` (so a warm start does not trace either); it
+follows the compile cache: moved and disabled with it.
 """
 
 from __future__ import annotations
@@ -31,3 +33,13 @@ def enable(path: str | os.PathLike | None = None) -> Path | None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return target
+
+
+def program_dir() -> Path | None:
+    """Where traced programs are stored: ``<compile cache>_programs`` beside the
+    compilation cache JAX is using now (None while that cache is off)."""
+    current = jax.config.jax_compilation_cache_dir
+    if not current:
+        return None
+    path = Path(current)
+    return path.parent / (path.name + "_programs")

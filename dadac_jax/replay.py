@@ -114,9 +114,11 @@ def bytes_per_transition(example: Transition) -> int:
                    for x in jax.tree.leaves(example)))
 
 
-def replay_bytes(capacity_per_env: int, num_envs: int, example: Transition) -> int:
-    """Bytes of a whole :class:`ReplayState` (data plus per-row pointers)."""
-    return int(capacity_per_env) * int(num_envs) * bytes_per_transition(example) + 8 * int(num_envs)
+def replay_bytes(capacity_per_env: int, num_envs: int, example) -> int:
+    """Bytes of a whole :class:`ReplayState` (data plus per-row pointers);
+    ``example``: an example :class:`Transition`, or its bytes per transition."""
+    per = int(example) if isinstance(example, (int, np.integer)) else bytes_per_transition(example)
+    return int(capacity_per_env) * int(num_envs) * per + 8 * int(num_envs)
 
 
 def _positive_int(name, v) -> int:

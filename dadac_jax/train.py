@@ -25,7 +25,9 @@ batch axis; XLA's SPMD partitioner turns the gradient sums into all-reduces.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import functools
 import math
 import os
 import time
@@ -198,18 +200,30 @@ class ChunkMetrics(NamedTuple):
     learner: dict            # learner metrics averaged over the chunk's updates
 
 
-class Components(NamedTuple):
-    config: TrainConfig
-    env: Any
-    learner: Any
-    replay: Any
-    example_transition: Any
+class Components:
+    """The env, learner and replay of a config (from :func:`build`).
+
+    ``example_transition`` (one unbatched transition with the shapes and
+    dtypes replay stores) is computed on first use: it traces the env.
+    """
+
+    def __init__(self, config: TrainConfig, env, learner, replay):
+        self.config, self.env, self.learner, self.replay = config, env, learner, replay
+
+    @functools.cached_property
+    def example_transition(self) -> Transition:
+        return example_transition(self.learner, self.env)
 
 
-def build(config: TrainConfig, env=None) -> Components:
-    """Builds the env, learner and replay a config describes."""
+def build(config: TrainConfig, env=None, obs_size: Optional[int] = None) -> Components:
+    """Builds the env, learner and replay a config describes.
+
+    ``obs_size``: the env's observation size when the caller knows it (a
+    stored program's record), so the env is not traced to find it.
+    """
     env = env if env is not None else config.make_env()
-    learner = learner_lib.make_learner(config.learner, env.observation_size, env.action_size,
+    obs_size = env.observation_size if obs_size is None else int(obs_size)
+    learner = learner_lib.make_learner(config.learner, obs_size, env.action_size,
                                        env.total_delay)
     have = getattr(env, "action_history", 0)
     if learner.action_history and have != learner.action_history:
@@ -217,8 +231,7 @@ def build(config: TrainConfig, env=None) -> Components:
                          f"sent but the env keeps {have} (envs.make(..., action_history="
                          f"{learner.action_history}))")
     replay = replay_lib.make_replay(config.replay_per_env, config.num_envs, learner.window)
-    example = example_transition(learner, env)
-    return Components(config, env, learner, replay, example)
+    return Components(config, env, learner, replay)
 
 
 def transition_from_step(learner, state, action, next_state) -> Transition:
@@ -330,6 +343,10 @@ def _make_train(c: Components):
         xs = (jax.random.split(key, updates_per_iter), jnp.arange(updates_per_iter, dtype=jnp.int32))
         ls, metrics = jax.lax.scan(one, learner_state, xs)
         return ls, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+
+    # Behind jit so its trace is cached: the metric-shape queries below and
+    # the step itself trace the learner once (inlined in the chunk program).
+    do_updates = jax.jit(do_updates)
 
     def iteration_one(seed_state, learning, updates):
         learner_state, replay_state, env_state, key, ep_return, ep_length, stats, msum = seed_state
@@ -459,9 +476,12 @@ def shardings(state_shape: TrainState, mesh: jax.sharding.Mesh) -> TrainState:
         step=rep, updates=rep)
 
 
-def memory_bytes(c: Components) -> int:
-    """Replay bytes for all seeds (the dominant allocation)."""
-    per_seed = replay_lib.replay_bytes(c.config.replay_per_env, c.config.num_envs, c.example_transition)
+def memory_bytes(c: Components, per_transition: Optional[int] = None) -> int:
+    """Replay bytes for all seeds (the dominant allocation); ``per_transition``
+    (bytes, when known) saves tracing the env for the example transition."""
+    per_seed = replay_lib.replay_bytes(c.config.replay_per_env, c.config.num_envs,
+                                       c.example_transition if per_transition is None
+                                       else int(per_transition))
     return int(per_seed) * c.config.seeds
 
 
@@ -472,20 +492,108 @@ def total_memory_bytes() -> int:
         return 0
 
 
-def check_memory(c: Components, fraction: float = 0.7) -> None:
+def check_memory(c: Components, fraction: float = 0.7,
+                 per_transition: Optional[int] = None) -> None:
     """Refuses, with the figures, a config whose replay cannot fit in memory.
 
     The budget is ``fraction`` of physical memory (the rest is for the
     program, XLA's temporaries and a checkpoint's host copy).
+    ``per_transition``: bytes per stored transition when known (else the
+    example transition's).
     """
-    need = memory_bytes(c)
+    per = replay_lib.bytes_per_transition(c.example_transition) if per_transition is None \
+        else int(per_transition)
+    need = memory_bytes(c, per)
     have = total_memory_bytes()
     if have and need > fraction * have:
-        per = replay_lib.bytes_per_transition(c.example_transition)
         raise MemoryError(
             f"replay needs {need / 2**30:.1f} GiB ({per} B/transition x {c.config.replay_per_env} "
             f"x {c.config.num_envs} envs x {c.config.seeds} seeds) but this machine has "
             f"{have / 2**30:.1f} GiB ({fraction:.0%} usable): lower --replay-size, --seeds or --steps")
+
+
+class Programs(NamedTuple):
+    """A config's compiled programs (from :func:`compile_programs`).
+
+    ``init() -> TrainState`` and ``run_chunk(state) -> (state, ChunkMetrics)``
+    (the state donated) are compiled; ``evaluate(learner_states, key)`` is
+    jitted and compiles at its first call. ``state_shape`` is the state's
+    pytree of ``jax.ShapeDtypeStruct`` with its shardings, ``state_shardings``
+    the shardings alone. ``stored`` says whether the traced programs came
+    from the program store (no tracing this start).
+    """
+
+    components: Components
+    mesh: jax.sharding.Mesh
+    state_shape: TrainState
+    state_shardings: TrainState
+    init: Callable
+    run_chunk: Callable
+    evaluate: Callable
+    stored: bool
+
+
+def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="default") -> Programs:
+    """Builds, traces and compiles everything a training run needs before its
+    first update, as fast as a start can.
+
+    * On one device, and unless ``env`` is an object (not described by the
+      config), the traced programs live in a :class:`~dadac_jax.program_cache.ProgramStore`
+      (``store_dir``; ``"default"``: :func:`dadac_jax.compile_cache.program_dir`,
+      None while the compilation cache is off): a warm start reads them back
+      instead of tracing (with the env's observation size and bytes per
+      transition recorded beside them), and their compiles are
+      compilation-cache hits.
+    * ``init`` and ``run_chunk`` compile concurrently (XLA compiles outside
+      the GIL), so a cold start waits for the longer compile, not the sum.
+    """
+    from dadac_jax import compile_cache, program_cache
+
+    mesh = make_mesh(config, devices)
+    if store_dir == "default":
+        store_dir = compile_cache.program_dir()
+    store = None
+    if store_dir is not None and env is None and mesh.size == 1:
+        store = program_cache.ProgramStore(store_dir, config.to_dict(), list(mesh.devices.flat))
+    meta = store.meta() if store is not None else None
+    c = build(config, env, obs_size=meta["obs_size"] if meta else None)
+    check_memory(c, per_transition=meta["bytes_per_transition"] if meta else None)
+    init, run_chunk = _make_train(c)
+    evaluate = make_evaluate(config, c.env, c.learner)
+
+    if store is None:
+        state_shape = jax.eval_shape(init)
+        sh = shardings(state_shape, mesh)
+        init_j = jax.jit(init, out_shardings=sh)
+        run_j = jax.jit(run_chunk, in_shardings=(sh,), donate_argnums=0)
+        eval_j = jax.jit(evaluate)
+    else:
+        init_s = store.function("init", init, lambda: ())
+        state_shape = init_s.out_shape
+        run_s = store.function("run_chunk", run_chunk, lambda: (state_shape,))
+        sh = shardings(state_shape, mesh)
+        init_j = jax.jit(init_s, out_shardings=sh)
+        run_j = jax.jit(run_s, in_shardings=(sh,), donate_argnums=0)
+        learner_shape = state_shape.learner
+        key_shape = jax.ShapeDtypeStruct((2,), jnp.uint32)
+
+        @functools.lru_cache(maxsize=None)
+        def stored_evaluate():  # traced (or read back) at the first evaluation
+            return jax.jit(store.function("evaluate", evaluate, lambda: (learner_shape, key_shape)))
+
+        eval_j = lambda learner_states, key: stored_evaluate()(learner_states, key)  # noqa: E731
+        if meta is None:
+            store.save_meta({"obs_size": c.learner.obs_size,
+                             "bytes_per_transition": replay_lib.bytes_per_transition(
+                                 c.example_transition)})
+    state_shape = jax.tree.map(lambda s, d: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=d),
+                               state_shape, sh)
+    # Lowering is Python (serial); the two compiles then overlap.
+    lowered = (init_j.lower(), run_j.lower(state_shape))
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        init_c, run_c = pool.map(lambda low: low.compile(), lowered)
+    return Programs(c, mesh, state_shape, sh, init_c, run_c, eval_j,
+                    stored=store is not None and meta is not None)
 
 
 def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = None,
@@ -522,16 +630,8 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
             config = dataclasses.replace(config, env=env)
     elif env is not None:
         env_obj = env
-    c = build(config, env_obj)
-    check_memory(c)
-    init, run_chunk = _make_train(c)
-    evaluate = make_evaluate(config, c.env, c.learner)
-
-    mesh = make_mesh(config, devices)
-    state_shape = jax.eval_shape(init)
-    sh = shardings(state_shape, mesh)
-    run_j = jax.jit(run_chunk, in_shardings=(sh,), donate_argnums=0)
-    eval_j = jax.jit(evaluate)
+    progs = compile_programs(config, env_obj, devices)
+    c, run_j, eval_j = progs.components, progs.run_chunk, progs.evaluate
     config_dict = config.to_dict()
     ckpt_dir = os.path.join(out, "checkpoints") if out else None
 
@@ -544,12 +644,9 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
             raise FileNotFoundError(f"--resume {out}: no checkpoint in {ckpt_dir}")
         meta = ckpt_lib.load_meta(ckpt_dir, start_step)
         ckpt_lib.check_compatible(meta["config"], config_dict, path=f"{ckpt_dir}/step_{start_step}")
-        like = jax.tree.map(lambda s, shd: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=shd),
-                            state_shape, sh)
-        state = ckpt_lib.restore(ckpt_dir, start_step, like)
-        state = TrainState(*state)
+        state = TrainState(*ckpt_lib.restore(ckpt_dir, start_step, progs.state_shape))
     else:
-        state = jax.jit(init, out_shardings=sh)()
+        state = progs.init()
 
     log = RunLog(out, config_dict, resume_step=start_step, title=_title(config)) if out else None
     rows: list[dict] = list(log.rows) if log else []

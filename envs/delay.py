@@ -243,6 +243,12 @@ class DelayWrapper(Env):
         self.sim_reset = sim_reset
         self.record_delays = bool(record_delays)
         self._obs_size = None
+        # The simulator's reset/step behind jit: jit caches their traces, so
+        # an MJX model's Python is traced once per input signature however
+        # often this wrapper is traced (shape queries, init, the train step);
+        # inside an outer jit they are inlined, so nothing else changes.
+        self._sim_reset_fn = jax.jit(lambda key: canonicalize(self.env.reset(key)))
+        self._sim_step_fn = jax.jit(lambda s, a: canonicalize(self.env.step(s, a)))
 
     # ------------------------------------------------------------------ API
     @property
@@ -273,7 +279,7 @@ class DelayWrapper(Env):
         if self._obs_size is None:
             # Brax's PipelineEnv.observation_size runs a reset eagerly (slow for
             # MJX); tracing it abstractly gives the same shape at no compute.
-            obs = jax.eval_shape(self.env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32)).obs
+            obs = jax.eval_shape(self._sim_reset_fn, jax.ShapeDtypeStruct((2,), jnp.uint32)).obs
             if not hasattr(obs, "shape") or len(obs.shape) != 1:
                 raise TypeError(f"DelayWrapper needs a flat array observation, got {obs!r}")
             self._obs_size = int(obs.shape[0])
@@ -314,7 +320,7 @@ class DelayWrapper(Env):
         return done & ~trunc, trunc
 
     def _sim_reset(self, key) -> State:
-        return canonicalize(self.env.reset(key))
+        return self._sim_reset_fn(key)
 
     def _init_queues(self, sim: State, key, sim_init) -> DelayQueues:
         """Queues of a new episode whose simulator state is ``sim``."""
@@ -419,8 +425,8 @@ class DelayWrapper(Env):
         # 3. physics (frozen once the simulator is done).
         sim_prev = self._sim_state(state.pipeline_state, q)
         frozen = sim_prev.done > 0
-        # tree.map copies the containers: envs mutate state.info / metrics in place.
-        sim_next = canonicalize(self.env.step(jax.tree.map(lambda x: x, sim_prev), applied))
+        # (envs mutate state.info / metrics in place: jit hands them fresh containers)
+        sim_next = self._sim_step_fn(sim_prev, applied)
         sim = _where(frozen, sim_prev, sim_next)
         env_reward = jnp.where(frozen, jnp.zeros((), _F32), sim.reward)
         term, trunc = self._flags(sim)

@@ -66,12 +66,10 @@ def worker(spec: dict) -> dict:
 
     compile_cache.enable(spec["cache_dir"])
     config = _config(spec, spec["algo"], spec["seeds"], spec["num_envs"])
-    c = train.build(config)
-    init, run_chunk = train._make_train(c)
-    mesh = train.make_mesh(config)
-    sh = train.shardings(jax.eval_shape(init), mesh)
-    state = jax.jit(init, out_shardings=sh)()
-    run = jax.jit(run_chunk, in_shardings=(sh,), donate_argnums=0)
+    progs = train.compile_programs(config)  # what train() does before its first chunk
+    t_compiled = time.time() - t_start
+    state = progs.init()
+    run = progs.run_chunk
     state, m = run(state)
     jax.block_until_ready(state)
     first_update = time.time() - t_start
@@ -82,7 +80,8 @@ def worker(spec: dict) -> dict:
         jax.block_until_ready(state)
         times.append(time.perf_counter() - t0)
     per_seed = config.steps_per_chunk / (sum(times) / len(times))
-    return {"first_update_s": first_update, "steps_per_s_per_seed": per_seed,
+    return {"first_update_s": first_update, "compiled_s": t_compiled,
+            "programs_from_store": progs.stored, "steps_per_s_per_seed": per_seed,
             "aggregate_steps_per_s": per_seed * config.seeds, "devices": len(jax.devices()),
             "updates": int(state.updates)}
 
