@@ -21,6 +21,11 @@ split over all local devices along the env axis, everything else replicated.
 Replay sampling is stratified over env rows and vmapped over them, so each
 device gathers from its own rows and the learner's batch is sharded on its
 batch axis; XLA's SPMD partitioner turns the gradient sums into all-reduces.
+
+:func:`compile_programs` is what a start does before its first update, as
+fast as it can: traced programs are read back from the program store
+(:mod:`dadac_jax.program_cache`) when a previous start left them, and the
+init and chunk programs compile concurrently.
 """
 
 from __future__ import annotations
@@ -48,6 +53,8 @@ __all__ = [
     "TrainState",
     "make_train",
     "make_evaluate",
+    "compile_programs",
+    "Programs",
     "build",
     "shardings",
     "train",
@@ -630,13 +637,11 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
             config = dataclasses.replace(config, env=env)
     elif env is not None:
         env_obj = env
-    progs = compile_programs(config, env_obj, devices)
-    c, run_j, eval_j = progs.components, progs.run_chunk, progs.evaluate
     config_dict = config.to_dict()
     ckpt_dir = os.path.join(out, "checkpoints") if out else None
 
     start_step = None
-    if resume:
+    if resume:  # checked before anything compiles: a wrong directory fails at once
         if not out:
             raise ValueError("resume needs a run directory (out)")
         start_step = ckpt_lib.latest(ckpt_dir)
@@ -644,6 +649,10 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
             raise FileNotFoundError(f"--resume {out}: no checkpoint in {ckpt_dir}")
         meta = ckpt_lib.load_meta(ckpt_dir, start_step)
         ckpt_lib.check_compatible(meta["config"], config_dict, path=f"{ckpt_dir}/step_{start_step}")
+
+    progs = compile_programs(config, env_obj, devices)
+    c, run_j, eval_j = progs.components, progs.run_chunk, progs.evaluate
+    if resume:
         state = TrainState(*ckpt_lib.restore(ckpt_dir, start_step, progs.state_shape))
     else:
         state = progs.init()

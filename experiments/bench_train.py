@@ -4,8 +4,10 @@ Every measurement runs in a fresh subprocess (so "cold" really is cold and
 host-device counts can differ), at 1 gradient update per env step:
 
   first update   seconds from process start to the end of the first chunk that
-                 made an update, with an empty compilation cache (cold) and
-                 again with the cache that run filled (warm)
+                 made an update, with an empty compilation cache and program
+                 store (cold) and again with what that run left there (warm:
+                 programs read back, not traced; compiles are cache hits).
+                 It runs what ``train()`` runs: ``train.compile_programs``
   steady state   env steps/s per seed after compilation, over --chunks chunks
   seeds          aggregate env steps/s (seeds x per-seed) with 1, 2, 4, 8 seeds
                  vmapped in one program
@@ -114,8 +116,9 @@ def main(args) -> dict:
         print("| algo | cold cache (s) | warm cache (s) | steady env steps/s |")
         print("|---|---|---|---|")
         for algo in algos:
-            with tempfile.TemporaryDirectory() as cache:
-                spec = dict(base, algo=algo, seeds=1, num_envs=args.num_envs, cache_dir=cache)
+            with tempfile.TemporaryDirectory() as tmp:  # compile cache and program store
+                spec = dict(base, algo=algo, seeds=1, num_envs=args.num_envs,
+                            cache_dir=os.path.join(tmp, "jax_compile_cache"))
                 cold = _run(spec)
                 warm = _run(spec)
             results["first"][algo] = {"cold": cold, "warm": warm}

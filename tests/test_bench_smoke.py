@@ -1,0 +1,27 @@
+"""The learner benchmark runs on tiny sizes and its results render (structure, not speed)."""
+
+import argparse
+
+from experiments import bench_all, bench_learner
+
+
+def test_learner_bench_runs_and_renders():
+    p = argparse.ArgumentParser()
+    bench_learner.add_arguments(p)
+    args = p.parse_args(["--algos", "sac,dadac", "--obs-size", "8", "--action-size", "2",
+                         "--hidden", "16,16", "--batch-size", "16", "--seconds", "0.2",
+                         "--block", "0.05", "--matmul-size", "128", "--k-values", "2",
+                         "--k-algos", "dadac"])
+    res = bench_learner.main(args)
+    rows = {(r["algo"], r["matmul_dtype"]): r for r in res["variants"]}
+    assert set(rows) == {(a, d) for a in ("sac", "dadac") for d in ("float32", "bfloat16")}
+    for (algo, dtype), r in rows.items():
+        assert r["metrics_finite"] and r["recompiles_while_timing"] == 0
+        assert r["updates_per_s"] > 0 and r["gflop_per_update"] > 0
+        assert ("update/no_ynn" in r) == (dtype == "float32")  # bfloat16 needs YNNPACK
+    # DADAC computes targets at every offset of its window: more FLOPs than SAC
+    assert rows["dadac", "float32"]["gflop_per_update"] > rows["sac", "float32"]["gflop_per_update"]
+    assert set(res["k_scaling"]) == {"2"} and res["k_scaling"]["2"]["dadac"]["window"] == 3
+    md = "\n".join(bench_all._md_learner({"learner": res}))
+    assert "not rendered" not in md
+    assert md.count("| dadac | bfloat16 |") == 1 and md.count("| sac | float32 |") == 1
