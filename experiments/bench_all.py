@@ -304,6 +304,19 @@ def _md_train(results) -> list:
             out.append(f"| {algo} | {r['cold']['first_update_s']:.1f} | "
                        f"{r['warm']['first_update_s']:.1f} | {r['warm']['steps_per_s_per_seed']:.1f} |")
         out.append("")
+    for name, unit in (("seeds", "seeds in one program"), ("devices", "host devices")):
+        table = _get(train, name)
+        if not table:
+            continue
+        counts = sorted({int(c) for row in table.values() for c in row})
+        out += [f"### train: aggregate env steps/s against {unit}", "",
+                "| algo | " + " | ".join(str(c) for c in counts) + f" | {counts[-1]} vs {counts[0]} |",
+                "|---|" + "---:|" * (len(counts) + 1)]
+        for algo, row in table.items():
+            rates = [row[str(c)]["aggregate_steps_per_s"] for c in counts]
+            out.append(f"| {algo} | " + " | ".join(f"{v:.1f}" for v in rates)
+                       + f" | {rates[-1] / rates[0]:.2f}x |")
+        out.append("")
     return out
 
 

@@ -44,6 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--chunks", type=int, default=3, help="chunks timed after the first")
     p.add_argument("--hidden", default="256,256,256")
     p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--matmul-dtype", default="float32", choices=("float32", "bfloat16"),
+                   help="the learner's dense-layer matmul operands (LearnerConfig.matmul_dtype)")
     p.add_argument("--sections", default="first,seeds,devices",
                    help="which tables: first (cold/warm first update), seeds, devices")
 
@@ -53,7 +55,8 @@ def _config(args, algo: str, seeds: int, num_envs: int):
     from dadac_jax.train import TrainConfig
 
     learner = LearnerConfig(algo=algo, hidden_sizes=tuple(int(h) for h in args["hidden"].split(",")),
-                            batch_size=args["batch_size"])
+                            batch_size=args["batch_size"],
+                            matmul_dtype=args.get("matmul_dtype", "float32"))
     return TrainConfig(env=args["env"], obs_delay=args["delay"], learner=learner, num_envs=num_envs,
                        total_steps=10**6, warmup_steps=0, replay_size=20_000 * seeds,
                        chunk_steps=args["chunk_steps"], eval_every=0, seeds=seeds)
@@ -105,14 +108,17 @@ def main(args) -> dict:
     from dadac_jax import compile_cache
 
     base = {"env": args.env, "delay": args.delay, "hidden": args.hidden, "batch_size": args.batch_size,
+            "matmul_dtype": args.matmul_dtype,
             "chunk_steps": args.chunk_steps, "chunks": args.chunks}
     sections = set(args.sections.split(","))
     algos = args.algos.split(",")
-    results: dict = {"env": args.env, "delay": args.delay, "first": {}, "seeds": {}, "devices": {}}
+    results: dict = {"env": args.env, "delay": args.delay, "matmul_dtype": args.matmul_dtype,
+                     "first": {}, "seeds": {}, "devices": {}}
     warm_cache = str(compile_cache.default_dir())
 
     if "first" in sections:
-        print(f"\n## time to first update ({args.env}, {args.delay}, 1 update/env step)\n")
+        print(f"\n## time to first update ({args.env}, {args.delay}, 1 update/env step, "
+              f"{args.matmul_dtype} matmuls)\n")
         print("| algo | cold cache (s) | warm cache (s) | steady env steps/s |")
         print("|---|---|---|---|")
         for algo in algos:
@@ -127,7 +133,7 @@ def main(args) -> dict:
 
     def scaling_table(name, title, counts, unit, measure):
         """One row per algo: aggregate env steps/s at each count, last vs first."""
-        print(f"\n## {title}\n")
+        print(f"\n## {title} ({args.matmul_dtype} matmuls)\n")
         print("| algo | " + " | ".join(f"{c} {unit}" for c in counts) + f" | {counts[-1]} vs {counts[0]} |")
         print("|---|" + "---|" * (len(counts) + 1))
         for algo in algos:
