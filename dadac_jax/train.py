@@ -525,15 +525,13 @@ class Programs(NamedTuple):
     ``init() -> TrainState`` and ``run_chunk(state) -> (state, ChunkMetrics)``
     (the state donated) are compiled; ``evaluate(learner_states, key)`` is
     jitted and compiles at its first call. ``state_shape`` is the state's
-    pytree of ``jax.ShapeDtypeStruct`` with its shardings, ``state_shardings``
-    the shardings alone. ``stored`` says whether the traced programs came
+    pytree of ``jax.ShapeDtypeStruct`` with its shardings. ``stored`` says whether the traced programs came
     from the program store (no tracing this start).
     """
 
     components: Components
     mesh: jax.sharding.Mesh
     state_shape: TrainState
-    state_shardings: TrainState
     init: Callable
     run_chunk: Callable
     evaluate: Callable
@@ -569,18 +567,13 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
     evaluate = make_evaluate(config, c.env, c.learner)
 
     if store is None:
+        init_fn, run_fn = init, run_chunk
         state_shape = jax.eval_shape(init)
-        sh = shardings(state_shape, mesh)
-        init_j = jax.jit(init, out_shardings=sh)
-        run_j = jax.jit(run_chunk, in_shardings=(sh,), donate_argnums=0)
         eval_j = jax.jit(evaluate)
     else:
-        init_s = store.function("init", init, lambda: ())
-        state_shape = init_s.out_shape
-        run_s = store.function("run_chunk", run_chunk, lambda: (state_shape,))
-        sh = shardings(state_shape, mesh)
-        init_j = jax.jit(init_s, out_shardings=sh)
-        run_j = jax.jit(run_s, in_shardings=(sh,), donate_argnums=0)
+        init_fn = store.function("init", init, lambda: ())
+        state_shape = init_fn.out_shape
+        run_fn = store.function("run_chunk", run_chunk, lambda: (state_shape,))
         learner_shape = state_shape.learner
         key_shape = jax.ShapeDtypeStruct((2,), jnp.uint32)
 
@@ -593,13 +586,16 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
             store.save_meta({"obs_size": c.learner.obs_size,
                              "bytes_per_transition": replay_lib.bytes_per_transition(
                                  c.example_transition)})
+    sh = shardings(state_shape, mesh)
+    init_j = jax.jit(init_fn, out_shardings=sh)
+    run_j = jax.jit(run_fn, in_shardings=(sh,), donate_argnums=0)
     state_shape = jax.tree.map(lambda s, d: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=d),
                                state_shape, sh)
     # Lowering is Python (serial); the two compiles then overlap.
     lowered = (init_j.lower(), run_j.lower(state_shape))
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
         init_c, run_c = pool.map(lambda low: low.compile(), lowered)
-    return Programs(c, mesh, state_shape, sh, init_c, run_c, eval_j,
+    return Programs(c, mesh, state_shape, init_c, run_c, eval_j,
                     stored=store is not None and meta is not None)
 
 

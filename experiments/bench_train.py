@@ -34,6 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from dadac_jax.networks import MATMUL_DTYPES
+
     p.add_argument("--env", default="humanoid")
     p.add_argument("--delay", default="double_gaussian", help="observation delay")
     p.add_argument("--algos", default="dadac,sac", help="comma-separated algorithms")
@@ -44,7 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--chunks", type=int, default=3, help="chunks timed after the first")
     p.add_argument("--hidden", default="256,256,256")
     p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--matmul-dtype", default="float32", choices=("float32", "bfloat16"),
+    p.add_argument("--matmul-dtype", default="float32", choices=MATMUL_DTYPES,
                    help="the learner's dense-layer matmul operands (LearnerConfig.matmul_dtype)")
     p.add_argument("--sections", default="first,seeds,devices",
                    help="which tables: first (cold/warm first update), seeds, devices")

@@ -44,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
     """The flags that make a TrainConfig (shared with ``experiments.compare``)."""
     from dadac_jax import presets
+    from dadac_jax.networks import MATMUL_DTYPES
 
     p.add_argument("--env", default="humanoid", help="environment (see envs.names())")
     p.add_argument("--delay", default=None,
@@ -70,7 +71,7 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bpql-delay", type=int, default=None,
                    help="BPQL's assumed constant delay [the rounded mean of the total delay]")
     p.add_argument("--hidden", default=None, help="hidden layer sizes, comma separated [paper: 256,256,256]")
-    p.add_argument("--matmul-dtype", default=None, choices=("float32", "bfloat16"),
+    p.add_argument("--matmul-dtype", default=None, choices=MATMUL_DTYPES,
                    help="dense-layer matmul operands: float32, or bfloat16 with float32 "
                         "accumulation (faster on CPUs with AMX / AVX-512 BF16) [float32]")
     p.add_argument("--replay-size", type=int, default=None, help="replay capacity per seed [paper: 1000000]")
