@@ -87,6 +87,7 @@ def dense_dot_general(matmul_dtype: str = "float32") -> Optional[Callable]:
 
 
 def get_activation(name: str) -> Callable[[jax.Array], jax.Array]:
+    """The activation function registered as ``name`` in :data:`ACTIVATIONS`."""
     if name not in ACTIVATIONS:
         raise ValueError(f"unknown activation {name!r}; valid: {sorted(ACTIVATIONS)}")
     return ACTIVATIONS[name]
