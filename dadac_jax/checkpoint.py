@@ -1,10 +1,14 @@
-"""Atomic checkpoints of the full training state (orbax), and resume checks.
+"""Atomic, verified checkpoints of the full training state (orbax), and resume checks.
 
 A checkpoint directory holds ``step_<N>/`` folders written by orbax (which
-writes to a temporary name and renames on commit, so a crash mid-write never
-leaves a half checkpoint under a final name) and, beside each, a
-``step_<N>.json`` with the config and host-side counters, written to a
-temporary file and renamed. A checkpoint counts only when both exist.
+writes to a temporary name and renames on commit) and, beside each, a record
+``step_<N>.json``: the config, the host-side counters and the size and
+sha256 of every file in ``step_<N>/``. The record is written last (temporary
+file, fsync, rename), so a checkpoint counts only once all of its data is on
+disk. :func:`verify` re-reads the files against the record; :func:`newest_intact`
+is what a resume uses: the newest checkpoint that verifies, with a warning
+naming each newer one that does not and what is wrong with it (a truncated
+or changed file, a missing file, an unreadable record).
 
 A checkpoint from an incompatible config is refused by :func:`check_compatible`
 with a message listing every field that differs.
@@ -12,10 +16,12 @@ with a message listing every field that differs.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
 import shutil
+import warnings
 from pathlib import Path
 from typing import Any, Optional
 
@@ -24,21 +30,26 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from dadac_jax.errors import CheckpointError, ConfigError
+
 __all__ = [
     "save",
     "restore",
     "latest",
     "list_steps",
+    "verify",
+    "newest_intact",
+    "DamagedCheckpoint",
     "check_compatible",
     "IncompatibleCheckpoint",
     "RESUMABLE_FIELDS",
 ]
 
 #: Config fields a resumed run may change: budgets and host-side schedules.
-#: (``replay_size`` is compared through the derived ``replay_capacity_per_env``,
-#: the size the saved replay actually has.)
+#: (``replay_size`` and ``replay_capacity`` are compared through the derived
+#: ``replay_capacity_per_env``, the size the saved replay actually has.)
 RESUMABLE_FIELDS = frozenset({"total_steps", "eval_every", "eval_episodes", "checkpoint_every",
-                              "chunk_steps", "replay_size"})
+                              "chunk_steps", "replay_size", "replay_capacity"})
 
 #: Config fields added after checkpoints were first written, with the value a
 #: config without the field means (an older checkpoint stays resumable).
@@ -47,8 +58,12 @@ ADDED_FIELDS = {"learner.matmul_dtype": "float32"}
 _STEP = re.compile(r"^step_(\d+)$")
 
 
-class IncompatibleCheckpoint(ValueError):
+class IncompatibleCheckpoint(ConfigError):
     """The checkpoint was written by a config this run cannot continue."""
+
+
+class DamagedCheckpoint(ValueError):
+    """A checkpoint whose files do not match its record (the message says how)."""
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -80,7 +95,8 @@ def check_compatible(saved: dict, current: dict, path: str = "") -> None:
 
 
 def list_steps(directory: str | os.PathLike) -> list[int]:
-    """Steps of the complete checkpoints in ``directory``, ascending."""
+    """Steps of the checkpoints in ``directory`` that have their record, ascending
+    (not verified: see :func:`verify`)."""
     d = Path(directory)
     if not d.is_dir():
         return []
@@ -106,30 +122,112 @@ def _write_json_atomic(path: Path, payload: dict) -> None:
     os.replace(tmp, path)
 
 
+def _file_digest(path: Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _files_record(folder: Path) -> dict:
+    """``relative path -> {"size", "sha256"}`` for every file under ``folder``."""
+    return {str(p.relative_to(folder)): {"size": p.stat().st_size, "sha256": _file_digest(p)}
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
 def save(directory: str | os.PathLike, step: int, state: Any, meta: dict, keep: int = 2) -> Path:
     """Writes ``state`` (any pytree of arrays) and ``meta`` for ``step``.
 
-    Blocks until written. Keeps the newest ``keep`` checkpoints.
+    Blocks until written; the record with the files' checksums is written
+    last. Then prunes: the checkpoint just written is always kept, with the
+    newest ``keep - 1`` older ones; checkpoints of later steps (left by a run
+    that was resumed from an earlier, intact one) and unfinished temporary
+    folders are removed.
     """
     d = Path(directory).absolute()
     d.mkdir(parents=True, exist_ok=True)
-    target = d / f"step_{int(step)}"
-    if target.exists():  # a stale folder without its json from an interrupted save
+    step = int(step)
+    target = d / f"step_{step}"
+    record = d / f"step_{step}.json"
+    record.unlink(missing_ok=True)  # from here until the new record lands, step_N is not complete
+    if target.exists():
         shutil.rmtree(target)
     checkpointer = ocp.StandardCheckpointer()
     checkpointer.save(target, _nonempty_leaves(state))
     checkpointer.wait_until_finished()
     checkpointer.close()
-    _write_json_atomic(d / f"step_{int(step)}.json", dict(meta, step=int(step)))
-    for old in list_steps(d)[:-keep] if keep > 0 else []:
-        (d / f"step_{old}.json").unlink(missing_ok=True)
-        shutil.rmtree(d / f"step_{old}", ignore_errors=True)
+    _write_json_atomic(record, dict(meta, step=step, files=_files_record(target)))
+    _prune(d, step, keep)
     return target
 
 
-def load_meta(directory: str | os.PathLike, step: int) -> dict:
-    with open(Path(directory) / f"step_{int(step)}.json") as f:
-        return json.load(f)
+def _prune(d: Path, step: int, keep: int) -> None:
+    older = [s for s in list_steps(d) if s < step]
+    doomed = [s for s in list_steps(d) if s > step] + (older[:-(keep - 1)] if keep > 1 else older)
+    for old in doomed:
+        (d / f"step_{old}.json").unlink(missing_ok=True)
+        shutil.rmtree(d / f"step_{old}", ignore_errors=True)
+    for p in d.iterdir():  # orbax's and our own temporaries from a save that was killed
+        if ".tmp" in p.name or "orbax-checkpoint-tmp" in p.name:
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        elif _STEP.match(p.name) and p.is_dir() and not (d / f"{p.name}.json").exists():
+            shutil.rmtree(p, ignore_errors=True)  # data without its record: never completed
+
+
+def verify(directory: str | os.PathLike, step: int) -> dict:
+    """Returns the record of checkpoint ``step`` after checking every file it
+    lists (present, same size, same sha256) and that no file is missing from
+    it; raises :class:`DamagedCheckpoint` saying what is wrong."""
+    d = Path(directory)
+    path = d / f"step_{int(step)}.json"
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise DamagedCheckpoint(f"its record {path} is unreadable ({e})") from None
+    files = record.get("files") if isinstance(record, dict) else None
+    if not isinstance(files, dict) or not isinstance(record.get("config"), dict) \
+            or record.get("step") != int(step):
+        raise DamagedCheckpoint(f"its record {path} is not a checkpoint record of step {step} "
+                                "(no file checksums, config or step)")
+    folder = d / f"step_{int(step)}"
+    on_disk = {str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()} \
+        if folder.is_dir() else set()
+    for name, want in sorted(files.items()):
+        f = folder / name
+        if name not in on_disk:
+            raise DamagedCheckpoint(f"file {f} is missing")
+        if not isinstance(want, dict) or f.stat().st_size != want.get("size"):
+            raise DamagedCheckpoint(f"file {f} has {f.stat().st_size} bytes, the record says "
+                                    f"{want.get('size') if isinstance(want, dict) else want!r} "
+                                    "(truncated or replaced)")
+        if _file_digest(f) != want.get("sha256"):
+            raise DamagedCheckpoint(f"file {f} does not match its checksum (its bytes changed)")
+    extra = sorted(on_disk - set(files))
+    if extra:
+        raise DamagedCheckpoint(f"file {folder / extra[0]} is not in the record")
+    return record
+
+
+def newest_intact(directory: str | os.PathLike) -> tuple[int, dict]:
+    """``(step, record)`` of the newest checkpoint that :func:`verify` accepts.
+
+    Each newer, damaged one is skipped with a warning naming it and the
+    fault. Raises :class:`~dadac_jax.errors.CheckpointError` when none is
+    intact (listing each fault) or there is none at all.
+    """
+    steps = list_steps(directory)
+    if not steps:
+        raise CheckpointError(f"no checkpoint in {directory}")
+    faults = []
+    for step in reversed(steps):
+        try:
+            return step, verify(directory, step)
+        except DamagedCheckpoint as e:
+            faults.append(f"step_{step}: {e}")
+            warnings.warn(f"checkpoint {Path(directory) / f'step_{step}'} is damaged, skipped: {e}",
+                          stacklevel=2)
+    raise CheckpointError(f"no intact checkpoint in {directory}:\n  " + "\n  ".join(faults))
 
 
 def restore(directory: str | os.PathLike, step: int, like: Any) -> Any:

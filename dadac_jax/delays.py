@@ -33,7 +33,14 @@ __all__ = [
     "from_pmf",
     "convolve",
     "PRESETS",
+    "MAX_DELAY",
 ]
+
+#: The largest delay, in agent steps, a distribution may reach (the total
+#: delay too). The delay queues hold ``max_delay + 1`` packets per env and the
+#: corrected targets evaluate every offset up to it, so memory and compute grow
+#: with it; a larger value is refused before anything is allocated.
+MAX_DELAY = 1000
 
 #: Tolerance on ``sum(pmf) == 1``. The paper's tables are given to 5 digits.
 SUM_TOLERANCE = 1e-3
@@ -150,6 +157,9 @@ def from_pmf(probs, name: str = "custom") -> DelayDistribution:
     if abs(total - 1.0) > SUM_TOLERANCE:
         raise ValueError(f"delay PMF must sum to 1, sums to {total:.6g}: {p.tolist()}")
     last = int(np.nonzero(p > 0)[0][-1])
+    if last > MAX_DELAY:
+        raise ValueError(f"delay PMF {name!r} reaches a delay of {last} agent steps, above the "
+                         f"largest supported delay (MAX_DELAY = {MAX_DELAY})")
     p = p[: last + 1] / total
     return DelayDistribution(pmf=np.asarray(p, dtype=np.float32), name=name)
 
@@ -161,11 +171,18 @@ def _whole(v) -> bool:
     return bool(np.isfinite(v)) and float(v).is_integer() and v >= 0
 
 
+def _check_bound(what: str, k: int) -> None:
+    if k > MAX_DELAY:
+        raise ValueError(f"{what} {k} is above the largest supported delay "
+                         f"(MAX_DELAY = {MAX_DELAY} agent steps)")
+
+
 def fixed(k: int) -> DelayDistribution:
     """A constant delay of ``k`` agent steps; ``fixed(0)`` is the undelayed MDP."""
     if not _whole(k):
         raise ValueError(f"fixed delay must be a non-negative integer, got {k!r}")
     k = int(k)
+    _check_bound("fixed delay", k)
     p = np.zeros(k + 1)
     p[k] = 1.0
     return from_pmf(p, name=f"fixed:{k}")
@@ -177,6 +194,7 @@ def uniform(lo: int, hi: int) -> DelayDistribution:
         if not _whole(v):
             raise ValueError(f"uniform delay bounds must be non-negative integers, got {v!r}")
     lo, hi = int(lo), int(hi)
+    _check_bound("uniform delay bound hi", hi)
     if hi < lo:
         raise ValueError(f"uniform delay needs lo <= hi, got lo={lo}, hi={hi}")
     p = np.zeros(hi + 1)

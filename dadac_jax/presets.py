@@ -64,7 +64,7 @@ def config_from_dict(d: dict) -> TrainConfig:
             learner[k] = tuple(v)
     capacity = d.pop("replay_capacity_per_env", None)
     if capacity is not None:  # the replay of a saved run cannot be resized: pin it
-        d["replay_size"] = int(capacity) * int(d["num_envs"])
+        d["replay_capacity"] = int(capacity)
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = set(d) - fields
     if unknown:

@@ -12,7 +12,9 @@ Layout of ``out/``::
   summary.md       the final summary table
 
 On resume, rows after the checkpoint's step are dropped (that stretch is
-re-run), so the files read as one uninterrupted run.
+re-run), so the files read as one uninterrupted run; a line of
+``metrics.jsonl`` cut short by a kill is dropped with a warning, and the
+CSVs are rewritten from it.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import csv
 import json
 import math
 import os
+import warnings
 from pathlib import Path
 from typing import Optional
 
@@ -43,11 +46,36 @@ def read_rows(out: str | os.PathLike, up_to_step: Optional[int] = None) -> list[
     path = Path(out) / "metrics.jsonl"
     if not path.exists():
         return []
+    rows = []
     with open(path) as f:
-        rows = [json.loads(line) for line in f if line.strip()]
+        lines = f.read().split("\n")
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+            if not isinstance(row, dict) or "kind" not in row or "step" not in row:
+                raise ValueError("not a row with kind and step")
+        except ValueError as e:
+            last = all(not rest.strip() for rest in lines[number:])
+            what = "a partial last line (a write was cut short)" if last else f"a damaged line {number}"
+            warnings.warn(f"{path}: dropping {what}: {e}", stacklevel=2)
+            continue
+        rows.append(row)
     if up_to_step is not None:
         rows = [r for r in rows if r.get("step", 0) <= up_to_step]
     return rows
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Replaces ``path`` with ``text`` whole (temporary file, then rename): a
+    kill mid-write leaves the old file, never half of the new one."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 class RunLog:
@@ -64,8 +92,7 @@ class RunLog:
         else:
             for name in ("metrics.jsonl", "train.csv", "eval.csv"):
                 (self.out / name).unlink(missing_ok=True)
-        with open(self.out / "config.json", "w") as f:
-            json.dump(config, f, indent=2, default=str)
+        _write_atomic(self.out / "config.json", json.dumps(config, indent=2, default=str))
         self._rewrite()
         self._tb = None
         try:
@@ -76,9 +103,7 @@ class RunLog:
 
     # -- files ---------------------------------------------------------------
     def _rewrite(self) -> None:
-        with open(self.out / "metrics.jsonl", "w") as f:
-            for r in self.rows:
-                f.write(json.dumps(r) + "\n")
+        _write_atomic(self.out / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in self.rows))
         for kind in ("train", "eval"):
             rows = [r for r in self.rows if r["kind"] == kind]
             path = self.out / f"{kind}.csv"

@@ -46,7 +46,13 @@ import envs as envs_lib
 from dadac_jax import delays as delays_lib
 from dadac_jax import learner as learner_lib
 from dadac_jax import replay as replay_lib
+from dadac_jax.errors import (CheckpointError, ConfigError, MemoryLimitError, NonFiniteError,
+                              TrainingInterrupted)
+from dadac_jax.stop_signals import StopSignals
 from dadac_jax.types import Transition
+
+#: The largest value the trainer's int32 step and update counters hold.
+INT32_MAX = 2**31 - 1
 
 __all__ = [
     "TrainConfig",
@@ -76,6 +82,8 @@ class TrainConfig:
       warmup_steps: env steps of uniform random actions before learning.
       replay_size: replay capacity in transitions per seed (capped at
         total_steps); split evenly over the envs.
+      replay_capacity: replay slots per env, when fixed (a resumed run keeps
+        its saved replay's); None: ``min(replay_size, total_steps) / num_envs``.
       chunk_steps: env steps per compiled chunk (host touched in between).
       eval_every / eval_episodes: deterministic evaluation on the delayed env
         every ``eval_every`` env steps and at the end (0 = never).
@@ -94,6 +102,7 @@ class TrainConfig:
     utd: float = 1.0
     warmup_steps: int = 10_000
     replay_size: int = 1_000_000
+    replay_capacity: Optional[int] = None
     chunk_steps: int = 1_000
     eval_every: int = 10_000
     eval_episodes: int = 10
@@ -120,11 +129,20 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
                 raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        if self.replay_capacity is not None and (
+                isinstance(self.replay_capacity, bool)
+                or not isinstance(self.replay_capacity, (int, np.integer)) or self.replay_capacity < 1):
+            raise ValueError(f"replay_capacity must be a positive integer or None, got {self.replay_capacity!r}")
         if self.episode_length is not None and (not isinstance(self.episode_length, int) or self.episode_length < 1):
             raise ValueError(f"episode_length must be a positive integer or None, got {self.episode_length!r}")
         if not (isinstance(self.utd, (int, float)) and math.isfinite(self.utd) and self.utd > 0):
             raise ValueError(f"utd must be a positive number of updates per env step, got {self.utd!r}")
         self.iteration  # validates the utd / num_envs combination
+        self._check_counters()
+        try:
+            self.total_delay()
+        except ValueError as e:
+            raise ValueError(f"total delay (obs_delay + action_delay): {e}") from None
         b, n = self.learner.batch_size, self.num_envs
         if max(b, n) % min(b, n):
             raise ValueError(f"batch_size ({b}) and num_envs ({n}) must divide one another: "
@@ -132,6 +150,27 @@ class TrainConfig:
         if self.replay_per_env < 2:
             raise ValueError(f"replay_size {self.replay_size} leaves under 2 transitions per env "
                              f"with num_envs={n}")
+
+    def _check_counters(self) -> None:
+        """Every count must fit the int32 counters the compiled program keeps
+        (env steps and updates, which overshoot ``total_steps`` by up to one
+        chunk) and the seeds the uint32 PRNG seed range."""
+        limit = INT32_MAX
+        last_step = self.total_steps + self.steps_per_chunk
+        if last_step > limit:
+            raise ValueError(f"total_steps {self.total_steps} (+ a chunk of {self.steps_per_chunk}) "
+                             f"does not fit the int32 step counter: at most {limit - self.steps_per_chunk}")
+        if self.utd * last_step > limit:
+            raise ValueError(f"total_steps {self.total_steps} x utd {self.utd:g} updates do not fit "
+                             f"the int32 update counter (at most {limit})")
+        for name in ("warmup_steps", "eval_every", "checkpoint_every", "chunk_steps",
+                     "episode_length", "replay_size", "replay_capacity"):
+            value = getattr(self, name)
+            if value is not None and value > limit:
+                raise ValueError(f"{name} {value} does not fit the int32 step counters (at most {limit})")
+        if self.seed + self.seeds - 1 > 2**32 - 1:
+            raise ValueError(f"seed {self.seed} (+ {self.seeds} seeds) is outside the PRNG seed "
+                             f"range 0..{2**32 - 1}")
 
     # -- derived, static ---------------------------------------------------
     @property
@@ -164,6 +203,8 @@ class TrainConfig:
 
     @property
     def replay_per_env(self) -> int:
+        if self.replay_capacity is not None:
+            return int(self.replay_capacity)
         return max(1, min(self.replay_size, self.total_steps) // self.num_envs)
 
     def make_env(self):
@@ -181,7 +222,8 @@ class TrainConfig:
         for name in ("obs_delay", "action_delay"):
             d[name] = delays_lib.resolve(getattr(self, name)).to_dict()
         d["env_kwargs"] = {k: v for k, v in self.env_kwargs}
-        d["replay_capacity_per_env"] = self.replay_per_env  # derived; a resumed run must match it
+        del d["replay_capacity"]  # the derived size below says it, pinned or not
+        d["replay_capacity_per_env"] = self.replay_per_env  # a resumed run must match it
         return d
 
 
@@ -237,6 +279,14 @@ def build(config: TrainConfig, env=None, obs_size: Optional[int] = None) -> Comp
         raise ValueError(f"{config.learner.algo} acts on the last {learner.action_history} actions "
                          f"sent but the env keeps {have} (envs.make(..., action_history="
                          f"{learner.action_history}))")
+    if config.replay_per_env < learner.window:
+        raise ConfigError(
+            f"the replay holds {config.replay_per_env} transitions per env (replay_size "
+            f"{config.replay_size}, capped at total_steps {config.total_steps}, over "
+            f"{config.num_envs} envs), "
+            f"fewer than the {learner.window} consecutive transitions of one {config.learner.algo} "
+            f"sample window (total delay up to {env.total_delay.max_delay} steps): raise --steps "
+            "or --replay-size, or lower --num-envs")
     replay = replay_lib.make_replay(config.replay_per_env, config.num_envs, learner.window)
     return Components(config, env, learner, replay)
 
@@ -483,13 +533,32 @@ def shardings(state_shape: TrainState, mesh: jax.sharding.Mesh) -> TrainState:
         step=rep, updates=rep)
 
 
-def memory_bytes(c: Components, per_transition: Optional[int] = None) -> int:
-    """Replay bytes for all seeds (the dominant allocation); ``per_transition``
-    (bytes, when known) saves tracing the env for the example transition."""
-    per_seed = replay_lib.replay_bytes(c.config.replay_per_env, c.config.num_envs,
-                                       c.example_transition if per_transition is None
-                                       else int(per_transition))
-    return int(per_seed) * c.config.seeds
+def _nbytes(tree) -> int:
+    return sum(math.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree))
+
+
+def _bytes_per_transition(config: TrainConfig, state_shape: TrainState) -> int:
+    return _nbytes(state_shape.replay.data) // (config.seeds * config.num_envs * config.replay_per_env)
+
+
+def memory_estimate(c: Components, state_shape: TrainState) -> dict:
+    """Bytes of every allocation that grows with the config, by what it is.
+
+    ``state_shape`` is the training state's pytree of shapes (from
+    ``jax.eval_shape`` or a stored program: nothing is allocated). Two
+    states are alive at once (the trainer keeps the last completed chunk's
+    while the next runs); beside them the learner's sampled ``[B, W]``
+    windows and the evaluation envs of every seed.
+    """
+    config = c.config
+    s, n = config.seeds, config.num_envs
+    per_env = _nbytes(state_shape.env) // (s * n)
+    return {
+        "training state x2 (replay, env delay queues, learner)": 2 * _nbytes(state_shape),
+        "sampled windows": s * config.learner.batch_size * c.learner.window
+        * _bytes_per_transition(config, state_shape),
+        "evaluation envs": s * config.eval_episodes * per_env if config.eval_every else 0,
+    }
 
 
 def total_memory_bytes() -> int:
@@ -499,31 +568,31 @@ def total_memory_bytes() -> int:
         return 0
 
 
-def check_memory(c: Components, fraction: float = 0.7,
-                 per_transition: Optional[int] = None) -> None:
-    """Refuses, with the figures, a config whose replay cannot fit in memory.
+def check_memory(c: Components, state_shape: TrainState, fraction: float = 0.7) -> None:
+    """Refuses, with the figures, a run whose arrays cannot fit in memory.
 
-    The budget is ``fraction`` of physical memory (the rest is for the
-    program, XLA's temporaries and a checkpoint's host copy).
-    ``per_transition``: bytes per stored transition when known (else the
-    example transition's).
+    The budget is ``fraction`` of physical memory (the rest is for XLA's
+    temporaries, the program and a checkpoint's host copy). Raises
+    :class:`~dadac_jax.errors.MemoryLimitError`.
     """
-    per = replay_lib.bytes_per_transition(c.example_transition) if per_transition is None \
-        else int(per_transition)
-    need = memory_bytes(c, per)
-    have = total_memory_bytes()
+    parts = memory_estimate(c, state_shape)
+    need, have = sum(parts.values()), total_memory_bytes()
     if have and need > fraction * have:
-        raise MemoryError(
-            f"replay needs {need / 2**30:.1f} GiB ({per} B/transition x {c.config.replay_per_env} "
-            f"x {c.config.num_envs} envs x {c.config.seeds} seeds) but this machine has "
-            f"{have / 2**30:.1f} GiB ({fraction:.0%} usable): lower --replay-size, --seeds or --steps")
+        config = c.config
+        detail = ", ".join(f"{k} {v / 2**30:.2f} GiB" for k, v in parts.items())
+        raise MemoryLimitError(
+            f"this run needs {need / 2**30:.1f} GiB ({detail}; replay "
+            f"{_bytes_per_transition(config, state_shape)} B/transition "
+            f"x {config.replay_per_env} x {config.num_envs} envs x {config.seeds} seeds) but this "
+            f"machine has {have / 2**30:.1f} GiB ({fraction:.0%} usable): lower --replay-size, "
+            "--seeds, --num-envs or --steps")
 
 
 class Programs(NamedTuple):
     """A config's compiled programs (from :func:`compile_programs`).
 
     ``init() -> TrainState`` and ``run_chunk(state) -> (state, ChunkMetrics)``
-    (the state donated) are compiled; ``evaluate(learner_states, key)`` is
+    (its input not donated: the caller may keep it) are compiled; ``evaluate(learner_states, key)`` is
     jitted and compiles at its first call. ``state_shape`` is the state's
     pytree of ``jax.ShapeDtypeStruct`` with its shardings. ``stored`` says whether the traced programs came
     from the program store (no tracing this start).
@@ -546,12 +615,19 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
       config), the traced programs live in a :class:`~dadac_jax.program_cache.ProgramStore`
       (``store_dir``; ``"default"``: :func:`dadac_jax.compile_cache.program_dir`,
       None while the compilation cache is off): a warm start reads them back
-      instead of tracing (with the env's observation size and bytes per
-      transition recorded beside them), and their compiles are
-      compilation-cache hits.
+      instead of tracing (with the env's observation size recorded beside
+      them), and their compiles are compilation-cache hits. What is read back
+      is checked against the rest: the record's observation size against the
+      stored ``init``'s states, ``run_chunk``'s argument and result state
+      against ``init``'s result, ``evaluate``'s arguments against
+      ``(state.learner, key)``. An entry that is unreadable, fails those
+      checks or fails to compile is traced again and overwritten, with a
+      warning (as is a record that is not what it should be).
     * ``init`` and ``run_chunk`` compile concurrently (XLA compiles outside
       the GIL), so a cold start waits for the longer compile, not the sum.
     """
+    import warnings
+
     from dadac_jax import compile_cache, program_cache
 
     mesh = make_mesh(config, devices)
@@ -560,9 +636,24 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
     store = None
     if store_dir is not None and env is None and mesh.size == 1:
         store = program_cache.ProgramStore(store_dir, config.to_dict(), list(mesh.devices.flat))
-    meta = store.meta() if store is not None else None
+
+    def obs_mismatch(init_fn, obs_size):  # why init's states do not hold obs_size observations
+        try:
+            width = init_fn.out_shape.env.obs.shape[-1]
+        except Exception:
+            width = None
+        return None if width == obs_size else f"init's observations: {width} wide, not {obs_size}"
+
+    meta = store.meta({"obs_size": (1, 1 << 20)}) if store is not None else None
+    if meta is not None:  # trusted only where the stored init agrees with it
+        stored_init = store.load("init")
+        why = "no init" if stored_init is None else obs_mismatch(stored_init, meta["obs_size"])
+        if why is not None:
+            if stored_init is not None:
+                warnings.warn(f"program store file {store.path / 'meta.json'} disagrees with the "
+                              f"stored init ({why}); rebuilding it")
+            meta = None
     c = build(config, env, obs_size=meta["obs_size"] if meta else None)
-    check_memory(c, per_transition=meta["bytes_per_transition"] if meta else None)
     init, run_chunk = _make_train(c)
     evaluate = make_evaluate(config, c.env, c.learner)
 
@@ -571,36 +662,69 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
         state_shape = jax.eval_shape(init)
         eval_j = jax.jit(evaluate)
     else:
-        init_fn = store.function("init", init, lambda: ())
+        def stored_programs(rebuild=False):  # init and run_chunk, read back where they check out
+            init_fn = store.function("init", init, lambda: (), rebuild=rebuild,
+                                     check=lambda f: obs_mismatch(f, c.learner.obs_size))
+            state = init_fn.out_shape
+            run_fn = store.function(
+                "run_chunk", run_chunk, lambda: (state,), rebuild=rebuild,
+                check=lambda f: None if program_cache.same_shapes(f.out_shape[0], state)
+                else "its result's state differs from its argument")
+            return init_fn, run_fn
+
+        init_fn, run_fn = stored_programs()
         state_shape = init_fn.out_shape
-        run_fn = store.function("run_chunk", run_chunk, lambda: (state_shape,))
         learner_shape = state_shape.learner
         key_shape = jax.ShapeDtypeStruct((2,), jnp.uint32)
 
         @functools.lru_cache(maxsize=None)
         def stored_evaluate():  # traced (or read back) at the first evaluation
-            return jax.jit(store.function("evaluate", evaluate, lambda: (learner_shape, key_shape)))
+            shapes = lambda: (learner_shape, key_shape)  # noqa: E731
+            fn = store.function("evaluate", evaluate, shapes)
+            if fn.from_store:
+                try:  # a program that cannot run here fails to lower
+                    jax.jit(fn).lower(*shapes())
+                except Exception as e:
+                    warnings.warn(f"program store entry {store.files('evaluate')[0]} failed to "
+                                  f"lower ({e!r}); tracing it again")
+                    fn = store.function("evaluate", evaluate, shapes, rebuild=True)
+            return jax.jit(fn)
 
         eval_j = lambda learner_states, key: stored_evaluate()(learner_states, key)  # noqa: E731
         if meta is None:
-            store.save_meta({"obs_size": c.learner.obs_size,
-                             "bytes_per_transition": replay_lib.bytes_per_transition(
-                                 c.example_transition)})
-    sh = shardings(state_shape, mesh)
-    init_j = jax.jit(init_fn, out_shardings=sh)
-    run_j = jax.jit(run_fn, in_shardings=(sh,), donate_argnums=0)
-    state_shape = jax.tree.map(lambda s, d: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=d),
-                               state_shape, sh)
-    # Lowering is Python (serial); the two compiles then overlap.
-    lowered = (init_j.lower(), run_j.lower(state_shape))
-    with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        init_c, run_c = pool.map(lambda low: low.compile(), lowered)
-    return Programs(c, mesh, state_shape, init_c, run_c, eval_j,
-                    stored=store is not None and meta is not None)
+            store.save_meta({"obs_size": c.learner.obs_size})
+    check_memory(c, state_shape)  # shapes only: nothing allocated or compiled yet
+
+    def compile_both(init_fn, run_fn, state_shape):  # -> init, run_chunk, sharded state shapes
+        sh = shardings(state_shape, mesh)
+        init_j = jax.jit(init_fn, out_shardings=sh)
+        # Not donated: the trainer keeps the last completed state while the next chunk runs.
+        run_j = jax.jit(run_fn, in_shardings=(sh,))
+        state_shape = jax.tree.map(lambda s, d: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=d),
+                                   state_shape, sh)
+        # Lowering is Python (serial); the two compiles then overlap.
+        lowered = (init_j.lower(), run_j.lower(state_shape))
+        with concurrent.futures.ThreadPoolExecutor(2) as pool:
+            init_c, run_c = pool.map(lambda low: low.compile(), lowered)
+        return init_c, run_c, state_shape
+
+    try:
+        init_c, run_c, state_shape = compile_both(init_fn, run_fn, state_shape)
+    except Exception as e:
+        if store is None or not (init_fn.from_store or run_fn.from_store):
+            raise
+        warnings.warn(f"program store entries {store.files('init')[0]} and "
+                      f"{store.files('run_chunk')[0]} failed to compile ({e!r}); "
+                      "tracing them again")
+        init_fn, run_fn = stored_programs(rebuild=True)
+        init_c, run_c, state_shape = compile_both(init_fn, run_fn, init_fn.out_shape)
+    stored = store is not None and meta is not None and init_fn.from_store and run_fn.from_store
+    return Programs(c, mesh, state_shape, init_c, run_c, eval_j, stored=stored)
 
 
 def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = None,
-          resume: bool = False, progress: bool = True, devices=None, log_fn=None):
+          resume: bool = False, overwrite: bool = False, progress: bool = True, devices=None,
+          log_fn=None, handle_signals: bool = True):
     """Trains and returns ``(make_policy, params, metrics)``.
 
     Args:
@@ -608,10 +732,30 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
         ``envs.make``); a name overrides ``config.env``.
       config: a :class:`TrainConfig` (defaults: the paper's).
       out: run directory for config, metrics, curve and checkpoints; None
-        keeps everything in memory (no checkpoints).
-      resume: continue from the newest checkpoint in ``out``.
+        keeps everything in memory (no checkpoints). One run per directory:
+        it is locked while training (:mod:`dadac_jax.run_dir`), and a fresh
+        run into a directory that holds a run is refused unless ``overwrite``.
+      resume: continue from the newest intact checkpoint in ``out``.
+      overwrite: delete the run in ``out`` first and start again.
       progress: show a progress bar (env steps, steps/s, last eval, ETA).
       devices: devices to shard envs and replay over (default: all local).
+      handle_signals: SIGINT and SIGTERM stop the run after saving the last
+        completed chunk (from the main thread only; see
+        :mod:`dadac_jax.stop_signals`).
+
+    Checkpoints are written every ``config.checkpoint_every`` env steps, at
+    the end and on SIGINT / SIGTERM. The state of the chunk in flight is never
+    waited for nor saved: the trainer keeps the last completed chunk's state
+    (the chunk program does not donate its input, so two states are alive).
+
+    Raises:
+      ConfigError (and its kinds, from :mod:`dadac_jax.errors`): before
+        anything is compiled: a bad config, a run directory in use or holding
+        another run, no intact checkpoint, a checkpoint of another config, a
+        run that cannot fit in memory.
+      TrainingInterrupted: after SIGINT / SIGTERM, once the checkpoint is written.
+      NonFiniteError: a seed's losses or parameters became NaN or infinite;
+        the newest (finite) checkpoint is kept.
 
     Returns:
       make_policy: ``make_policy(params, deterministic=True) -> f(obs, key=None,
@@ -622,9 +766,7 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
       params: the acting (actor) params of every seed, leading axis = seed.
       metrics: the list of logged rows (train and eval).
     """
-    from dadac_jax import checkpoint as ckpt_lib
-    from dadac_jax.progress import Progress
-    from dadac_jax.run_log import RunLog
+    from dadac_jax import run_dir as run_dir_lib
 
     config = config or TrainConfig()
     env_obj = None
@@ -633,85 +775,15 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
             config = dataclasses.replace(config, env=env)
     elif env is not None:
         env_obj = env
-    config_dict = config.to_dict()
-    ckpt_dir = os.path.join(out, "checkpoints") if out else None
-
-    start_step = None
-    if resume:  # checked before anything compiles: a wrong directory fails at once
-        if not out:
-            raise ValueError("resume needs a run directory (out)")
-        start_step = ckpt_lib.latest(ckpt_dir)
-        if start_step is None:
-            raise FileNotFoundError(f"--resume {out}: no checkpoint in {ckpt_dir}")
-        meta = ckpt_lib.load_meta(ckpt_dir, start_step)
-        ckpt_lib.check_compatible(meta["config"], config_dict, path=f"{ckpt_dir}/step_{start_step}")
-
-    progs = compile_programs(config, env_obj, devices)
-    c, run_j, eval_j = progs.components, progs.run_chunk, progs.evaluate
-    if resume:
-        state = TrainState(*ckpt_lib.restore(ckpt_dir, start_step, progs.state_shape))
-    else:
-        state = progs.init()
-
-    log = RunLog(out, config_dict, resume_step=start_step, title=_title(config)) if out else None
-    rows: list[dict] = list(log.rows) if log else []
-
-    def emit(row):
-        rows.append(row)
-        if log:
-            log.log(row)
-        if log_fn:
-            log_fn(row)
-
-    def save(step):
-        if ckpt_dir:
-            ckpt_lib.save(ckpt_dir, step, state, {"config": config_dict})
-
-    step = int(state.step)
-    last_eval = next((r["return_mean"] for r in reversed(rows) if r["kind"] == "eval"), None)
-    bar = Progress(config.total_steps, initial=step, enabled=progress,
-                   desc=f"{config.learner.algo} {config.env}")
+    if resume and not out:
+        raise ConfigError("resume needs a run directory (out)")
+    run = run_dir_lib.open_run_dir(out, resume=resume, overwrite=overwrite) if out else None
     try:
-        while step < config.total_steps:
-            t0 = time.perf_counter()
-            state, m = run_j(state)
-            m = jax.device_get(m)
-            new_step = int(state.step)
-            dt = time.perf_counter() - t0
-            episodes = np.asarray(m.episodes)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                per_seed_return = np.where(episodes > 0, np.asarray(m.return_sum) / np.maximum(episodes, 1), np.nan)
-            row = {"kind": "train", "step": new_step, "updates": int(state.updates),
-                   "steps_per_s": config.steps_per_chunk * config.seeds / dt, "seconds": dt,
-                   "episodes": int(episodes.sum()),
-                   "train_return": float(np.nanmean(per_seed_return)) if np.any(episodes > 0) else None}
-            if int(state.updates) > 0:
-                row.update({k: float(np.mean(v)) for k, v in m.learner.items()})
-            emit(row)
-            crossed = lambda every: every and (new_step // every > step // every)
-            if config.eval_every and (crossed(config.eval_every) or new_step >= config.total_steps):
-                key = jax.random.fold_in(jax.random.PRNGKey(config.seed), new_step)
-                returns = np.asarray(jax.device_get(eval_j(state.learner, key)))  # [S, E]
-                per_seed = returns.mean(axis=1)
-                last_eval = float(per_seed.mean())
-                emit({"kind": "eval", "step": new_step, "return_mean": last_eval,
-                      "return_std": float(per_seed.std()), "returns": per_seed.tolist()})
-            step = new_step
-            if crossed(config.checkpoint_every) or step >= config.total_steps:
-                save(step)
-            bar.update(step, steps_per_s=row["steps_per_s"], last_eval=last_eval)
-    except KeyboardInterrupt:
-        bar.close()
-        if ckpt_dir and step < config.total_steps and int(state.step) == step:
-            save(step)
-            print(f"\ninterrupted: checkpoint saved at step {step} in {ckpt_dir}; "
-                  f"continue with --resume {out}")
-        raise
+        state, c, rows = _train_loop(config, env_obj, out, resume, progress, devices, log_fn,
+                                     handle_signals)
     finally:
-        bar.close()
-        if log:
-            log.close()
-
+        if run is not None:
+            run.close(remove_if_unused=True)
     learner = c.learner
     acting = jax.vmap(learner.acting_params)(state.learner)
 
@@ -726,6 +798,153 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
         return policy
 
     return make_policy, acting, rows
+
+
+def _finite_groups(learner_state) -> dict:
+    """Whether each seed's values are all finite, per group of the learner
+    state (``params.actor``, ``params.critic``, ``target_critic``, ...): bool ``[S]``."""
+    groups: dict = {}
+    for path, x in jax.tree_util.tree_flatten_with_path(learner_state)[0]:
+        if not jnp.issubdtype(x.dtype, jnp.inexact) or x.size == 0:
+            continue
+        names = [str(getattr(k, "name", getattr(k, "key", getattr(k, "idx", k)))) for k in path]
+        name = ".".join(names[:2]) if names[0] == "params" and len(names) > 1 else names[0]
+        ok = jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=1)
+        groups[name] = ok & groups[name] if name in groups else ok
+    return groups
+
+
+def _first_nonfinite(losses: dict, finite_params: dict) -> Optional[tuple[int, str]]:
+    """``(seed index, quantity)`` of the first non-finite loss or parameter group."""
+    for name, values in losses.items():
+        bad = np.nonzero(~np.isfinite(np.asarray(values, np.float64)))[0]
+        if bad.size:
+            return int(bad[0]), f"{name} ({float(np.asarray(values)[bad[0]])})"
+    for name, ok in finite_params.items():
+        bad = np.nonzero(~np.asarray(ok))[0]
+        if bad.size:
+            return int(bad[0]), f"parameters {name}"
+    return None
+
+
+def _wait_ready(tree, stop: StopSignals) -> bool:
+    """Waits for every array of ``tree``; False (without waiting further) as
+    soon as a stop signal has arrived."""
+    leaves = jax.tree.leaves(tree)
+    pause = 0.001
+    while not all(x.is_ready() for x in leaves):
+        if stop.signum is not None:
+            return False
+        time.sleep(pause)
+        pause = min(2 * pause, 0.05)
+    return True
+
+
+def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, log_fn,
+                handle_signals):
+    """The host side of :func:`train` once its run directory is held."""
+    from dadac_jax import checkpoint as ckpt_lib
+    from dadac_jax.progress import Progress
+    from dadac_jax.run_log import RunLog
+
+    config_dict = config.to_dict()
+    ckpt_dir = os.path.join(out, "checkpoints") if out else None
+    start_step = None
+    if resume:  # checked before anything compiles: a wrong directory fails at once
+        start_step, record = ckpt_lib.newest_intact(ckpt_dir)
+        if config.total_steps < start_step:
+            raise ConfigError(f"the run in {out} is already at step {start_step}: --steps "
+                              f"{config.total_steps} is below it (give more steps to train longer)")
+        ckpt_lib.check_compatible(record["config"], config_dict, path=f"{ckpt_dir}/step_{start_step}")
+
+    progs = compile_programs(config, env_obj, devices)
+    c, run_j, eval_j = progs.components, progs.run_chunk, progs.evaluate
+    if resume:
+        try:
+            state = TrainState(*ckpt_lib.restore(ckpt_dir, start_step, progs.state_shape))
+        except Exception as e:  # verified bytes that are not this run's state
+            raise CheckpointError(f"checkpoint {ckpt_dir}/step_{start_step} is intact but does not "
+                                  f"restore into this run's state: {e}") from e
+    else:
+        state = progs.init()
+
+    log = RunLog(out, config_dict, resume_step=start_step, title=_title(config)) if out else None
+    rows: list[dict] = list(log.rows) if log else []
+    saved_step = start_step
+
+    def emit(row):
+        rows.append(row)
+        if log:
+            log.log(row)
+        if log_fn:
+            log_fn(row)
+
+    def save(completed):
+        nonlocal saved_step
+        if ckpt_dir:
+            ckpt_lib.save(ckpt_dir, int(completed.step), completed, {"config": config_dict})
+            saved_step = int(completed.step)
+
+    finite_groups = jax.jit(_finite_groups)
+    step = int(state.step)
+    last_eval = next((r["return_mean"] for r in reversed(rows) if r["kind"] == "eval"), None)
+    bar = Progress(config.total_steps, initial=step, enabled=progress,
+                   desc=f"{config.learner.algo} {config.env}")
+    with StopSignals(handle_signals) as stop:
+        try:
+            while step < config.total_steps and stop.signum is None:
+                t0 = time.perf_counter()
+                pending, m = run_j(state)  # ``state``, the last completed chunk, stays valid
+                if not _wait_ready((pending.step, m), stop):
+                    break
+                m = jax.device_get(m)
+                dt = time.perf_counter() - t0
+                new_step = int(pending.step)
+                episodes = np.asarray(m.episodes)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    per_seed_return = np.where(episodes > 0, np.asarray(m.return_sum) / np.maximum(episodes, 1), np.nan)
+                row = {"kind": "train", "step": new_step, "updates": int(pending.updates),
+                       "steps_per_s": config.steps_per_chunk * config.seeds / dt, "seconds": dt,
+                       "episodes": int(episodes.sum()),
+                       "train_return": float(np.nanmean(per_seed_return)) if np.any(episodes > 0) else None}
+                losses = m.learner if int(pending.updates) > 0 else {}
+                row.update({k: float(np.mean(v)) for k, v in losses.items()})
+                emit(row)
+                bad = _first_nonfinite(losses, jax.device_get(finite_groups(pending.learner)))
+                if bad is not None:
+                    seed, quantity = bad
+                    kept = (f"the newest checkpoint, step {saved_step} in {ckpt_dir}, holds finite "
+                            "values" if saved_step is not None else "no checkpoint had been written")
+                    raise NonFiniteError(
+                        f"non-finite {quantity} in seed {seed} (PRNG seed {config.seed + seed}) "
+                        f"after step {new_step}: training stopped; {kept}",
+                        seed=seed, step=new_step, quantity=quantity, checkpoint_step=saved_step)
+                state, prev_step, step = pending, step, new_step
+                crossed = lambda every: every and (step // every > prev_step // every)  # noqa: E731
+                if config.eval_every and (crossed(config.eval_every) or step >= config.total_steps):
+                    key = jax.random.fold_in(jax.random.PRNGKey(config.seed), step)
+                    returns = np.asarray(jax.device_get(eval_j(state.learner, key)))  # [S, E]
+                    per_seed = returns.mean(axis=1)
+                    last_eval = float(per_seed.mean())
+                    emit({"kind": "eval", "step": step, "return_mean": last_eval,
+                          "return_std": float(per_seed.std()), "returns": per_seed.tolist()})
+                if crossed(config.checkpoint_every) or step >= config.total_steps:
+                    save(state)
+                bar.update(step, steps_per_s=row["steps_per_s"], last_eval=last_eval)
+            if stop.signum is not None and step < config.total_steps:
+                bar.close()
+                if ckpt_dir and saved_step != step:
+                    save(state)
+                message = (f"interrupted: checkpoint saved at step {step} in {out}; continue with "
+                           f"--resume {out}" if ckpt_dir else
+                           f"interrupted at step {step}: no run directory, nothing saved")
+                raise TrainingInterrupted(message, signum=stop.signum,
+                                          step=step if ckpt_dir else None, run_dir=out)
+        finally:
+            bar.close()
+            if log:
+                log.close()
+    return state, c, rows
 
 
 def _title(config: TrainConfig) -> str:

@@ -139,6 +139,7 @@ def main(argv=None) -> int:
 
     from dadac_jax import checkpoint
     from dadac_jax import train as train_lib
+    from dadac_jax.errors import ConfigError, NonFiniteError, TrainingInterrupted
     from dadac_jax.run_log import read_rows
 
     title = f"{first.env}, obs delay {delays.resolve(first.obs_delay).name}"
@@ -157,11 +158,19 @@ def main(argv=None) -> int:
             print(f"[{i + 1}/{len(algos)}] {algo}: {'resuming' if resume else 'training'} in "
                   f"{run_dir}", file=sys.stderr)
             try:
+                # A run directory without a checkpoint holds only the logs of a
+                # start that was stopped before its first save: start it again.
                 _, _, rows = train_lib.train(config.env, config, out=str(run_dir), resume=resume,
-                                             progress=not args.no_progress)
-            except (checkpoint.IncompatibleCheckpoint, MemoryError) as e:
+                                             overwrite=not resume, progress=not args.no_progress)
+            except ConfigError as e:
                 print(f"error: {algo}: {e}", file=sys.stderr)
                 return 2
+            except NonFiniteError as e:
+                print(f"error: {algo}: {e}", file=sys.stderr)
+                return 3
+            except TrainingInterrupted as e:
+                print(f"\n{e}; run the same command to continue", file=sys.stderr)
+                return e.exit_code
             except KeyboardInterrupt:
                 print("\ninterrupted; run the same command to continue", file=sys.stderr)
                 return 130
@@ -179,4 +188,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_cli.exit_process(main())

@@ -9,8 +9,19 @@ small configuration for the cheap ``pendulum`` env and quick checks.
 The run directory (``--out``, default ``runs/<env>-<algo>-<delay>``) gets
 config.json, train.csv / eval.csv / metrics.jsonl, TensorBoard events in
 tb/, curve.png (refreshed at each evaluation), checkpoints/ and summary.md.
-``--resume DIR`` continues a run from its newest checkpoint, exactly.
-Exit code 2 means a bad flag or value.
+``--resume DIR`` continues a run from its newest intact checkpoint, exactly.
+A run directory holds one run: a fresh run into one that holds a run is
+refused (``--resume`` it, or ``--overwrite`` it), and a second process on the
+same directory is refused while the first runs.
+
+Checkpoints are written every ``--checkpoint-every`` env steps, at the end,
+and on Ctrl-C (SIGINT) or SIGTERM, which save the last completed chunk and
+exit.
+
+Exit codes: 0 done; 2 a bad flag, value or run directory (nothing was
+compiled or changed); 3 training stopped because a loss or parameter became
+NaN or infinite (the newest checkpoint, from before, is kept); 130 / 143
+interrupted by SIGINT / SIGTERM after saving a checkpoint.
 """
 
 from __future__ import annotations
@@ -37,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default=None, metavar="DIR",
                    help="continue the run in DIR from its newest checkpoint (its config.json "
                         "supplies every flag not given)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start again in a run directory that holds a run, deleting that run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -88,10 +101,16 @@ def config_from_args(args, parser):
         path = os.path.join(args.resume, "config.json")
         if not os.path.isfile(path):
             parser.error(f"--resume {args.resume}: no config.json there (not a run directory)")
-        with open(path) as f:
-            base = presets.config_from_dict(json.load(f))
+        try:
+            with open(path) as f:
+                saved = json.load(f)
+            base = presets.config_from_dict(saved)
+        except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
+            parser.error(f"{path} is not a readable run config: {e}")
     else:
         base = presets.make(args.preset, env=args.env, algo=args.algo)
+    if args.resume and args.replay_size is not None:
+        parser.error("--replay-size cannot change on --resume: the saved replay keeps its size")
     if args.delay is not None and args.obs_delay is not None:
         parser.error("give --delay or --obs-delay, not both (--delay is the observation delay)")
     obs_delay = args.obs_delay if args.obs_delay is not None else args.delay
@@ -136,7 +155,23 @@ def config_from_args(args, parser):
     if changes.get("obs_delay", "x") is not None and str(changes.get("obs_delay", "x")).lower() == "none":
         changes["obs_delay"] = None
     learner = dataclasses.replace(base.learner, **learner_changes)
-    return dataclasses.replace(base, learner=learner, **changes)
+    config = dataclasses.replace(base, learner=learner, **changes)
+    if args.resume:
+        _note_replay_capacity(saved, config)
+    return config
+
+
+def _note_replay_capacity(saved: dict, config) -> None:
+    """Says so when a resumed run keeps a replay of another size than a fresh
+    run of its new budget would have (a saved replay is not resized)."""
+    requested = saved.get("replay_size")
+    if not isinstance(requested, int) or requested < 1:
+        return
+    fresh = max(1, min(requested, config.total_steps) // config.num_envs)
+    if fresh != config.replay_per_env:
+        print(f"note: the replay keeps the first run's capacity of {config.replay_per_env} "
+              f"transitions per env (sized from its budget); a fresh run of {config.total_steps} "
+              f"steps would hold {fresh}", file=sys.stderr)
 
 
 def default_out(config) -> str:
@@ -184,7 +219,7 @@ def main(argv=None) -> int:
     compile_cache.enable()
 
     from dadac_jax import train as train_lib
-    from dadac_jax.checkpoint import IncompatibleCheckpoint
+    from dadac_jax.errors import ConfigError, NonFiniteError, TrainingInterrupted
 
     print(f"training {config.learner.algo} on {config.env}: {config.total_steps} steps x "
           f"{config.seeds} seed(s), {config.num_envs} env(s), utd {config.utd:g}; run directory {out}",
@@ -192,11 +227,18 @@ def main(argv=None) -> int:
     t0 = time.time()
     try:
         _, _, rows = train_lib.train(config.env, config, out=out, resume=bool(args.resume),
-                                     progress=not args.no_progress)
-    except (IncompatibleCheckpoint, FileNotFoundError, MemoryError) as e:
+                                     overwrite=args.overwrite, progress=not args.no_progress)
+    except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except NonFiniteError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
+    except TrainingInterrupted as e:
+        print(f"\n{e}", file=sys.stderr)
+        return e.exit_code
     except KeyboardInterrupt:
+        print("\ninterrupted before training started: nothing to save", file=sys.stderr)
         return 130
     table = summary_table(config, rows, time.time() - t0)
     with open(os.path.join(out, "summary.md"), "w") as f:
@@ -205,5 +247,16 @@ def main(argv=None) -> int:
     return 0
 
 
+def exit_process(code: int) -> None:
+    """Exits with ``code``. After an interrupt the chunk that was in flight may
+    still be running; the checkpoint and logs are written, so the process
+    leaves at once instead of waiting for that computation at shutdown."""
+    if code in (130, 143):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

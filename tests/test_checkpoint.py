@@ -20,15 +20,19 @@ def test_round_trip_keeps_values_dtypes_and_zero_size_leaves(tmp_path):
     for a, b in zip(jax.tree.leaves(t), jax.tree.leaves(r)):
         assert a.dtype == b.dtype and a.shape == b.shape
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert checkpoint.load_meta(tmp_path, 10) == {"config": {"a": 1}, "step": 10}
+    record = checkpoint.verify(tmp_path, 10)
+    assert record["config"] == {"a": 1} and record["step"] == 10
+    assert record["files"] and all(len(f["sha256"]) == 64 for f in record["files"].values())
 
 
 def test_only_committed_checkpoints_count_and_old_ones_are_pruned(tmp_path):
     for step in (1, 2, 3):
         checkpoint.save(tmp_path, step, tree(), {"config": {}}, keep=2)
     assert checkpoint.list_steps(tmp_path) == [2, 3]
-    (tmp_path / "step_9").mkdir()  # an interrupted save: data folder without its json
+    (tmp_path / "step_9").mkdir()  # an interrupted save: data folder without its record
     assert checkpoint.latest(tmp_path) == 3
+    checkpoint.save(tmp_path, 4, tree(), {"config": {}}, keep=2)
+    assert not (tmp_path / "step_9").exists()  # the next save clears it away
 
 
 def test_incompatible_config_names_every_difference():

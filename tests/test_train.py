@@ -140,8 +140,25 @@ def test_cli_bad_value_in_subprocess_has_no_traceback():
 def test_replay_that_cannot_fit_is_refused_up_front():
     config = tiny_config(seeds=8, num_envs=16, total_steps=10**9, replay_size=10**9)
     components = train.build(config)
+    init, _ = train.make_train(config)
     with pytest.raises(MemoryError, match=r"GiB .*B/transition"):
-        train.check_memory(components)
+        train.check_memory(components, jax.eval_shape(init))
+
+
+def test_memory_estimate_counts_delay_queues_windows_and_eval_envs():
+    """Everything that grows with the config, not only the replay: a longer
+    delay grows the env queues (and the sampled windows) with the same replay."""
+    def estimate(**changes):
+        config = tiny_config(**changes)
+        init, _ = train.make_train(config)
+        return train.memory_estimate(train.build(config), jax.eval_shape(init))
+    short, long = estimate(obs_delay="fixed:1"), estimate(obs_delay="fixed:150")
+    obs_bytes = 3 * 4  # pendulum observation, float32
+    key = "training state x2 (replay, env delay queues, learner)"
+    # the observation queue alone: 2 states x 2 envs x 149 more slots
+    assert long[key] - short[key] >= 2 * 2 * 149 * obs_bytes
+    assert long["sampled windows"] == short["sampled windows"] * 151 // 2
+    assert estimate(eval_episodes=4)["evaluation envs"] == 2 * estimate(eval_episodes=2)["evaluation envs"]
 
 
 _COMPILED = {}
