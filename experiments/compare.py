@@ -138,8 +138,6 @@ def main(argv=None) -> int:
     compile_cache.enable()
 
     from dadac_jax import checkpoint
-    from dadac_jax import train as train_lib
-    from dadac_jax.errors import ConfigError, NonFiniteError, TrainingInterrupted
     from dadac_jax.run_log import read_rows
 
     title = f"{first.env}, obs delay {delays.resolve(first.obs_delay).name}"
@@ -157,23 +155,13 @@ def main(argv=None) -> int:
         else:
             print(f"[{i + 1}/{len(algos)}] {algo}: {'resuming' if resume else 'training'} in "
                   f"{run_dir}", file=sys.stderr)
-            try:
-                # A run directory without a checkpoint holds only the logs of a
-                # start that was stopped before its first save: start it again.
-                _, _, rows = train_lib.train(config.env, config, out=str(run_dir), resume=resume,
-                                             overwrite=not resume, progress=not args.no_progress)
-            except ConfigError as e:
-                print(f"error: {algo}: {e}", file=sys.stderr)
-                return 2
-            except NonFiniteError as e:
-                print(f"error: {algo}: {e}", file=sys.stderr)
-                return 3
-            except TrainingInterrupted as e:
-                print(f"\n{e}; run the same command to continue", file=sys.stderr)
-                return e.exit_code
-            except KeyboardInterrupt:
-                print("\ninterrupted; run the same command to continue", file=sys.stderr)
-                return 130
+            # A run directory without a checkpoint holds only the logs of a
+            # start that was stopped before its first save: start it again.
+            rows, code = run_cli.train_or_exit_code(
+                config, what=f"{algo}: ", after_interrupt="; run the same command to continue",
+                out=str(run_dir), resume=resume, overwrite=not resume, progress=not args.no_progress)
+            if code:
+                return code
         steps, returns = curve(rows)
         if len(steps) == 0:
             print(f"error: {algo}: no evaluation in {run_dir}", file=sys.stderr)

@@ -218,33 +218,43 @@ def main(argv=None) -> int:
     out = args.resume or args.out or default_out(config)
     compile_cache.enable()
 
-    from dadac_jax import train as train_lib
-    from dadac_jax.errors import ConfigError, NonFiniteError, TrainingInterrupted
-
     print(f"training {config.learner.algo} on {config.env}: {config.total_steps} steps x "
           f"{config.seeds} seed(s), {config.num_envs} env(s), utd {config.utd:g}; run directory {out}",
           file=sys.stderr)
     t0 = time.time()
-    try:
-        _, _, rows = train_lib.train(config.env, config, out=out, resume=bool(args.resume),
-                                     overwrite=args.overwrite, progress=not args.no_progress)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except NonFiniteError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 3
-    except TrainingInterrupted as e:
-        print(f"\n{e}", file=sys.stderr)
-        return e.exit_code
-    except KeyboardInterrupt:
-        print("\ninterrupted before training started: nothing to save", file=sys.stderr)
-        return 130
+    rows, code = train_or_exit_code(config, out=out, resume=bool(args.resume),
+                                    overwrite=args.overwrite, progress=not args.no_progress)
+    if code:
+        return code
     table = summary_table(config, rows, time.time() - t0)
     with open(os.path.join(out, "summary.md"), "w") as f:
         f.write(table + "\n")
     print(table)
     return 0
+
+
+def train_or_exit_code(config, what: str = "", after_interrupt: str = "", **train_kwargs):
+    """Runs ``train()``; ``(rows, 0)``, or ``(None, exit code)`` with the error
+    printed: 2 for a :class:`~dadac_jax.errors.ConfigError`, 3 for a
+    :class:`~dadac_jax.errors.NonFiniteError`, 130 / 143 for an interrupt.
+    ``what`` prefixes error messages; ``after_interrupt`` follows the
+    interrupt message."""
+    from dadac_jax import train as train_lib
+    from dadac_jax.errors import ConfigError, NonFiniteError, TrainingInterrupted
+
+    try:
+        _, _, rows = train_lib.train(config.env, config, **train_kwargs)
+        return rows, 0
+    except (ConfigError, NonFiniteError) as e:
+        print(f"error: {what}{e}", file=sys.stderr)
+        return None, 2 if isinstance(e, ConfigError) else 3
+    except TrainingInterrupted as e:
+        print(f"\n{e}{after_interrupt}", file=sys.stderr)
+        return None, e.exit_code
+    except KeyboardInterrupt:
+        print(f"\ninterrupted before training started: nothing to save{after_interrupt}",
+              file=sys.stderr)
+        return None, 130
 
 
 def exit_process(code: int) -> None:
