@@ -901,12 +901,12 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
                 dt = time.perf_counter() - t0
                 new_step = int(pending.step)
                 episodes = np.asarray(m.episodes)
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    per_seed_return = np.where(episodes > 0, np.asarray(m.return_sum) / np.maximum(episodes, 1), np.nan)
+                finished = episodes > 0
+                returns = np.asarray(m.return_sum)[finished] / episodes[finished]
                 row = {"kind": "train", "step": new_step, "updates": int(pending.updates),
                        "steps_per_s": config.steps_per_chunk * config.seeds / dt, "seconds": dt,
                        "episodes": int(episodes.sum()),
-                       "train_return": float(np.nanmean(per_seed_return)) if np.any(episodes > 0) else None}
+                       "train_return": float(returns.mean()) if returns.size else None}
                 losses = m.learner if int(pending.updates) > 0 else {}
                 row.update({k: float(np.mean(v)) for k, v in losses.items()})
                 emit(row)

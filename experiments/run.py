@@ -32,6 +32,7 @@ import json
 import os
 import sys
 import time
+import warnings
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
     pass
@@ -204,9 +205,14 @@ def summary_table(config, rows, wall: float) -> str:
     return "\n".join(lines)
 
 
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    return f"warning: {message}\n"
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    warnings.formatwarning = _one_line_warning  # for a terminal, not a traceback-like trail
     from dadac_jax import compile_cache, presets
 
     if args.algo not in presets.algos():
