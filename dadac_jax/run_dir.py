@@ -68,12 +68,6 @@ class RunDir:
         os.close(self._fd)  # closing the descriptor drops the flock
         self._fd = None
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
 
 def _lock(path: Path) -> int:
     fd = os.open(path / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
