@@ -7,6 +7,8 @@ import json
 import os
 import pickle
 import random
+import re
+import resource
 import shutil
 import signal
 import subprocess
@@ -310,6 +312,18 @@ def test_limits_are_refused_before_compiling(args, message, capsys, tmp_path, mo
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
     assert not (tmp_path / "run").exists()  # nothing left behind
+
+
+def test_a_run_that_cannot_fit_is_refused_by_the_cli_with_the_figure(tmp_path):
+    """As a user meets it: a subprocess, exit 2, the figure, and nothing allocated
+    (the child's peak memory stays far below the 500 GiB it was refused)."""
+    proc = run_cli(*FLAGS, "--seeds", "8", "--num-envs", "16", "--steps", str(10**9),
+                   "--replay-size", str(10**9), "--out", str(tmp_path / "run"), check=False)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert re.search(r"this run needs \d+\.\d GiB .* but this machine has \d+\.\d GiB", proc.stderr)
+    assert "Traceback" not in proc.stderr and not (tmp_path / "run").exists()
+    peak_gib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20  # KiB -> GiB
+    assert peak_gib < 4
 
 
 def test_out_that_is_a_file_or_too_long_is_refused(tmp_path, capsys):

@@ -8,9 +8,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-gym = pytest.importorskip("gymnasium")
+import gymnasium as gym  # in the test extra: these tests run on every CI run
 
-from experiments.peers.delay_wrapper import DelayedEnv, as_pmf  # noqa: E402
+from experiments.peers.delay_wrapper import DelayedEnv, as_pmf
 
 THRESHOLD = 15.0  # the counter env terminates once x >= THRESHOLD
 
