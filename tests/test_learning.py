@@ -1,20 +1,27 @@
-"""Each of the four variants learns a cheap delayed task (self-contained env).
+"""Learning tests on cheap delayed tasks (self-contained envs, one jitted scan each).
 
-The env is a 1-D point that must reach and stay at 0 (reward ``-|x|`` per
-step, ``x' = clip(x + 0.25 a, -2, 2)``, 25 steps, time-limit truncation),
-seen through a random observation delay (uniform over 0, 1 and 2 steps) with
-the semantics of DESIGN.md section 3: packets carry the state, that step's
-reward and the time-limit flag; the agent holds the newest arrived packet,
-its reward is the sum of the rewards of the packets it newly covers, and its
-episode ends when it receives the flag. Everything (env, replay, learner,
-loop) is one jitted ``lax.scan``.
+Two tasks share one delayed env (:func:`make_env`), with the semantics of the
+project's delay model: packets carry the state, that step's reward and the
+time-limit flag; the agent holds the newest arrived packet, its reward is the
+sum of the rewards of the packets it newly covers, and its episode ends when
+it receives the flag. 25-step episodes, time-limit truncation.
 
-The bound: the learned deterministic policy's mean return must beat both a
-uniform random policy and the untrained (frozen) policy by a margin neither
-can reach.
+* ``POINT``: a 1-D point must reach and stay at 0 (reward ``-|x|``,
+  ``x' = clip(x + 0.25 a, -2, 2)``) under an observation delay uniform over
+  0..2 steps. Every variant must learn it: the learned policy beats both a
+  uniform random policy and the untrained (frozen) one by a margin neither
+  can reach.
+* ``MATCH``: the delay is what matters. A target ``x ~ U[-1, 1]`` is fixed for
+  the episode and always observed; the reward is ``-|a_t - x|``, caused by the
+  action at once (the fastest dynamics there are), but it reaches the agent
+  with the observation packet 1-3 steps later. A one-step target (SAC, DSAC)
+  credits each action with the reward of an earlier one, and nothing the
+  agent observes next depends on its action, so its critic is flat in the
+  action and it cannot learn; the value-corrected target (DADAC, SAC + VC)
+  mixes the offsets the reward can arrive at and learns ``a = x``.
 """
 
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,14 +33,12 @@ from dadac_jax.learner import LearnerConfig, make_learner
 from dadac_jax.replay import make_replay
 from dadac_jax.types import Transition
 
-DELAY = delays.uniform(0, 2)  # observation delay; no action delay: total = this
-K = DELAY.max_delay
 HORIZON = 25
 N_ENVS = 16
 
 
 class EnvState(NamedTuple):
-    x: jax.Array           # simulator position
+    x: jax.Array           # simulator position (POINT) or target (MATCH)
     sim_t: jax.Array       # simulator steps taken (frozen at HORIZON)
     t: jax.Array           # agent step within the episode
     created: jax.Array     # [K+1] packet creation steps (-2: empty slot)
@@ -46,68 +51,89 @@ class EnvState(NamedTuple):
     key: jax.Array
 
 
-def env_reset(key):
-    k_x, k_next = jax.random.split(key)
-    x = jax.random.uniform(k_x, (), minval=-1.5, maxval=1.5)
-    z = jnp.zeros((K + 1,))
-    return EnvState(x, jnp.int32(0), jnp.int32(0), jnp.full((K + 1,), -2), jnp.zeros((K + 1,), jnp.int32),
-                    z, z, jnp.zeros((K + 1,), bool), jnp.int32(-1), x[None], k_next)
+class Task(NamedTuple):
+    delay: delays.DelayDistribution  # observation delay (no action delay: the total)
+    reset: Callable                  # key -> EnvState
+    step: Callable                   # (state, action [1]) -> (state after any reset, (reward, obs, done))
 
 
-def env_step(s: EnvState, action):
-    """Returns (next state after any reset, transition pieces)."""
-    k_d, k_reset, k_next = jax.random.split(s.key, 3)
-    frozen = s.sim_t >= HORIZON
-    x = jnp.where(frozen, s.x, jnp.clip(s.x + 0.25 * action[0], -2.0, 2.0))
-    rho = jnp.where(frozen, 0.0, -jnp.abs(x))
-    sim_t = jnp.where(frozen, s.sim_t, s.sim_t + 1)
-    d = DELAY.sample(k_d)
-    slot = jax.nn.one_hot(s.t % (K + 1), K + 1, dtype=bool)
-    created = jnp.where(slot, s.t, s.created)
-    arrive = jnp.where(slot, s.t + d, s.arrive)
-    px, prew = jnp.where(slot, x, s.px), jnp.where(slot, rho, s.prew)
-    pflag = jnp.where(slot, sim_t >= HORIZON, s.pflag)
-    arrived = (arrive <= s.t) & (created > s.held)
-    newest = jnp.argmax(jnp.where(arrived, created, -3))
-    got = jnp.any(arrived)
-    held = jnp.where(got, created[newest], s.held)
-    reward = jnp.sum(jnp.where((created > s.held) & (created <= held), prew, 0.0))
-    obs = jnp.where(got, px[newest], s.obs[0])[None]
-    done = got & pflag[newest]
-    stepped = EnvState(x, sim_t, s.t + 1, created, arrive, px, prew, pflag, held, obs, k_next)
-    fresh = env_reset(k_reset)
-    nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
-    return nxt, (reward, obs, done)
+def make_env(delay: delays.DelayDistribution, match: bool = False) -> Task:
+    """The delayed env of one task (``match``: MATCH, else POINT)."""
+    k_max = delay.max_delay
+    start = 1.0 if match else 1.5
+
+    def reset(key):
+        k_x, k_next = jax.random.split(key)
+        x = jax.random.uniform(k_x, (), minval=-start, maxval=start)
+        z = jnp.zeros((k_max + 1,))
+        return EnvState(x, jnp.int32(0), jnp.int32(0), jnp.full((k_max + 1,), -2),
+                        jnp.zeros((k_max + 1,), jnp.int32), z, z, jnp.zeros((k_max + 1,), bool),
+                        jnp.int32(-1), x[None], k_next)
+
+    def step(s: EnvState, action):
+        k_d, k_reset, k_next = jax.random.split(s.key, 3)
+        frozen = s.sim_t >= HORIZON
+        if match:
+            x, rho = s.x, jnp.where(frozen, 0.0, -jnp.abs(action[0] - s.x))
+        else:
+            x = jnp.where(frozen, s.x, jnp.clip(s.x + 0.25 * action[0], -2.0, 2.0))
+            rho = jnp.where(frozen, 0.0, -jnp.abs(x))
+        sim_t = jnp.where(frozen, s.sim_t, s.sim_t + 1)
+        d = delay.sample(k_d)
+        slot = jax.nn.one_hot(s.t % (k_max + 1), k_max + 1, dtype=bool)
+        created = jnp.where(slot, s.t, s.created)
+        arrive = jnp.where(slot, s.t + d, s.arrive)
+        px, prew = jnp.where(slot, x, s.px), jnp.where(slot, rho, s.prew)
+        pflag = jnp.where(slot, sim_t >= HORIZON, s.pflag)
+        arrived = (arrive <= s.t) & (created > s.held)
+        newest = jnp.argmax(jnp.where(arrived, created, -3))
+        got = jnp.any(arrived)
+        held = jnp.where(got, created[newest], s.held)
+        reward = jnp.sum(jnp.where((created > s.held) & (created <= held), prew, 0.0))
+        obs = jnp.where(got, px[newest], s.obs[0])[None]
+        done = got & pflag[newest]
+        stepped = EnvState(x, sim_t, s.t + 1, created, arrive, px, prew, pflag, held, obs, k_next)
+        fresh = reset(k_reset)
+        nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
+        return nxt, (reward, obs, done)
+
+    return Task(delay, reset, step)
 
 
-def make_setup(algo, seed=0, matmul_dtype="float32"):
+POINT = make_env(delays.uniform(0, 2))
+MATCH = make_env(delays.uniform(1, 3), match=True)
+
+
+def make_setup(algo, task=POINT, matmul_dtype="float32"):
     cfg = LearnerConfig(algo=algo, hidden_sizes=(64, 64), batch_size=128, gamma=0.9,
                         critic_lr=1e-3, actor_lr=1e-3, alpha_lr=1e-3, tau=0.01,
                         matmul_dtype=matmul_dtype)
-    learner = make_learner(cfg, 1, 1, DELAY)
+    learner = make_learner(cfg, 1, 1, task.delay)
     replay = make_replay(4096, N_ENVS, learner.window)
     return learner, replay
 
 
-def evaluate(policy, key, episodes=64):
+def evaluate(policy, key, task=POINT, episodes=64):
     """Mean return of ``policy(obs [E, 1], key) -> action [E, 1]`` over full episodes."""
     keys = jax.random.split(key, episodes + 1)
-    state = jax.vmap(env_reset)(keys[1:])
+    state = jax.vmap(task.reset)(keys[1:])
 
     def body(carry, k):
         state, ret, alive = carry
         action = policy(state.obs, k)
-        state, (reward, _, done) = jax.vmap(env_step)(state, action)
+        state, (reward, _, done) = jax.vmap(task.step)(state, action)
         ret = ret + jnp.where(alive, reward, 0.0)
         return (state, ret, alive & ~done), None
 
     init = (state, jnp.zeros((episodes,)), jnp.ones((episodes,), bool))
-    (_, ret, alive), _ = jax.lax.scan(body, init, jax.random.split(keys[0], HORIZON + K + 2))
+    horizon = HORIZON + task.delay.max_delay + 2
+    (_, ret, alive), _ = jax.lax.scan(body, init, jax.random.split(keys[0], horizon))
     return jnp.mean(ret), jnp.any(alive)
 
 
-def train(learner, replay, key, iterations=500, warmup=60, updates_per_step=4):
-    k_init, k_env, k_run = jax.random.split(key, 3)
+def make_run(learner, replay, task=POINT, iterations=500, warmup=60, updates_per_step=4):
+    """``run(key) -> (initial learner state, trained state, metrics)``: pure, so
+    it can be jitted, or vmapped over seeds."""
     example = Transition(jnp.zeros((1,)), jnp.zeros((1,)), jnp.zeros(()), jnp.zeros((1,)),
                          jnp.zeros((), bool), jnp.zeros((), bool))
 
@@ -118,7 +144,7 @@ def train(learner, replay, key, iterations=500, warmup=60, updates_per_step=4):
         policy_a = learner.act(ls.params, es.obs, k_act)
         random_a = jax.random.uniform(k_rand, (N_ENVS, 1), minval=-1.0, maxval=1.0)
         action = jnp.where(i < warmup, random_a, policy_a)
-        nes, (reward, next_obs, done) = jax.vmap(env_step)(es, action)
+        nes, (reward, next_obs, done) = jax.vmap(task.step)(es, action)
         rs = replay.add(rs, Transition(es.obs, action, reward, next_obs,
                                        jnp.zeros_like(done), done))
 
@@ -131,26 +157,29 @@ def train(learner, replay, key, iterations=500, warmup=60, updates_per_step=4):
         ls, metrics = jax.lax.cond(i >= warmup, updates, lambda l: (l, no_metrics), ls)
         return (ls, rs, nes), jax.tree.map(jnp.mean, metrics)
 
-    @jax.jit
-    def run():
+    def run(key):
+        k_init, k_env, k_run = jax.random.split(key, 3)
         ls = learner.init(k_init)
         rs = replay.init(example)
-        es = jax.vmap(env_reset)(jax.random.split(k_env, N_ENVS))
-        init_ls = ls
-        (ls, _, _), metrics = jax.lax.scan(
+        es = jax.vmap(task.reset)(jax.random.split(k_env, N_ENVS))
+        (trained, _, _), metrics = jax.lax.scan(
             iteration, (ls, rs, es), (jnp.arange(iterations), jax.random.split(k_run, iterations)))
-        return init_ls, ls, metrics
+        return ls, trained, metrics
 
-    return run()
+    return run
+
+
+def train(learner, replay, key, task=POINT, **kwargs):
+    return jax.jit(make_run(learner, replay, task, **kwargs))(key)
 
 
 def test_test_env_conserves_reward_and_ends_episodes():
     """Sanity of the delayed test env: agent rewards sum to the env's."""
     key = jax.random.key(0)
-    s = env_reset(key)
+    s = POINT.reset(key)
     total_env, total_agent, ended = 0.0, 0.0, False
-    step = jax.jit(env_step)
-    for t in range(HORIZON + K + 1):
+    step = jax.jit(POINT.step)
+    for t in range(HORIZON + POINT.delay.max_delay + 1):
         x_before, frozen = s.x, s.sim_t >= HORIZON
         s2, (r, _, done) = step(s, jnp.array([0.3]))
         if not frozen:
@@ -187,3 +216,35 @@ def test_variant_learns(algo, matmul_dtype):
     bound = -6.0
     assert random_ret < bound and frozen_ret < bound  # the bound is out of their reach
     assert learned > bound, (learned, random_ret, frozen_ret)
+
+
+SEEDS = 2
+
+
+def test_value_correction_learns_when_the_reward_arrives_late():
+    """On MATCH, DADAC and SAC + VC (every seed) reach a return that SAC, DSAC,
+    the random and the frozen policies do not come near: the value correction
+    is what learns here. Seeds vmapped in one program per variant."""
+    k_eval = jax.random.key(123)
+    returns = {}
+    for algo in ("dadac", "sac_vc", "sac", "dsac"):
+        learner, replay = make_setup(algo, MATCH)
+        run = jax.jit(jax.vmap(make_run(learner, replay, MATCH, iterations=300)))
+        init_ls, ls, metrics = run(jax.random.split(jax.random.key(0), SEEDS))
+        assert all(np.isfinite(np.asarray(v)).all() for v in metrics.values()), algo
+        per_seed = jax.vmap(lambda params: evaluate(
+            lambda o, k: learner.act(params, o, k, deterministic=True), k_eval, MATCH)[0])
+        returns[algo] = np.asarray(per_seed(ls.params))
+        if algo == "dadac":
+            frozen = np.asarray(per_seed(init_ls.params))
+    random_ret = float(evaluate(lambda o, k: jax.random.uniform(k, o.shape, minval=-1.0, maxval=1.0),
+                                k_eval, MATCH)[0])
+    print({a: np.round(r, 2).tolist() for a, r in returns.items()}, "random", round(random_ret, 2),
+          "frozen", np.round(frozen, 2).tolist())
+    # -3 over 25 steps is a mean |a - x| of 0.12; random is about -17, frozen about -12
+    bound = -3.0
+    assert random_ret < bound - 5 and np.all(frozen < bound - 5)
+    naive_best = max(returns["sac"].max(), returns["dsac"].max())
+    for algo in ("dadac", "sac_vc"):
+        assert np.all(returns[algo] > bound), (algo, returns)
+        assert returns[algo].min() > naive_best + 4.0, (algo, returns)
