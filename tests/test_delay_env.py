@@ -1,5 +1,6 @@
-"""The delayed env on pendulum: undelayed equivalence, shifts, conservation,
-episode isolation, keys, vmap, dtypes/compile-once, API and input errors."""
+"""The delayed env on pendulum: undelayed equivalence, shifts, which packet is
+delivered under random delays, conservation, episode isolation, keys, vmap,
+dtypes/compile-once, API and input errors."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper
 
 import envs
 from dadac_jax import delays
-from envs.delay import PAYLOAD_FIELDS, DelayWrapper, canonicalize
+from envs.delay import PAYLOAD_FIELDS, DelayQueues, DelayWrapper, canonicalize
 from envs.pendulum import Pendulum
 
 BASE_INFO = {"obs_age", "action_age", "true_obs", "env_reward", "env_terminated", "env_truncated",
@@ -210,6 +211,90 @@ def test_fixed_action_delay_shifts_actions_by_k(k):
     np.testing.assert_array_equal(d.info["action_age"], np.minimum(np.arange(T) + 1, k))
 
 
+# --------------------------------------------- which packet is delivered
+def _newest_arrived(held, packets, now):
+    """The delivery rule in plain Python. ``packets`` maps a packet's send
+    (creation) step to ``(delay, payload)``; it has arrived by step ``now``
+    when send step + delay <= now. Returns the send step of the packet held
+    after ``now``: the largest arrived send step, or ``held`` (the send step
+    of the packet already held) when nothing newer arrived, so an older packet
+    arriving late never replaces a newer one."""
+    arrived = [c for c, (d, _) in packets.items() if c + d <= now]
+    return max([held] + arrived)
+
+
+def test_random_delays_deliver_newest_arrived_packet():
+    """Under random delays, at each step ``t`` of an episode the agent holds
+    the observation packet with the largest creation step ``c`` among those
+    with ``c + delay_c <= t``, never one older than it already held, and the
+    simulator applies the action chosen by the same rule on the action stream
+    (zeros before the episode's first action arrives). The delay of every
+    packet is the recorded draw; the expected packets, their ages, the held
+    observation and the applied action (also seen in the point's physics,
+    ``x' = clip(x + 0.25 a, -2, 2)``) are recomputed here step by step over
+    several episodes of several vmapped envs."""
+    n, T, L = 6, 300, 40
+    env = envs.make("point", obs_delay="uniform:0:4", action_delay="uniform:0:3",
+                    episode_length=L, record_delays=True)
+    s0 = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(3), n))
+    acts = jnp.asarray(np.random.default_rng(5).uniform(-1, 1, (T, n, 1)), jnp.float32)
+    keys = ("obs_delay_sample", "action_delay_sample", "obs_age", "action_age", "true_obs",
+            "next_obs", "next_true_obs")
+
+    def body(s, a):
+        s = jax.vmap(env.step)(s, a)
+        return s, dict(obs=s.obs, done=s.done, applied=s.delay.applied,
+                       **{k: s.info[k] for k in keys})
+
+    _, out = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(s0, acts)
+    out, acts = {k: np.asarray(v) for k, v in out.items()}, np.asarray(acts)
+    n_together = n_late = n_episodes = 0
+    for i in range(n):
+        first = x = np.asarray(s0.obs[i])  # the episode's initial obs; the simulator's obs
+        t, held, applied, obs_pk, act_pk = 0, -1, -1, {}, {}
+        for g in range(T):  # g: step of the run, t: step within the episode
+            where = f"env {i}, step {g} (episode step {t})"
+            # Action stream: a_t is sent with its drawn delay; the newest arrived is applied.
+            act_pk[t] = (int(out["action_delay_sample"][g, i]), acts[g, i])
+            new = [c for c, (d, _) in act_pk.items() if c > applied and c + d <= t]
+            applied = _newest_arrived(applied, act_pk, t)
+            a = act_pk[applied][1] if applied >= 0 else np.zeros(1, np.float32)
+            n_together += len(new) > 1
+            n_late += any(c < applied and c + d == t for c, (d, _) in act_pk.items())
+            # Physics applies it during the simulator's first L steps, then freezes.
+            sim_x = out["next_true_obs"][g, i]
+            expect_x = np.clip(x + 0.25 * a, -2, 2) if t < L else x
+            np.testing.assert_allclose(sim_x, expect_x, rtol=0, atol=1e-6, err_msg=where)
+            # Observation stream: the packet created now, then the newest arrived is held.
+            obs_pk[t] = (int(out["obs_delay_sample"][g, i]), sim_x)
+            new = [c for c, (d, _) in obs_pk.items() if c > held and c + d <= t]
+            held = _newest_arrived(held, obs_pk, t)
+            n_together += len(new) > 1
+            n_late += any(c < held and c + d == t for c, (d, _) in obs_pk.items())
+            delivered = obs_pk[held][1] if held >= 0 else first
+            np.testing.assert_array_equal(out["next_obs"][g, i], delivered, err_msg=where)
+            # Packets created from the simulator's L-th step on carry its time limit:
+            # holding one ends the episode (and auto-resets: new obs, ages 0, zero action).
+            done = held >= L - 1
+            assert out["done"][g, i] == done, where
+            if done:
+                first = x = out["true_obs"][g, i]
+                np.testing.assert_array_equal(out["obs"][g, i], first, err_msg=where)
+                assert (out["obs_age"][g, i], out["action_age"][g, i]) == (0, 0), where
+                np.testing.assert_array_equal(out["applied"][g, i], 0.0, err_msg=where)
+                t, held, applied, obs_pk, act_pk = 0, -1, -1, {}, {}
+                n_episodes += 1
+            else:
+                np.testing.assert_array_equal(out["obs"][g, i], delivered, err_msg=where)
+                assert out["obs_age"][g, i] == t - held, where
+                assert out["action_age"][g, i] == t - applied, where
+                np.testing.assert_array_equal(out["applied"][g, i], a, err_msg=where)
+                x, t = sim_x, t + 1
+    # The run exercised the rule: several new packets arriving in the same
+    # step, older packets arriving after a newer one, several episodes.
+    assert n_together > 100 and n_late > 100 and n_episodes >= 5 * n
+
+
 # ----------------------------------------------------------- conservation
 @pytest.mark.parametrize("obs_delay, action_delay", [
     ("double_gaussian", None), (None, "gamma"), ("gamma", "uniform"), ([0.2, 0.0, 0.0, 0.8], "fixed:2")])
@@ -239,10 +324,39 @@ def test_reward_conserved_over_episodes(obs_delay, action_delay):
 
 # ----------------------------------------------------- episode isolation
 def test_no_leakage_across_episodes():
+    """In the step where an agent's episode ends, the auto-reset leaves exactly
+    the state of a new episode, written out here: both queues empty (every
+    slot's send step -1), step counter 0, the zero action applied (sent at
+    step -1), the new initial observation held (created at step -1, no flags),
+    an empty action history and a simulator at step 0. Packet payload rows are
+    not cleared (unreachable once their slots are empty), so from there the
+    env must behave exactly like one whose payload rows are zero too."""
     env = envs.make("pendulum", obs_delay="double_gaussian", action_delay="gamma",
                     episode_length=12, action_history=3)
+    ka, ko = env.action_delay.max_delay + 1, env.obs_delay.max_delay + 1  # ring buffer slots
+
+    def new_episode(key, obs):
+        """The queues of a new episode (payload rows zero) holding ``obs``."""
+        f32, i32, no, zero = np.float32, np.int32, np.bool_(False), np.float32(0)
+        q = DelayQueues(
+            key=key, t=i32(0),
+            act_buf=np.zeros((ka, 1), f32), act_sent=np.full(ka, -1, i32),
+            act_arrive=np.zeros(ka, i32), applied=np.zeros(1, f32), applied_sent=i32(-1),
+            obs_buf=np.zeros((ko, 3), f32), obs_sent=np.full(ko, -1, i32),
+            obs_arrive=np.zeros(ko, i32), obs_reward=np.zeros(ko, f32),
+            obs_term=np.zeros(ko, bool), obs_trunc=np.zeros(ko, bool),
+            held_obs=obs, held_sent=i32(-1), held_term=no, held_trunc=no,
+            history=np.zeros((3, 1), f32),
+            sim=dict(obs=obs, reward=zero, done=zero, metrics={},
+                     info=dict(steps=zero, truncation=zero, episode_done=zero,
+                               episode_metrics=dict(length=zero, sum_reward=zero))),
+            sim_init=None)
+        return jax.tree.map(jnp.asarray, q)
+
     s = env.reset(jax.random.PRNGKey(0))
     step = jax.jit(env.step)
+    meta = {f: None for f in PAYLOAD_FIELDS}  # compare everything but the payload rows
+    strip = lambda x: x.replace(delay=x.delay.replace(**meta))
     seen = 0
     for t in range(120):
         prev_key = s.delay.key
@@ -250,17 +364,14 @@ def test_no_leakage_across_episodes():
         if float(s.done):
             seen += 1
             q = s.delay
-            sim = env._sim_state(s.pipeline_state, q)
-            clean = env._init_queues(sim, q.key, q.sim_init)
-            # Every slot is marked empty and all counters are reset; packet
-            # payload rows of empty slots are not cleared (unreachable).
-            meta = {f: None for f in PAYLOAD_FIELDS}
+            # The key is the only thing carried over (delay draws are not reused).
+            clean = new_episode(q.key, s.info["true_obs"])
             jax.tree.map(np.testing.assert_array_equal, q.replace(**meta), clean.replace(**meta))
             assert int(q.t) == 0 and int(q.held_sent) == -1
             assert int(s.info["obs_age"]) == 0 and int(s.info["action_age"]) == 0
             np.testing.assert_array_equal(s.info["action_history"], 0.0)
             np.testing.assert_array_equal(s.obs, s.info["true_obs"])
-            assert float(sim.info["steps"]) == 0
+            assert float(q.sim["info"]["steps"]) == 0
             # The pre-reset values are there for the transition.
             assert s.info["next_action_history"][-1, 0] == 0.5
             assert not np.array_equal(s.info["next_obs"], s.obs)
@@ -271,7 +382,6 @@ def test_no_leakage_across_episodes():
             c = s.replace(delay=clean)
             for _ in range(15):
                 s2, c = step(s, jnp.full((1,), -0.3)), step(c, jnp.full((1,), -0.3))
-                strip = lambda x: x.replace(delay=x.delay.replace(**meta))
                 jax.tree.map(np.testing.assert_array_equal, strip(s2), strip(c))
                 s = s2
     assert seen >= 3
