@@ -9,7 +9,6 @@ an interrupt by SIGINT / SIGTERM.
 
 from __future__ import annotations
 
-import signal
 from typing import Optional
 
 __all__ = [
@@ -53,10 +52,6 @@ class TrainingInterrupted(KeyboardInterrupt):
     @property
     def exit_code(self) -> int:
         return 128 + int(self.signum)
-
-    @property
-    def signal_name(self) -> str:
-        return signal.Signals(self.signum).name
 
 
 class NonFiniteError(FloatingPointError):
