@@ -130,10 +130,15 @@ def _file_digest(path: Path, chunk: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
+def _file_names(folder: Path) -> list[str]:
+    """The paths of the files under ``folder``, relative to it, sorted ([] if no folder)."""
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
+
+
 def _files_record(folder: Path) -> dict:
     """``relative path -> {"size", "sha256"}`` for every file under ``folder``."""
-    return {str(p.relative_to(folder)): {"size": p.stat().st_size, "sha256": _file_digest(p)}
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {name: {"size": (folder / name).stat().st_size, "sha256": _file_digest(folder / name)}
+            for name in _file_names(folder)}
 
 
 def save(directory: str | os.PathLike, step: int, state: Any, meta: dict, keep: int = 2) -> Path:
@@ -163,8 +168,9 @@ def save(directory: str | os.PathLike, step: int, state: Any, meta: dict, keep: 
 
 
 def _prune(d: Path, step: int, keep: int) -> None:
-    older = [s for s in list_steps(d) if s < step]
-    doomed = [s for s in list_steps(d) if s > step] + (older[:-(keep - 1)] if keep > 1 else older)
+    steps = list_steps(d)
+    older = [s for s in steps if s < step]
+    doomed = [s for s in steps if s > step] + (older[:-(keep - 1)] if keep > 1 else older)
     for old in doomed:
         (d / f"step_{old}.json").unlink(missing_ok=True)
         shutil.rmtree(d / f"step_{old}", ignore_errors=True)
@@ -191,8 +197,7 @@ def verify(directory: str | os.PathLike, step: int) -> dict:
         raise DamagedCheckpoint(f"its record {path} is not a checkpoint record of step {step} "
                                 "(no file checksums, config or step)")
     folder = d / f"step_{int(step)}"
-    on_disk = {str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()} \
-        if folder.is_dir() else set()
+    on_disk = set(_file_names(folder))
     for name, want in sorted(files.items()):
         f = folder / name
         if name not in on_disk:
