@@ -119,15 +119,28 @@ class LearnerConfig:
     """Learner configuration (defaults: the paper's hyperparameter table).
 
     Static (fix shapes and code paths): ``algo``, ``hidden_sizes``,
-    ``activation``, ``batch_size`` (for the caller's sampler; the update
+    ``activation`` (``"gelu"``: tanh approximation; ``"gelu_exact"``: the
+    authors' code's), ``batch_size`` (for the caller's sampler; the update
     accepts any batch size), ``policy_delay``, ``discount_mode``,
     ``dsac_eps``, ``clip_scale``, ``min_std``, ``adam_eps``, ``bpql_delay``
     (BPQL's assumed constant delay; None: the rounded mean of the total
-    delay).
+    delay), ``log_std_min`` / ``log_std_max`` (the actor's log-std clip;
+    the authors' code clips to ``[-20, 0.5]``), ``target_policy`` and
+    ``target_policy_tau``:
+
+    * ``target_policy=False`` (default): the next actions of the target,
+      ``a'_k ~ pi(.|s'_k)``, come from the online actor (SAC, DSAC-T's
+      paper);
+    * ``target_policy=True``: from a Polyak-averaged copy of the actor
+      (``LearnerState.target_actor``, as the authors' code and the DSAC-T
+      code do), updated with the target critic after each actor step:
+      ``phi' <- (1 - tau_pi) phi' + tau_pi phi`` with ``tau_pi =
+      target_policy_tau`` (None: ``tau``).
+
     Traced (copied into ``LearnerState.hparams`` by ``init``): ``critic_lr``,
     ``actor_lr``, ``alpha_lr``, ``gamma``, ``tau``, ``tau_b``,
     ``target_entropy`` (None: ``-action_size``). ``init_alpha`` sets the
-    initial temperature.
+    initial temperature (the authors' code: ``e``, log alpha = 1).
     """
 
     algo: str = "dadac"
@@ -150,6 +163,10 @@ class LearnerConfig:
     adam_eps: float = 1e-8
     bpql_delay: Optional[int] = None
     matmul_dtype: str = "float32"
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    target_policy: bool = False
+    target_policy_tau: Optional[float] = None
 
     def __post_init__(self):
         if self.algo not in ALGOS:
@@ -184,6 +201,21 @@ class LearnerConfig:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
         targets.check_discount_mode(self.discount_mode)
         dense_dot_general(self.matmul_dtype)  # validates
+        for name in ("log_std_min", "log_std_max"):
+            v = getattr(self, name)
+            if not _is_number(v) or not math.isfinite(v):
+                raise ValueError(f"{name} must be a finite number, got {v!r}")
+        if not self.log_std_min < self.log_std_max:
+            raise ValueError(f"log_std_min ({self.log_std_min!r}) must be below log_std_max "
+                             f"({self.log_std_max!r})")
+        if not isinstance(self.target_policy, (bool, np.bool_)):
+            raise ValueError(f"target_policy must be True or False, got {self.target_policy!r}")
+        if self.target_policy_tau is not None:
+            v = self.target_policy_tau
+            if not _is_number(v) or not 0.0 < v <= 1.0:
+                raise ValueError(f"target_policy_tau must be None or in (0, 1], got {v!r}")
+            if not self.target_policy:
+                raise ValueError(f"target_policy_tau={v!r} is given but target_policy is False")
         if self.bpql_delay is not None and (
                 isinstance(self.bpql_delay, bool) or not isinstance(self.bpql_delay, (int, np.integer))
                 or self.bpql_delay < 0):
@@ -243,6 +275,9 @@ class LearnerState(NamedTuple):
       step: int32, critic updates done so far.
       hparams: :class:`Hyperparams`.
       last_policy: :class:`PolicyMetrics` of the latest policy step.
+      target_actor: Polyak-averaged actor parameters when
+        ``config.target_policy``, else None (no leaves: a state without
+        a target policy has the same leaves as before the option existed).
     """
 
     params: Params
@@ -255,6 +290,7 @@ class LearnerState(NamedTuple):
     step: jax.Array
     hparams: Hyperparams
     last_policy: PolicyMetrics
+    target_actor: Any = None
 
 
 def default_policy_input(obs: jax.Array, info: Mapping[str, jax.Array]) -> jax.Array:
@@ -286,8 +322,9 @@ class Learner(NamedTuple):
         per cent faster for sac/dsac (window 1) and slower for K = 10
         windows (bigger target matmuls, no gain): use ``update`` there.
       critic_step: ``critic_step(state, batch, key) -> (state, metrics)``,
-        the critic half of ``update`` (no step increment; for benchmarks and
-        custom schedules).
+        the critic half of ``update``, ``step`` advanced (so repeated calls
+        carry DSAC-T's running b and omega as training does; for benchmarks
+        and custom schedules).
       policy_step: ``policy_step(state, batch, key) -> state``, the actor,
         temperature and target half (``update`` runs it when
         ``step % policy_delay == policy_delay - 1``).
@@ -416,7 +453,11 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
     eps_dsac, clip_scale = config.dsac_eps, config.clip_scale
 
     actor = TanhGaussianActor(action_size, config.hidden_sizes, config.activation,
+                              log_std_min=float(config.log_std_min),
+                              log_std_max=float(config.log_std_max),
                               matmul_dtype=config.matmul_dtype)
+    target_policy = bool(config.target_policy)
+    tau_pi = config.target_policy_tau  # None: the traced tau
     critic = TwinCritic(config.hidden_sizes, config.activation, distributional, config.min_std,
                         matmul_dtype=config.matmul_dtype)
     adam = optax.scale_by_adam(eps=config.adam_eps)
@@ -440,6 +481,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
             step=jnp.zeros((), jnp.int32),
             hparams=hp,
             last_policy=PolicyMetrics(*(jnp.zeros((), jnp.float32) for _ in range(3))),
+            target_actor=jax.tree.map(jnp.copy, actor_params) if target_policy else None,
         )
 
     def _check_batch(batch: Batch) -> Batch:
@@ -520,11 +562,13 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         to, without the head/offset transposes a nested ``vmap`` puts around
         the twin-head axis. Returns ``mean, std [..., 2]`` (std None for
         expected-value critics) and ``alpha log pi [...]``, all without
-        gradient.
+        gradient. ``a'`` comes from the target actor when
+        ``config.target_policy``, else from the online actor.
         """
         alpha = jnp.exp(state.params.log_alpha)
+        next_actor = state.target_actor if target_policy else state.params.actor
         t_mean, t_std, ent = jax.lax.stop_gradient(_soft_next(
-            state.params.actor, state.target_critic, alpha, next_input, next_obs, noise))
+            next_actor, state.target_critic, alpha, next_input, next_obs, noise))
         t_mean = jnp.moveaxis(t_mean, 0, -1)  # heads last: small arrays
         t_std = None if t_std is None else jnp.moveaxis(t_std, 0, -1)
         return t_mean, t_std, ent
@@ -583,8 +627,11 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
             critic_loss_fn, has_aux=True)(params.critic)
         critic_params, critic_opt = _adam_step(params.critic, grads, state.critic_opt,
                                                hp.critic_lr, adam)
+        # ``step`` counts critic steps: advancing it here makes the running b
+        # and omega (reset while step == 0) average over every caller's steps,
+        # update's and critic_step's alike.
         state = state._replace(params=params._replace(critic=critic_params),
-                               critic_opt=critic_opt, b=b, omega=omega)
+                               critic_opt=critic_opt, b=b, omega=omega, step=state.step + 1)
         metrics = {
             "critic_loss": critic_loss,
             "mean_sigma": mean_sigma,
@@ -596,7 +643,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         return state, metrics
 
     def critic_step(state: LearnerState, batch: Batch, key: jax.Array):
-        """Steps 1-4: one critic update (and the running b, omega); no step increment."""
+        """Steps 1-4: one critic update (and the running b, omega); advances ``step``."""
         v = view(_check_batch(batch))
         k_next, k_z = jax.random.split(key)
         prep = _prepare(state, v, k_next)
@@ -605,7 +652,8 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         return _critic_update(state, v.critic, prep, t_mean, t_std, ent, k_z)
 
     def policy_step(state: LearnerState, batch: Batch, key: jax.Array):
-        """Step 5: actor and temperature updates on obs_t, Polyak target update."""
+        """Step 5: actor and temperature updates on obs_t, Polyak target update
+        (of the target critic, and of the target actor when ``target_policy``)."""
         v = view(_check_batch(batch))
         hp = state.hparams
         params = state.params
@@ -631,13 +679,16 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         log_alpha, alpha_opt = _adam_step(params.log_alpha, al_grad, state.alpha_opt,
                                           hp.alpha_lr, adam)
         target_critic = optax.incremental_update(params.critic, state.target_critic, hp.tau)
+        target_actor = state.target_actor
+        if target_policy:
+            target_actor = optax.incremental_update(
+                actor_params, target_actor, hp.tau if tau_pi is None else tau_pi)
         last = PolicyMetrics(a_loss, al_loss, -losses.masked_mean(log_prob, mask0))
         return state._replace(params=Params(actor_params, params.critic, log_alpha),
                               target_critic=target_critic, actor_opt=actor_opt,
-                              alpha_opt=alpha_opt, last_policy=last)
+                              alpha_opt=alpha_opt, last_policy=last, target_actor=target_actor)
 
     def _finish(state: LearnerState, metrics: dict):
-        state = state._replace(step=state.step + 1)
         metrics = dict(metrics,
                        actor_loss=state.last_policy.actor_loss,
                        alpha_loss=state.last_policy.alpha_loss,

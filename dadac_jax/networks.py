@@ -13,8 +13,10 @@
   ``Q`` or a Gaussian return distribution ``(mean, std)``,
   ``std = softplus(raw) + min_std``.
 
-Defaults follow the paper: 3 x 256 hidden units, GELU, linear output. All
-modules accept any number of leading batch axes.
+Defaults follow the paper: 3 x 256 hidden units, GELU (the tanh
+approximation; ``activation="gelu_exact"`` is the exact GELU the authors'
+PyTorch code uses), linear output. All modules accept any number of leading
+batch axes.
 
 ``matmul_dtype`` (every module): the dtype the dense layers' matmul operands
 are rounded to, ``"float32"`` (default, exact float32) or ``"bfloat16"``
@@ -53,7 +55,10 @@ __all__ = [
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
-    "gelu": nn.gelu,  # tanh approximation, as torch's nn.GELU(approximate="tanh")
+    # flax's default tanh approximation, torch's nn.GELU(approximate="tanh").
+    # The authors' code and DSAC-T use torch's default nn.GELU(), the exact
+    # x * Phi(x): that is "gelu_exact" (the ``official`` preset's choice).
+    "gelu": nn.gelu,
     "gelu_exact": lambda x: nn.gelu(x, approximate=False),
     "relu": nn.relu,
     "elu": nn.elu,

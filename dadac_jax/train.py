@@ -8,9 +8,11 @@ per env step, as in the paper). ``run_chunk`` scans ``iters_per_chunk``
 iterations, so the host is touched only between chunks (logging, evaluation,
 checkpoints).
 
-Before ``warmup_steps`` env steps have been taken the actions are uniform in
-[-1, 1] and no update is made; the switch is a ``lax.cond`` on a counter
-shared by all seeds, so it is a real branch, not a select.
+Before ``warmup_steps`` env steps have been taken no update is made and the
+actions are uniform in [-1, 1] (``warmup_actions="uniform"``) or drawn from
+the initial, untrained policy (``"policy"``, as the authors' code does); the
+switch is a ``lax.cond`` on a counter shared by all seeds, so it is a real
+branch, not a select.
 
 ``seeds = S`` runs S independent trainings in one program: every per-seed
 leaf carries a leading axis of size S and the whole step is ``vmap``-ed over
@@ -53,6 +55,8 @@ from dadac_jax.types import Transition
 
 #: The largest value the trainer's int32 step and update counters hold.
 INT32_MAX = 2**31 - 1
+#: ``TrainConfig.warmup_actions`` values: uniform random actions, or the initial policy.
+WARMUP_ACTIONS = ("uniform", "policy")
 
 __all__ = [
     "TrainConfig",
@@ -79,7 +83,9 @@ class TrainConfig:
       num_envs: environments stepped together (one vector step).
       total_steps: env steps per seed (summed over the num_envs envs).
       utd: gradient updates per env step (1.0 in the paper).
-      warmup_steps: env steps of uniform random actions before learning.
+      warmup_steps: env steps before learning, with ``warmup_actions``.
+      warmup_actions: ``"uniform"`` (actions uniform in [-1, 1]) or
+        ``"policy"`` (the initial policy acts, sampled; the authors' code).
       replay_size: replay capacity in transitions per seed (capped at
         total_steps); split evenly over the envs.
       replay_capacity: replay slots per env, when fixed (a resumed run keeps
@@ -101,6 +107,7 @@ class TrainConfig:
     total_steps: int = 1_000_000
     utd: float = 1.0
     warmup_steps: int = 10_000
+    warmup_actions: str = "uniform"
     replay_size: int = 1_000_000
     replay_capacity: Optional[int] = None
     chunk_steps: int = 1_000
@@ -143,10 +150,9 @@ class TrainConfig:
             self.total_delay()
         except ValueError as e:
             raise ValueError(f"total delay (obs_delay + action_delay): {e}") from None
-        b, n = self.learner.batch_size, self.num_envs
-        if max(b, n) % min(b, n):
-            raise ValueError(f"batch_size ({b}) and num_envs ({n}) must divide one another: "
-                             "replay sampling is stratified over env rows")
+        if self.warmup_actions not in WARMUP_ACTIONS:
+            raise ValueError(f"unknown warmup_actions {self.warmup_actions!r}; valid: "
+                             f"{', '.join(WARMUP_ACTIONS)}")
         if self.replay_per_env < 2:
             raise ValueError(f"replay_size {self.replay_size} leaves under 2 transitions per env "
                              f"with num_envs={n}")
@@ -342,9 +348,10 @@ def _make_train(c: Components):
     n = config.num_envs
     env_repeats, updates_per_iter = config.iteration
     b = config.learner.batch_size
-    groups = min(n, b)
+    groups = math.gcd(n, b)  # min(n, b) when one divides the other
     rows_per_group, samples_per_group = n // groups, b // groups
     action_size = env.action_size
+    uniform_warmup = config.warmup_actions == "uniform"
 
     def init_one(key):
         k_learner, k_env, k_run = jax.random.split(key, 3)
@@ -369,8 +376,11 @@ def _make_train(c: Components):
         k_act, k_rand = jax.random.split(key)
         obs = jax.vmap(learner.policy_input)(env_state.obs, env_state.info)
         policy_action = learner.act(params, obs, k_act)
-        random_action = jax.random.uniform(k_rand, (n, action_size), jnp.float32, -1.0, 1.0)
-        action = jnp.where(learning, policy_action, random_action)
+        if uniform_warmup:
+            random_action = jax.random.uniform(k_rand, (n, action_size), jnp.float32, -1.0, 1.0)
+            action = jnp.where(learning, policy_action, random_action)
+        else:  # the (initial) policy acts in warm-up too: no update changed it yet
+            action = policy_action
         next_state = jax.vmap(env.step)(env_state, action)
         transition = transition_from_step(learner, env_state, action, next_state)
         replay_state = replay.add(replay_state, transition)

@@ -15,6 +15,15 @@ directory ``OUT/<algo>/`` (config, metrics, curve, checkpoints), and writes
   OUT/curves.png    every algorithm's mean evaluation curve with a band of
                     one standard deviation over seeds
 
+``--variant NAME=FLAGS`` (repeatable) compares configurations instead of,
+or as well as, algorithms: every algorithm runs once per variant, with the
+command's flags followed by the variant's own (later flags win), in
+``OUT/<algo>-<NAME>/``, labelled ``<algo> <NAME>``; an empty FLAGS is the
+command's own configuration. For example, the discount ablation:
+
+  python -m experiments.compare --env pendulum --algos dadac --preset fast \
+      --variant default= --variant one="--discount-mode one"
+
 Resumable: run the same command again and finished algorithms are read
 back, an interrupted one continues from its newest checkpoint, the rest
 start. Exit code 2 means a bad flag or value.
@@ -30,6 +39,7 @@ import argparse
 import csv
 import os
 import platform
+import re
 import shlex
 import sys
 from pathlib import Path
@@ -46,11 +56,38 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=run_cli._Formatter)
     p.add_argument("--algos", default=",".join(presets.algos()),
                    help="comma-separated algorithms to compare")
+    p.add_argument("--variant", action="append", default=[], metavar="NAME=FLAGS",
+                   help="a configuration to compare: NAME, then the flags it adds to the "
+                        "command's (repeatable; see above)")
     run_cli.add_config_arguments(p)
     p.add_argument("--out", default=None,
                    help="comparison directory [experiments/results/compare-<env>-<delay>-<steps>]")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
+
+
+def parse_variants(specs: list[str], parser) -> list[tuple]:
+    """``[(name, flags)]`` of the ``--variant NAME=FLAGS`` given, or
+    ``[(None, "")]`` (the command's configuration alone) when none is."""
+    if not specs:
+        return [(None, "")]
+    out = {}
+    for spec in specs:
+        name, sep, flags = spec.partition("=")
+        name = name.strip()
+        if not sep or not re.fullmatch(r"[A-Za-z0-9_.+-]+", name):
+            parser.error(f"--variant {spec!r}: give NAME=FLAGS, NAME of letters, digits and _.+-")
+        if name in out:
+            parser.error(f"--variant {name!r} is given twice")
+        try:
+            words = shlex.split(flags)
+        except ValueError as e:
+            parser.error(f"--variant {spec!r}: {e}")
+        for word in words:
+            if word.split("=")[0] in ("--out", "--algos", "--variant", "--resume"):
+                parser.error(f"--variant {name}: {word.split('=')[0]} cannot vary per variant")
+        out[name] = flags.strip()
+    return list(out.items())
 
 
 def curve(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
@@ -82,7 +119,7 @@ def _machine() -> str:
 def write_results(out: Path, results: list[dict], curves: dict, title: str, command: str) -> None:
     from dadac_jax.run_log import plot_curves
 
-    fields = ["algo", "final_mean", "final_std", "auc_mean", "auc_std", "seeds", "steps",
+    fields = ["algo", "variant", "flags", "final_mean", "final_std", "auc_mean", "auc_std", "seeds", "steps",
               "wall_s"]
     tmp = out / "results.csv.tmp"
     with open(tmp, "w", newline="") as f:
@@ -95,13 +132,17 @@ def write_results(out: Path, results: list[dict], curves: dict, title: str, comm
              "| algo | final return (mean ± std) | area under curve (mean ± std) | seeds | env steps | wall |",
              "|---|---|---|---|---|---|"]
     for r in results:
-        lines.append(f"| {r['algo']} | {r['final_mean']:.1f} ± {r['final_std']:.1f} | "
+        lines.append(f"| {r['label']} | {r['final_mean']:.1f} ± {r['final_std']:.1f} | "
                      f"{r['auc_mean']:.1f} ± {r['auc_std']:.1f} | {r['seeds']} | {r['steps']} | "
                      f"{r['wall_s'] / 60:.1f} min |")
     lines += ["", "Final return: the last evaluation (deterministic policy, delayed env), "
               "averaged over its episodes, then mean ± std over seeds. Area under the curve: "
               "the mean evaluation return over training (trapezoid over env steps / steps spanned).",
               ""]
+    if any(r["variant"] for r in results):
+        lines[-1:-1] = ["", "Variants (flags added to the command's):", ""] + [
+            f"- `{r['variant']}`: `{r['flags'] or '(none)'}`"
+            for r in {r["variant"]: r for r in results}.values()]
     tmp = out / "results.md.tmp"
     tmp.write_text("\n".join(lines))
     os.replace(tmp, out / "results.md")
@@ -120,14 +161,21 @@ def main(argv=None) -> int:
                      f"{', '.join(presets.algos())}")
     if len(set(algos)) != len(algos):
         parser.error(f"--algos lists an algorithm twice: {args.algos!r}")
-    configs = {}
-    for algo in algos:
-        try:
-            configs[algo] = run_cli.config_from_args(
-                argparse.Namespace(**{**vars(args), "algo": algo, "resume": None}), parser)
-        except (ValueError, TypeError) as e:
-            parser.error(str(e))
-    first = configs[algos[0]]
+    variants = parse_variants(args.variant, parser)
+    base_argv = list(argv if argv is not None else sys.argv[1:])
+    runs = []  # (label, directory name, algo, variant, flags, config)
+    for variant, flags in variants:
+        vargs = args if variant is None else parser.parse_args(base_argv + shlex.split(flags))
+        for algo in algos:
+            label = algo if variant is None else f"{algo} {variant}"
+            try:
+                config = run_cli.config_from_args(
+                    argparse.Namespace(**{**vars(vargs), "algo": algo, "resume": None}), parser)
+            except (ValueError, TypeError) as e:
+                parser.error(f"{label}: {e}")
+            runs.append((label, algo if variant is None else f"{algo}-{variant}", algo,
+                         variant or "", flags, config))
+    first = runs[0][-1]
     if not first.eval_every:
         parser.error("--eval-every 0 leaves no curve to compare; give a positive interval")
     delay_name = delays.resolve(first.obs_delay).name.replace(":", "")
@@ -145,30 +193,30 @@ def main(argv=None) -> int:
         title += f", action delay {delays.resolve(first.action_delay).name}"
     title += f": {first.seeds} seeds, {first.total_steps} steps"
     results, curves = [], {}
-    for i, algo in enumerate(algos):
-        config, run_dir = configs[algo], out / algo
+    for i, (label, dirname, algo, variant, flags, config) in enumerate(runs):
+        run_dir = out / dirname
         saved = checkpoint.latest(run_dir / "checkpoints")  # newest complete checkpoint
         resume = saved is not None
         if resume and saved >= config.total_steps:
-            print(f"[{i + 1}/{len(algos)}] {algo}: finished, read from {run_dir}", file=sys.stderr)
+            print(f"[{i + 1}/{len(runs)}] {label}: finished, read from {run_dir}", file=sys.stderr)
             rows = read_rows(run_dir)
         else:
-            print(f"[{i + 1}/{len(algos)}] {algo}: {'resuming' if resume else 'training'} in "
+            print(f"[{i + 1}/{len(runs)}] {label}: {'resuming' if resume else 'training'} in "
                   f"{run_dir}", file=sys.stderr)
             # A run directory without a checkpoint holds only the logs of a
             # start that was stopped before its first save: start it again.
             rows, code = run_cli.train_or_exit_code(
-                config, what=f"{algo}: ", after_interrupt="; run the same command to continue",
+                config, what=f"{label}: ", after_interrupt="; run the same command to continue",
                 out=str(run_dir), resume=resume, overwrite=not resume, progress=not args.no_progress)
             if code:
                 return code
         steps, returns = curve(rows)
         if len(steps) == 0:
-            print(f"error: {algo}: no evaluation in {run_dir}", file=sys.stderr)
+            print(f"error: {label}: no evaluation in {run_dir}", file=sys.stderr)
             return 2
-        curves[algo] = (steps, returns)
+        curves[label] = (steps, returns)
         wall = float(sum(r["seconds"] for r in rows if r["kind"] == "train"))
-        results.append(dict(algo=algo, seeds=returns.shape[1], steps=int(steps[-1]), wall_s=wall,
+        results.append(dict(label=label, algo=algo, variant=variant, flags=flags, seeds=returns.shape[1], steps=int(steps[-1]), wall_s=wall,
                             **summarize(steps, returns)))
         write_results(out, results, curves, title, command)  # refreshed after each algorithm
     print((out / "results.md").read_text())

@@ -58,7 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
     """The flags that make a TrainConfig (shared with ``experiments.compare``)."""
     from dadac_jax import presets
-    from dadac_jax.networks import MATMUL_DTYPES
+    from dadac_jax.networks import ACTIVATIONS, MATMUL_DTYPES
+    from dadac_jax.train import WARMUP_ACTIONS
 
     p.add_argument("--env", default="humanoid", help="environment (see envs.names())")
     p.add_argument("--delay", default=None,
@@ -67,8 +68,11 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--obs-delay", default=None, help="observation delay, same forms as --delay")
     p.add_argument("--action-delay", default=None, help="action delay, same forms as --delay [default: none]")
     p.add_argument("--preset", default="paper", choices=sorted(presets.PRESETS),
-                   help="defaults for every flag left unset: paper (the paper's table) or fast "
-                        "(small nets and budget)")
+                   help="defaults for every flag left unset: paper (the paper's table), "
+                        "official (the authors' code: 20 envs, 1 update per 20 env steps for 1e6 "
+                        "updates, discount one, alpha0 = e, log-std <= 0.5, target policy, exact "
+                        "GELU, warm-up under the initial policy, eval every 50000 env steps; "
+                        "its critic stays DSAC-T's) or fast (small nets and budget)")
     p.add_argument("--steps", type=int, default=None, help="env steps per seed [paper: 1000000]")
     p.add_argument("--num-envs", type=int, default=None, help="envs stepped together [paper: 1]")
     p.add_argument("--utd", type=float, default=None, help="gradient updates per env step [paper: 1]")
@@ -78,7 +82,22 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-episodes", type=int, default=None, help="episodes per evaluation [paper: 10]")
     p.add_argument("--discount-mode", default=None, choices=("offset", "one"),
                    help="discount of offset k: gamma^max(k,1) (offset) or gamma (one) [offset]")
-    p.add_argument("--warmup", type=int, default=None, help="random-action env steps before learning [paper: 10000]")
+    p.add_argument("--warmup", type=int, default=None, help="env steps before learning [paper: 10000]")
+    p.add_argument("--warmup-actions", default=None, choices=WARMUP_ACTIONS,
+                   help="warm-up actions: uniform in [-1, 1], or the initial policy's "
+                        "[paper: uniform; official: policy]")
+    p.add_argument("--init-alpha", type=float, default=None,
+                   help="initial temperature [paper: 0.2; official: e = 2.718...]")
+    p.add_argument("--log-std-max", type=float, default=None,
+                   help="upper clip of the actor's log-std [paper: 2; official: 0.5]")
+    p.add_argument("--target-policy", default=None, action=argparse.BooleanOptionalAction,
+                   help="draw the target's next actions from a Polyak-averaged actor "
+                        "[paper: off; official: on]")
+    p.add_argument("--target-policy-tau", type=float, default=None,
+                   help="Polyak rate of the target actor [tau = 0.005]")
+    p.add_argument("--activation", default=None, choices=sorted(ACTIVATIONS),
+                   help="hidden activation; gelu is the tanh approximation, gelu_exact the "
+                        "exact GELU [paper: gelu; official: gelu_exact]")
     p.add_argument("--batch-size", type=int, default=None, help="samples per update [paper: 256]")
     p.add_argument("--lr", type=float, default=None,
                    help="actor and critic learning rate [paper: 1e-4; fast: 1e-3]")
@@ -124,8 +143,10 @@ def config_from_args(args, parser):
         learner_changes.update(critic_lr=args.lr, actor_lr=args.lr)
     if args.bpql_delay is not None:
         learner_changes["bpql_delay"] = args.bpql_delay
-    if args.matmul_dtype is not None:
-        learner_changes["matmul_dtype"] = args.matmul_dtype
+    for flag in ("matmul_dtype", "init_alpha", "log_std_max", "target_policy",
+                 "target_policy_tau", "activation"):
+        if getattr(args, flag) is not None:
+            learner_changes[flag] = getattr(args, flag)
     if args.hidden is not None:
         try:
             learner_changes["hidden_sizes"] = tuple(int(h) for h in args.hidden.split(","))
@@ -139,7 +160,8 @@ def config_from_args(args, parser):
             changes["env"] = args.env
     for flag, field in (("steps", "total_steps"), ("num_envs", "num_envs"), ("utd", "utd"),
                         ("eval_every", "eval_every"), ("eval_episodes", "eval_episodes"),
-                        ("warmup", "warmup_steps"), ("replay_size", "replay_size"),
+                        ("warmup", "warmup_steps"), ("warmup_actions", "warmup_actions"),
+                        ("replay_size", "replay_size"),
                         ("episode_length", "episode_length"), ("chunk_steps", "chunk_steps"),
                         ("checkpoint_every", "checkpoint_every")):
         value = getattr(args, flag)
