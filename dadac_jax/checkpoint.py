@@ -51,9 +51,13 @@ __all__ = [
 RESUMABLE_FIELDS = frozenset({"total_steps", "eval_every", "eval_episodes", "checkpoint_every",
                               "chunk_steps", "replay_size", "replay_capacity"})
 
-#: Config fields added after checkpoints were first written, with the value a
-#: config without the field means (an older checkpoint stays resumable).
-ADDED_FIELDS = {"learner.matmul_dtype": "float32"}
+#: Config fields added after checkpoints were first written, or whose default
+#: changed since, with the value a config without the field means: the
+#: behaviour the run was trained with (an older run resumes unchanged).
+ADDED_FIELDS = {"learner.matmul_dtype": "float32", "learner.log_std_min": -20.0,
+                "learner.log_std_max": 2.0, "learner.target_policy": False,
+                "learner.target_policy_tau": None, "warmup_actions": "uniform",
+                "learner.discount_mode": "offset"}
 
 _STEP = re.compile(r"^step_(\d+)$")
 

@@ -156,7 +156,7 @@ class LearnerConfig:
     tau_b: float = 0.005
     batch_size: int = 256
     policy_delay: int = 2
-    discount_mode: str = "offset"
+    discount_mode: str = targets.DEFAULT_DISCOUNT_MODE
     dsac_eps: float = 0.1
     clip_scale: float = 3.0
     min_std: float = 1e-3

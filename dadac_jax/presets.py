@@ -19,6 +19,7 @@ import dataclasses
 import math
 
 from dadac_jax import delays as delays_lib
+from dadac_jax.checkpoint import ADDED_FIELDS
 from dadac_jax.learner import ALGOS, LearnerConfig
 from dadac_jax.train import TrainConfig
 
@@ -81,6 +82,9 @@ def config_from_dict(d: dict) -> TrainConfig:
     """Inverse of ``TrainConfig.to_dict`` (reads a run's config.json)."""
     d = dict(d)
     learner = dict(d.pop("learner"))
+    for key, old in ADDED_FIELDS.items():  # what a config saved without the field means
+        part, _, name = key.rpartition(".")
+        (learner if part == "learner" else d).setdefault(name, old)
     for k, v in list(learner.items()):
         if isinstance(v, list):
             learner[k] = tuple(v)

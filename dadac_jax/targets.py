@@ -11,8 +11,9 @@ one-step targets taken ``k`` steps later in the same trajectory:
 
     valid_k = no termination/truncation at t..t+k-1  and  t..t+k written
     w_k     = p_k valid_k / sum_j p_j valid_j
-    g_k     = gamma ** max(k, 1)   ("offset", seed paper Eq. 5, default)
-            = gamma                ("one", the later published version)
+    g_k     = gamma                ("one", default: the authors' code and the
+                                    later published version)
+            = gamma ** max(k, 1)   ("offset", the seed paper's Eq. 5 as printed)
     y_k     = r_{t+k} + g_k (1 - terminated_{t+k}) V(next_obs_{t+k})
     target  = sum_k w_k y_k
 
@@ -36,6 +37,7 @@ import jax.numpy as jnp
 
 __all__ = [
     "DISCOUNT_MODES",
+    "DEFAULT_DISCOUNT_MODE",
     "check_discount_mode",
     "offset_valid",
     "offset_weights",
@@ -49,6 +51,12 @@ __all__ = [
 
 #: ``"offset"``: ``g_k = gamma ** max(k, 1)``; ``"one"``: ``g_k = gamma``.
 DISCOUNT_MODES = ("offset", "one")
+
+#: The default discount mode. ``"one"``: on hopper under the gamma delay it
+#: ended DADAC's runs at 3.5 times the final return of ``"offset"`` (whose
+#: mean discount under double_gaussian, 0.951, is a 20-step horizon instead of
+#: 100); on pendulum the two were within noise (docs/choices.md).
+DEFAULT_DISCOUNT_MODE = "one"
 
 
 def check_discount_mode(mode: str) -> str:
@@ -119,7 +127,7 @@ def offset_weights(pmf: jax.Array, terminated: jax.Array, truncated: jax.Array, 
     return weights, ok
 
 
-def offset_discounts(max_delay: int, gamma, mode: str = "offset") -> jax.Array:
+def offset_discounts(max_delay: int, gamma, mode: str = DEFAULT_DISCOUNT_MODE) -> jax.Array:
     """Per-offset discounts ``g_k``, ``[max_delay + 1]``.
 
     ``"offset"``: ``g_k = gamma ** max(k, 1)`` = ``[gamma, gamma, gamma^2, ..,
@@ -138,7 +146,7 @@ def offset_discounts(max_delay: int, gamma, mode: str = "offset") -> jax.Array:
 
 
 def offset_targets(reward: jax.Array, next_value: jax.Array, terminated: jax.Array,
-                   gamma, discount_mode: str = "offset") -> jax.Array:
+                   gamma, discount_mode: str = DEFAULT_DISCOUNT_MODE) -> jax.Array:
     """One-step targets at every offset, float ``[K+1]`` (:func:`one_step_target`
     vmapped over ``k``).
 
@@ -168,7 +176,7 @@ def one_step_target(reward, next_value, terminated, discount) -> jax.Array:
 
 def sampled_offset_targets(reward: jax.Array, next_mean: jax.Array, next_std: jax.Array,
                            noise: jax.Array, entropy_term: jax.Array, terminated: jax.Array,
-                           gamma, discount_mode: str = "offset",
+                           gamma, discount_mode: str = DEFAULT_DISCOUNT_MODE,
                            noise_clip: float = 3.0) -> jax.Array:
     """DSAC-T sampled-return targets at every offset, float ``[K+1]``.
 
@@ -183,7 +191,7 @@ def sampled_offset_targets(reward: jax.Array, next_mean: jax.Array, next_std: ja
 
 
 def corrected_target(reward: jax.Array, next_value: jax.Array, terminated: jax.Array,
-                     weights: jax.Array, gamma, discount_mode: str = "offset") -> jax.Array:
+                     weights: jax.Array, gamma, discount_mode: str = DEFAULT_DISCOUNT_MODE) -> jax.Array:
     """The delay-corrected target ``sum_k w_k y_k`` (a scalar).
 
     ``y_k = r_{t+k} + g_k (1 - terminated_{t+k}) next_value_k``, see

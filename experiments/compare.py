@@ -90,6 +90,37 @@ def parse_variants(specs: list[str], parser) -> list[tuple]:
     return list(out.items())
 
 
+def choices(config) -> str:
+    """The choices of ``config`` that docs/choices.md compares, in one line."""
+    lr = config.learner
+    next_actor = "target actor" if lr.target_policy else "online actor"
+    return (f"discount `{lr.discount_mode}`, a' from the {next_actor}, alpha0 {lr.init_alpha:.3g}, "
+            f"log-std <= {lr.log_std_max:g}, {lr.activation}, warm-up {config.warmup_steps} steps "
+            f"({config.warmup_actions}), utd {config.utd:g} with {config.num_envs} env(s)")
+
+
+def _saved_run_mismatch(run_dir: Path, config) -> str | None:
+    """Why the run in ``run_dir`` is not a run of ``config`` (None if it is, or
+    the directory holds none): a finished run is read back and an unfinished
+    one continued or started again in place, so it must be the configuration
+    the command asks for (a changed default would otherwise be reported
+    under, or overwritten by, a command that no longer made it)."""
+    import json
+
+    from dadac_jax import checkpoint
+
+    path = run_dir / "config.json"
+    if not path.is_file():
+        return None
+    try:
+        checkpoint.check_compatible(json.loads(path.read_text()), config.to_dict(), str(run_dir))
+    except (checkpoint.IncompatibleCheckpoint, ValueError) as e:
+        diffs = str(e).partition("\n")[2]
+        return (f"{run_dir} holds a run of another configuration; it differs in:\n{diffs}\n"
+                "give another --out, or delete that directory to train it again")
+    return None
+
+
 def curve(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     """``(steps [T], returns [T, seeds])`` of a run's evaluation rows (last row per step wins)."""
     by_step = {r["step"]: r["returns"] for r in rows if r["kind"] == "eval"}
@@ -129,7 +160,8 @@ def write_results(out: Path, results: list[dict], curves: dict, title: str, comm
             w.writerow({k: r[k] for k in fields})
     os.replace(tmp, out / "results.csv")
     lines = [f"# {title}", "", f"Command: `{command}`", "", f"Machine: {_machine()}", "",
-             "| algo | final return (mean ± std) | area under curve (mean ± std) | seeds | env steps | wall |",
+             f"| {'run' if any(r['variant'] for r in results) else 'algo'} | final return (mean ± std) "
+             "| area under curve (mean ± std) | seeds | env steps | wall |",
              "|---|---|---|---|---|---|"]
     for r in results:
         lines.append(f"| {r['label']} | {r['final_mean']:.1f} ± {r['final_std']:.1f} | "
@@ -143,6 +175,8 @@ def write_results(out: Path, results: list[dict], curves: dict, title: str, comm
         lines[-1:-1] = ["", "Variants (flags added to the command's):", ""] + [
             f"- `{r['variant']}`: `{r['flags'] or '(none)'}`"
             for r in {r["variant"]: r for r in results}.values()]
+    lines[-1:-1] = ["", "The choices each run made (docs/choices.md):", ""] + [
+        f"- {r['label']}: {r['choices']}" for r in results]
     tmp = out / "results.md.tmp"
     tmp.write_text("\n".join(lines))
     os.replace(tmp, out / "results.md")
@@ -192,6 +226,11 @@ def main(argv=None) -> int:
     if first.action_delay is not None:
         title += f", action delay {delays.resolve(first.action_delay).name}"
     title += f": {first.seeds} seeds, {first.total_steps} steps"
+    for label, dirname, *_, config in runs:  # before anything trains
+        problem = _saved_run_mismatch(out / dirname, config)
+        if problem:
+            print(f"error: {label}: {problem}", file=sys.stderr)
+            return 2
     results, curves = [], {}
     for i, (label, dirname, algo, variant, flags, config) in enumerate(runs):
         run_dir = out / dirname
@@ -216,7 +255,8 @@ def main(argv=None) -> int:
             return 2
         curves[label] = (steps, returns)
         wall = float(sum(r["seconds"] for r in rows if r["kind"] == "train"))
-        results.append(dict(label=label, algo=algo, variant=variant, flags=flags, seeds=returns.shape[1], steps=int(steps[-1]), wall_s=wall,
+        results.append(dict(label=label, algo=algo, variant=variant, flags=flags,
+                            choices=choices(config), seeds=returns.shape[1], steps=int(steps[-1]), wall_s=wall,
                             **summarize(steps, returns)))
         write_results(out, results, curves, title, command)  # refreshed after each algorithm
     print((out / "results.md").read_text())

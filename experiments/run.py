@@ -81,7 +81,9 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-every", type=int, default=None, help="env steps between evaluations [paper: 10000]")
     p.add_argument("--eval-episodes", type=int, default=None, help="episodes per evaluation [paper: 10]")
     p.add_argument("--discount-mode", default=None, choices=("offset", "one"),
-                   help="discount of offset k: gamma^max(k,1) (offset) or gamma (one) [offset]")
+                   help="discount of offset k: gamma (one: the authors' code; 3.5x the final "
+                        "return of offset on hopper) or gamma^max(k,1) (offset: the equations "
+                        "as printed) [one]")
     p.add_argument("--warmup", type=int, default=None, help="env steps before learning [paper: 10000]")
     p.add_argument("--warmup-actions", default=None, choices=WARMUP_ACTIONS,
                    help="warm-up actions: uniform in [-1, 1], or the initial policy's "

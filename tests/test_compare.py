@@ -66,3 +66,59 @@ def test_compare_bad_values_exit_2(args, message, tmp_path, capsys):
         compare.main([*FLAGS, "--out", str(tmp_path / "x"), *args])
     assert e.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_compare_variants_run_each_configuration_in_its_own_directory(tmp_path, capsys):
+    out = tmp_path / "ablate"
+    args = [*FLAGS, "--algos", "sac", "--out", str(out), "--variant", "base=",
+            "--variant", "off=--discount-mode offset --init-alpha 0.5"]
+    assert compare.main(args) == 0
+    err = capsys.readouterr().err
+    assert "[1/2] sac base: training" in err and "[2/2] sac off: training" in err
+    saved = {v: json.loads((out / f"sac-{v}" / "config.json").read_text())["learner"]
+             for v in ("base", "off")}
+    assert (saved["base"]["discount_mode"], saved["base"]["init_alpha"]) == ("one", 0.2)
+    assert (saved["off"]["discount_mode"], saved["off"]["init_alpha"]) == ("offset", 0.5)
+    with open(out / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["algo"], r["variant"], r["flags"]) for r in rows] == [
+        ("sac", "base", ""), ("sac", "off", "--discount-mode offset --init-alpha 0.5")]
+    md = (out / "results.md").read_text()
+    assert "| sac off |" in md and "- `off`: `--discount-mode offset --init-alpha 0.5`" in md
+    assert "- sac off: discount `offset`, a' from the online actor, alpha0 0.5," in md
+    assert "- sac base: discount `one`," in md
+    # Run again: both are read back, not retrained.
+    assert compare.main(args) == 0
+    assert capsys.readouterr().err.count("finished, read from") == 2
+    # The same directories under another configuration (a changed flag or
+    # default): refused before anything trains, the saved runs untouched.
+    logs = (out / "sac-off" / "metrics.jsonl").read_text()
+    changed = [a.replace("--discount-mode offset ", "") for a in args]
+    assert compare.main(changed) == 2
+    err = capsys.readouterr().err
+    assert "sac-off holds a run of another configuration" in err
+    assert "learner.discount_mode" in err and "training" not in err
+    assert (out / "sac-off" / "metrics.jsonl").read_text() == logs
+    import shutil
+    shutil.rmtree(out / "sac-off" / "checkpoints")  # committed results keep no checkpoints
+    assert compare.main(changed) == 2 and "another configuration" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("variant, message", [
+    ("noequals", "NAME=FLAGS"),
+    ("bad/name=--lr 1", "NAME=FLAGS"),
+    ("x=--out y", "--out cannot vary"),
+    ("x=--discount-mode two", "two"),
+    ("x=--lr -1", "lr"),
+])
+def test_compare_bad_variants_exit_2(variant, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        compare.main([*FLAGS, "--out", str(tmp_path / "x"), "--variant", variant])
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_compare_refuses_a_variant_named_twice(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        compare.main([*FLAGS, "--out", str(tmp_path / "x"), "--variant", "a=", "--variant", "a=--lr 1"])
+    assert e.value.code == 2 and "twice" in capsys.readouterr().err

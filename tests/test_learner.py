@@ -83,8 +83,11 @@ def test_config_defaults_are_the_papers():
     c = LearnerConfig()
     assert (c.algo, c.hidden_sizes, c.activation) == ("dadac", (256, 256, 256), "gelu")
     assert (c.critic_lr, c.actor_lr, c.alpha_lr, c.init_alpha) == (1e-4, 1e-4, 3e-4, 0.2)
-    assert (c.gamma, c.tau, c.batch_size, c.policy_delay, c.discount_mode) == (
-        0.99, 0.005, 256, 2, "offset")
+    assert (c.gamma, c.tau, c.batch_size, c.policy_delay) == (0.99, 0.005, 256, 2)
+    # Not in the paper's table: the discount per offset is the authors' code's
+    # (settled by measurement), the rest this project's first choices.
+    assert c.discount_mode == "one"
+    assert (c.log_std_min, c.log_std_max, c.target_policy) == (-20.0, 2.0, False)
     assert c.target_entropy is None
     assert float(c.hyperparams(17).target_entropy) == -17.0
     assert LearnerConfig(hidden_sizes=[8, 8]).hidden_sizes == (8, 8)
