@@ -3,8 +3,11 @@
   python -m experiments.run --env humanoid --delay double_gaussian
 
 runs DADAC with the paper's defaults (1e6 env steps, 1 update per env step,
-3 x 256 GELU nets, batch 256, 10,000 warm-up steps). ``--preset fast`` is a
-small configuration for the cheap ``pendulum`` env and quick checks.
+3 x 256 GELU nets, batch 256, 10,000 warm-up steps). ``--preset official`` is
+the configuration of the authors' code behind the paper's curves (20 envs, 1
+update per 20 env steps for 1e6 updates, and its other choices; the critic
+stays DSAC-T's), ``--preset fast`` a small configuration for the cheap
+``pendulum`` env and quick checks.
 
 The run directory (``--out``, default ``runs/<env>-<algo>-<delay>``) gets
 config.json, train.csv / eval.csv / metrics.jsonl, TensorBoard events in
