@@ -41,6 +41,7 @@ __all__ = [
     "newest_intact",
     "DamagedCheckpoint",
     "check_compatible",
+    "config_differences",
     "IncompatibleCheckpoint",
     "RESUMABLE_FIELDS",
 ]
@@ -81,18 +82,24 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def check_compatible(saved: dict, current: dict, path: str = "") -> None:
-    """Raises :class:`IncompatibleCheckpoint` naming each differing field."""
+def config_differences(saved: dict, current: dict) -> list[tuple[str, Any, Any]]:
+    """``(field, saved value, current value)`` for each field (dotted, e.g.
+    ``learner.discount_mode``) in which a run of ``current`` cannot continue
+    one of ``saved``: every field but :data:`RESUMABLE_FIELDS`, a field
+    missing from either read as its :data:`ADDED_FIELDS` value."""
     normal = lambda d: json.loads(json.dumps(d, default=str))  # noqa: E731  (tuples -> lists)
     a, b = _flatten(normal(saved)), _flatten(normal(current))
     a, b = {**ADDED_FIELDS, **a}, {**ADDED_FIELDS, **b}
-    diffs = []
-    for key in sorted(set(a) | set(b)):
-        if key.split(".")[0] in RESUMABLE_FIELDS:
-            continue
-        if a.get(key, "<missing>") != b.get(key, "<missing>"):
-            diffs.append(f"{key}: checkpoint has {a.get(key, '<missing>')!r}, "
-                         f"this run has {b.get(key, '<missing>')!r}")
+    return [(key, a.get(key, "<missing>"), b.get(key, "<missing>"))
+            for key in sorted(set(a) | set(b))
+            if key.split(".")[0] not in RESUMABLE_FIELDS
+            and a.get(key, "<missing>") != b.get(key, "<missing>")]
+
+
+def check_compatible(saved: dict, current: dict, path: str = "") -> None:
+    """Raises :class:`IncompatibleCheckpoint` naming each differing field."""
+    diffs = [f"{key}: checkpoint has {old!r}, this run has {new!r}"
+             for key, old, new in config_differences(saved, current)]
     if diffs:
         raise IncompatibleCheckpoint(
             f"checkpoint {path} was written by another config; it differs in:\n  " + "\n  ".join(diffs))

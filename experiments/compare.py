@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import platform
 import re
@@ -105,20 +106,20 @@ def _saved_run_mismatch(run_dir: Path, config) -> str | None:
     one continued or started again in place, so it must be the configuration
     the command asks for (a changed default would otherwise be reported
     under, or overwritten by, a command that no longer made it)."""
-    import json
-
     from dadac_jax import checkpoint
 
     path = run_dir / "config.json"
     if not path.is_file():
         return None
     try:
-        checkpoint.check_compatible(json.loads(path.read_text()), config.to_dict(), str(run_dir))
-    except (checkpoint.IncompatibleCheckpoint, ValueError) as e:
-        diffs = str(e).partition("\n")[2]
-        return (f"{run_dir} holds a run of another configuration; it differs in:\n{diffs}\n"
-                "give another --out, or delete that directory to train it again")
-    return None
+        diffs = checkpoint.config_differences(json.loads(path.read_text()), config.to_dict())
+    except ValueError as e:  # not JSON
+        diffs = [("config.json", f"unreadable ({e})", "a config")]
+    if not diffs:
+        return None
+    return (f"{run_dir} holds a run of another configuration; it differs in:\n" + "".join(
+        f"  {key}: the saved run has {old!r}, this command has {new!r}\n" for key, old, new in diffs)
+        + "give another --out, or delete that directory to train it again")
 
 
 def curve(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
