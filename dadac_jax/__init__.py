@@ -1,6 +1,41 @@
-"""dadac-jax: Delay-Aware Distributional Actor-Critic in JAX."""
+"""dadac-jax: Delay-Aware Distributional Actor-Critic in JAX.
 
-from dadac_jax import delays
+The public API (each name is imported on first use, so ``import dadac_jax``
+stays cheap):
 
-__all__ = ["delays"]
+* training: :class:`TrainConfig`, :class:`LearnerConfig`, :mod:`presets`,
+  :func:`make_learner` and :func:`dadac_jax.train.train` (a module of that
+  name holds the trainer, so the function is not re-exported here);
+* using a trained run: :func:`load_policy`, :class:`Policy`, :func:`load_run`;
+* delays: :mod:`delays` (distributions by name, PMFs, convolution).
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__all__ = ["delays", "presets", "TrainConfig", "LearnerConfig", "make_learner",
+           "load_policy", "load_run", "Policy"]
 __version__ = "0.1.0"
+
+_WHERE = {"delays": ("dadac_jax.delays", None), "presets": ("dadac_jax.presets", None),
+          "TrainConfig": ("dadac_jax.train", "TrainConfig"),
+          "LearnerConfig": ("dadac_jax.learner", "LearnerConfig"),
+          "make_learner": ("dadac_jax.learner", "make_learner"),
+          "load_policy": ("dadac_jax.policy", "load_policy"),
+          "load_run": ("dadac_jax.policy", "load_run"), "Policy": ("dadac_jax.policy", "Policy")}
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module 'dadac_jax' has no attribute {name!r}")
+    module, attr = _WHERE[name]
+    value = importlib.import_module(module)
+    if attr is not None:
+        value = getattr(value, attr)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

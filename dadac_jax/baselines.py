@@ -1,4 +1,4 @@
-"""What the delay-aware baselines see of a replay batch (DESIGN.md section 5).
+"""What the delay-aware baselines see of a replay batch (docs/design.md section 5).
 
 Both baselines act on an *augmented* observation, the delayed observation
 followed by the last ``H`` actions sent, oldest first::

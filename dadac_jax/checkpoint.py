@@ -23,7 +23,7 @@ import re
 import shutil
 import warnings
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -35,6 +35,7 @@ from dadac_jax.errors import CheckpointError, ConfigError
 __all__ = [
     "save",
     "restore",
+    "restore_part",
     "latest",
     "list_steps",
     "verify",
@@ -265,6 +266,40 @@ def restore(directory: str | os.PathLike, step: int, like: Any) -> Any:
     out = [stored.get(_leaf_name(i)) if _size(x) else jnp.zeros(x.shape, x.dtype)
            for i, x in enumerate(leaves)]
     return jax.tree.unflatten(treedef, out)
+
+
+def restore_part(directory: str | os.PathLike, step: int, like: Any, select: Callable) -> Any:
+    """Reads one part of the state saved at ``step`` and nothing else.
+
+    ``like`` is the whole saved state's structure (shapes only is enough,
+    e.g. from ``jax.eval_shape``); ``select(tree)`` picks the part from a
+    tree of that structure (``lambda s: s.learner``). Only the part's arrays
+    are read from disk (a policy without its replay), onto ``jax.devices()[0]``
+    unless the part's leaves carry shardings.
+    """
+    target = Path(directory).absolute() / f"step_{int(step)}"
+    leaves, treedef = jax.tree.flatten(like)
+    index_tree = jax.tree.unflatten(treedef, list(range(len(leaves))))
+    part_indices, part_def = jax.tree.flatten(select(index_tree))
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    wanted = {}
+    for i in part_indices:
+        x = leaves[i]
+        if _size(x):
+            wanted[_leaf_name(i)] = jax.ShapeDtypeStruct(
+                x.shape, x.dtype, sharding=getattr(x, "sharding", None) or device)
+    stored = {}
+    if wanted:
+        checkpointer = ocp.PyTreeCheckpointer()
+        try:
+            stored = checkpointer.restore(target, args=ocp.args.PyTreeRestore(
+                item=wanted, restore_args=ocp.checkpoint_utils.construct_restore_args(wanted),
+                partial_restore=True))
+        finally:
+            checkpointer.close()
+    out = [stored[_leaf_name(i)] if _leaf_name(i) in wanted
+           else jnp.zeros(leaves[i].shape, leaves[i].dtype) for i in part_indices]
+    return jax.tree.unflatten(part_def, out)
 
 
 def _size(x) -> int:

@@ -11,7 +11,7 @@ constant. Constructors validate on the host and refuse a PMF that is empty,
 non-finite, negative or does not sum to 1, naming the offending value.
 
 Presets are the tables of the DADAC paper's reference implementation
-(``gamma``, ``double_gaussian``, ``uniform``), see DESIGN.md section 2.
+(``gamma``, ``double_gaussian``, ``uniform``), see docs/design.md section 2.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@
 Nothing inside is jitted, vmapped or sharded: the caller decides (``update``
 and ``act`` are jittable and vmappable over seeds; ``init`` too).
 
-The four variants (DESIGN.md section 4) differ only in two switches:
+The four variants (docs/design.md section 4) differ only in two switches:
 
 | algo     | critic                      | PMF in the target      | window |
 |----------|-----------------------------|------------------------|--------|
@@ -41,7 +41,7 @@ float32 scalars: replace them for a sweep, or ``vmap`` ``init`` over
 different :class:`Hyperparams`. Shapes (network sizes, window) and modes are
 static fields of :class:`LearnerConfig`.
 
-The baselines (DESIGN.md section 5, :mod:`dadac_jax.baselines`) run the same
+The baselines (docs/design.md section 5, :mod:`dadac_jax.baselines`) run the same
 code with expected-value critics and a one-step target, on the *critic view*
 of the batch their module defines:
 
@@ -80,6 +80,7 @@ from dadac_jax.types import Batch
 
 __all__ = [
     "ALGOS",
+    "ALGO_DESCRIPTIONS",
     "LearnerConfig",
     "Hyperparams",
     "Params",
@@ -92,6 +93,18 @@ __all__ = [
 
 #: Valid ``LearnerConfig.algo`` values: DADAC, its ablations, the baselines.
 ALGOS = ("dadac", "dsac", "sac_vc", "sac") + baselines.BASELINES
+#: One line per algorithm, for ``--list`` and help texts.
+ALGO_DESCRIPTIONS = {
+    "dadac": "DADAC: distributional critic (DSAC-T's twin Gaussian) + value correction "
+             "(target weighted by the total-delay PMF)",
+    "dsac": "DSAC-T: distributional critic, no value correction (one-step target)",
+    "sac_vc": "SAC + value correction: expected-value twin critic, total-delay PMF in the target",
+    "sac": "plain SAC on the delayed observation (expected-value twin critic, one-step target)",
+    "state_aug_mlp": "State Augmentation-MLP: actor on the delayed obs + last K actions sent "
+                     "(K = largest total delay), critic on the true undelayed state",
+    "bpql": "BPQL: actor on the delayed obs + last d actions sent (d = assumed constant delay), "
+            "beta critic on the obs delivered d steps later",
+}
 _DISTRIBUTIONAL = {"dadac": True, "dsac": True, "sac_vc": False, "sac": False,
                    "state_aug_mlp": False, "bpql": False}
 _VALUE_CORRECTION = {"dadac": True, "dsac": False, "sac_vc": True, "sac": False,

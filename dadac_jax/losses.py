@@ -1,4 +1,4 @@
-"""Critic, actor and temperature losses (DESIGN.md section 4).
+"""Critic, actor and temperature losses (docs/design.md section 4).
 
 Per-sample functions over unbatched arrays (offsets ``k = 0..K`` on the last
 axis where present); batch them with ``jax.vmap`` and reduce with

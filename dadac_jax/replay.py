@@ -3,7 +3,7 @@
 Each environment row keeps its own transitions in time order in a ring of
 ``capacity_per_env`` slots, so a training sample can be a *window* of
 ``window`` consecutive transitions ``t .. t+window-1`` of one environment,
-as the delay-corrected targets need (DESIGN.md section 4).
+as the delay-corrected targets need (docs/design.md section 4).
 
 Layout: every leaf of :class:`ReplayState` has the env row as its leading
 axis (data ``[N, C, ...]``, pointers ``[N]``), so the state can be split

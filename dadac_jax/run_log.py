@@ -6,7 +6,8 @@ Layout of ``out/``::
   metrics.jsonl    every row, train and eval, one JSON object a line
   train.csv        train rows (one per logged chunk)
   eval.csv         eval rows: mean, std and per-seed returns
-  curve.png        eval return against env steps, mean and band over seeds
+  curve.png        eval return against env steps (step 0: the untrained policy),
+                   a marker per evaluation, mean and band over seeds
   tb/              TensorBoard events
   checkpoints/     see dadac_jax.checkpoint
   summary.md       the final summary table
@@ -29,7 +30,7 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["RunLog", "plot_curves"]
+__all__ = ["RunLog", "plot_curves", "format_mean_std", "read_rows"]
 
 
 def _clean(v):
@@ -38,6 +39,14 @@ def _clean(v):
     if isinstance(v, float) and not math.isfinite(v):
         return None
     return v
+
+
+def format_mean_std(mean: float, std: float, count: int, digits: int = 1) -> str:
+    """``"m ± s"`` over ``count`` values, or ``"m"`` for one value (a spread
+    of one value is not a measurement)."""
+    if count == 1:
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
 def read_rows(out: str | os.PathLike, up_to_step: Optional[int] = None) -> list[dict]:
@@ -82,10 +91,10 @@ class RunLog:
     """Appends rows to the files of one run directory."""
 
     def __init__(self, out: str | os.PathLike, config: dict, resume_step: Optional[int] = None,
-                 title: str = ""):
+                 title: str = "", label: str = ""):
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.title = title
+        self.title, self.label = title, label
         self.rows: list[dict] = []
         if resume_step is not None:
             self.rows = read_rows(self.out, up_to_step=resume_step)
@@ -160,7 +169,7 @@ class RunLog:
             return None
         steps = np.array([r["step"] for r in evals])
         per_seed = np.array([[np.nan if x is None else x for x in r["returns"]] for r in evals], float)
-        return plot_curves({self.title or "eval": (steps, per_seed)}, self.out / "curve.png",
+        return plot_curves({self.label or "eval": (steps, per_seed)}, self.out / "curve.png",
                            title=self.title)
 
     def close(self) -> None:
@@ -170,8 +179,9 @@ class RunLog:
 
 def plot_curves(curves: dict, path: str | os.PathLike, title: str = "",
                 ylabel: str = "evaluation return") -> Path:
-    """One line per entry: ``name -> (steps [T], returns [T, seeds])``,
-    the mean over seeds with a band of one standard deviation."""
+    """One line per entry: ``name -> (steps [T], returns [T, seeds])``, the
+    mean over seeds with a marker at each evaluation and, with several seeds,
+    a band of one standard deviation; the legend says how many seeds."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -181,8 +191,10 @@ def plot_curves(curves: dict, path: str | os.PathLike, title: str = "",
         returns = np.atleast_2d(np.asarray(returns, float))
         mean = np.nanmean(returns, axis=1)
         std = np.nanstd(returns, axis=1)
-        line, = ax.plot(steps, mean, label=f"{name}")
-        if returns.shape[1] > 1:
+        seeds = returns.shape[1]
+        what = f"mean ± std of {seeds} seeds" if seeds > 1 else "1 seed"
+        line, = ax.plot(steps, mean, marker="o", markersize=3, label=f"{name} ({what})")
+        if seeds > 1:
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
     ax.set_xlabel("env steps")
     ax.set_ylabel(ylabel)

@@ -1,4 +1,4 @@
-"""Delay-corrected critic targets (DESIGN.md section 4).
+"""Delay-corrected critic targets (docs/design.md section 4).
 
 All functions act on ONE unbatched window of ``K + 1`` consecutive
 transitions ``t .. t+K`` of one environment (index ``k`` = offset); batch them

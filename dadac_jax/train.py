@@ -46,6 +46,7 @@ import numpy as np
 
 import envs as envs_lib
 from dadac_jax import delays as delays_lib
+from dadac_jax import evaluation
 from dadac_jax import learner as learner_lib
 from dadac_jax import replay as replay_lib
 from dadac_jax.errors import (CheckpointError, ConfigError, MemoryLimitError, NonFiniteError,
@@ -155,7 +156,7 @@ class TrainConfig:
                              f"{', '.join(WARMUP_ACTIONS)}")
         if self.replay_per_env < 2:
             raise ValueError(f"replay_size {self.replay_size} leaves under 2 transitions per env "
-                             f"with num_envs={n}")
+                             f"with num_envs={self.num_envs}")
 
     def _check_counters(self) -> None:
         """Every count must fit the int32 counters the compiled program keeps
@@ -466,32 +467,17 @@ def make_evaluate(config: TrainConfig, env=None, learner=None):
     """Returns ``evaluate(learner_states, key) -> returns [S, eval_episodes]``.
 
     Deterministic policy, ``eval_episodes`` delayed envs per seed, each run
-    to its agent-side episode end (time limit + the largest total delay +
-    1 steps bounds it), under ``lax.scan``. Pure; the caller jits it.
+    to its agent-side episode end (:func:`dadac_jax.evaluation.run_episodes`;
+    seed ``i`` uses ``split(key, seeds)[i]``). Pure; the caller jits it.
     """
     if env is None or learner is None:
         c = build(config, env)
         env, learner = c.env, c.learner
-    e = config.eval_episodes
-    horizon = int(env.episode_length) + int(env.total_delay.max_delay) + 2
+    act = functools.partial(evaluation.act_on_state, learner, deterministic=True)
 
     def one_seed(learner_state, key):
-        params = learner.acting_params(learner_state)
-        k_reset, k_loop = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, e))
-
-        def step(carry, k):
-            state, ret, alive = carry
-            obs = jax.vmap(learner.policy_input)(state.obs, state.info)
-            action = learner.act(params, obs, k, deterministic=True)
-            state = jax.vmap(env.step)(state, action)
-            ret = ret + jnp.where(alive, state.reward, 0.0)
-            alive = alive & (state.done <= 0)
-            return (state, ret, alive), None
-
-        init = (state, jnp.zeros((e,), jnp.float32), jnp.ones((e,), bool))
-        (_, ret, _), _ = jax.lax.scan(step, init, jax.random.split(k_loop, horizon))
-        return ret
+        return evaluation.run_episodes(env, act, learner.acting_params(learner_state), key,
+                                       config.eval_episodes)
 
     def evaluate(learner_states, key):
         keys = jax.random.split(key, config.seeds)
@@ -854,7 +840,7 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
                 handle_signals):
     """The host side of :func:`train` once its run directory is held."""
     from dadac_jax import checkpoint as ckpt_lib
-    from dadac_jax.progress import Progress
+    from dadac_jax.progress import Progress, Throughput
     from dadac_jax.run_log import RunLog
 
     config_dict = config.to_dict()
@@ -878,7 +864,8 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
     else:
         state = progs.init()
 
-    log = RunLog(out, config_dict, resume_step=start_step, title=_title(config)) if out else None
+    log = RunLog(out, config_dict, resume_step=start_step, title=config.env,
+                 label=_label(config)) if out else None
     rows: list[dict] = list(log.rows) if log else []
     saved_step = start_step
 
@@ -889,19 +876,47 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
         if log_fn:
             log_fn(row)
 
+    throughput = Throughput(config.warmup_steps, config.total_steps)
+
     def save(completed):
         nonlocal saved_step
         if ckpt_dir:
+            t0 = time.perf_counter()
             ckpt_lib.save(ckpt_dir, int(completed.step), completed, {"config": config_dict})
             saved_step = int(completed.step)
+            throughput.add_host("checkpoint", time.perf_counter() - t0)
+
+    def evaluate(step):
+        t0 = time.perf_counter()
+        key = evaluation.evaluation_key(config.seed, step)
+        returns = np.asarray(jax.device_get(eval_j(state.learner, key)))  # [S, E]
+        per_seed = returns.mean(axis=1)
+        emit({"kind": "eval", "step": step, "return_mean": float(per_seed.mean()),
+              "return_std": float(per_seed.std()), "returns": per_seed.tolist()})
+        throughput.add_host("eval", time.perf_counter() - t0)
+        return float(per_seed.mean())
+
+    def host_remaining(step):  # evaluations and checkpoints still to come after ``step``
+        def count(every):
+            if step >= config.total_steps:
+                return 0
+            if not every:
+                return 1
+            return config.total_steps // every - step // every + (config.total_steps % every != 0)
+        return {"eval": count(config.eval_every) if config.eval_every else 0,
+                "checkpoint": count(config.checkpoint_every) if ckpt_dir else 0}
 
     finite_groups = jax.jit(_finite_groups)
     step = int(state.step)
     last_eval = next((r["return_mean"] for r in reversed(rows) if r["kind"] == "eval"), None)
+    seeds_note = f" ({config.seeds} seeds)" if config.seeds > 1 else ""
     bar = Progress(config.total_steps, initial=step, enabled=progress,
-                   desc=f"{config.learner.algo} {config.env}")
+                   desc=f"{config.learner.algo} {config.env}{seeds_note}")
     with StopSignals(handle_signals) as stop:
         try:
+            if config.eval_every and step == 0 and not any(
+                    r["kind"] == "eval" and r["step"] == 0 for r in rows):
+                last_eval = evaluate(0)  # the untrained policy: where the curve starts
             while step < config.total_steps and stop.signum is None:
                 t0 = time.perf_counter()
                 pending, m = run_j(state)  # ``state``, the last completed chunk, stays valid
@@ -910,12 +925,15 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
                 m = jax.device_get(m)
                 dt = time.perf_counter() - t0
                 new_step = int(pending.step)
+                which = throughput.add_chunk(step, new_step, dt)
                 episodes = np.asarray(m.episodes)
                 finished = episodes > 0
                 returns = np.asarray(m.return_sum)[finished] / episodes[finished]
                 row = {"kind": "train", "step": new_step, "updates": int(pending.updates),
-                       "steps_per_s": config.steps_per_chunk * config.seeds / dt, "seconds": dt,
-                       "episodes": int(episodes.sum()),
+                       "phase": which,
+                       "steps_per_s": config.steps_per_chunk * config.seeds / dt,
+                       "updates_per_s": (int(pending.updates) - int(state.updates)) * config.seeds / dt,
+                       "seconds": dt, "episodes": int(episodes.sum()),
                        "train_return": float(returns.mean()) if returns.size else None}
                 losses = m.learner if int(pending.updates) > 0 else {}
                 row.update({k: float(np.mean(v)) for k, v in losses.items()})
@@ -932,15 +950,13 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
                 state, prev_step, step = pending, step, new_step
                 crossed = lambda every: every and (step // every > prev_step // every)  # noqa: E731
                 if config.eval_every and (crossed(config.eval_every) or step >= config.total_steps):
-                    key = jax.random.fold_in(jax.random.PRNGKey(config.seed), step)
-                    returns = np.asarray(jax.device_get(eval_j(state.learner, key)))  # [S, E]
-                    per_seed = returns.mean(axis=1)
-                    last_eval = float(per_seed.mean())
-                    emit({"kind": "eval", "step": step, "return_mean": last_eval,
-                          "return_std": float(per_seed.std()), "returns": per_seed.tolist()})
+                    last_eval = evaluate(step)
                 if crossed(config.checkpoint_every) or step >= config.total_steps:
                     save(state)
-                bar.update(step, steps_per_s=row["steps_per_s"], last_eval=last_eval)
+                now = "learning" if step >= config.warmup_steps else "warmup"
+                bar.update(step, which=now if config.warmup_steps else "",
+                           steps_per_s=throughput.rate(now) or (config.steps_per_chunk / dt),
+                           last_eval=last_eval, eta=throughput.eta(step, host_remaining(step)))
             if stop.signum is not None and step < config.total_steps:
                 bar.close()
                 if ckpt_dir and saved_step != step:
@@ -957,7 +973,9 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
     return state, c, rows
 
 
-def _title(config: TrainConfig) -> str:
-    od = delays_lib.resolve(config.obs_delay).name
-    ad = delays_lib.resolve(config.action_delay).name
-    return f"{config.learner.algo} on {config.env} (obs delay {od}, action delay {ad})"
+def _label(config: TrainConfig) -> str:
+    """``dadac, obs delay gamma`` (``, action delay ...`` when there is one)."""
+    label = f"{config.learner.algo}, obs delay {delays_lib.resolve(config.obs_delay).name}"
+    if config.action_delay is not None:
+        label += f", action delay {delays_lib.resolve(config.action_delay).name}"
+    return label

@@ -17,14 +17,15 @@ would cost about as much as the step itself).
 
 from __future__ import annotations
 
-from typing import Callable, Dict, Optional
+import functools
+from typing import Callable, Dict, NamedTuple, Optional
 
 from envs.delay import SIM_RESET_MODES, STEP_INFO_KEYS, DelayState, DelayWrapper, canonicalize
 from envs.pendulum import Pendulum
 from envs.point import PointReach
 
-__all__ = ["make", "make_simulator", "names", "DelayWrapper", "DelayState", "Pendulum", "PointReach",
-           "canonicalize", "STEP_INFO_KEYS", "BRAX_ENVS", "DEFAULT_EPISODE_LENGTH"]
+__all__ = ["make", "make_simulator", "names", "describe", "EnvInfo", "DelayWrapper", "DelayState",
+           "Pendulum", "PointReach", "canonicalize", "STEP_INFO_KEYS", "BRAX_ENVS", "DEFAULT_EPISODE_LENGTH"]
 
 #: Registered name -> the name in ``brax.envs``.
 BRAX_ENVS: Dict[str, str] = {
@@ -100,6 +101,34 @@ def make_simulator(name: str, episode_length: Optional[int] = None, **kwargs):
     raw, default_length, default_reset = _REGISTRY[key](**kwargs)
     length = default_length if episode_length is None else episode_length
     return _episode_wrapper()(raw, length, 1), default_reset
+
+
+class EnvInfo(NamedTuple):
+    """What :func:`describe` says of a registered env."""
+
+    name: str
+    obs_size: int  #: length of the (undelayed) observation vector
+    action_size: int
+    episode_length: int  #: the default time limit, in env steps
+    kind: str  #: ``"mjx"`` (a Brax MJX task) or ``"pure-jax"``
+
+
+@functools.lru_cache(maxsize=None)
+def describe(name: str) -> EnvInfo:
+    """Sizes and defaults of the env ``name``, without running it.
+
+    The observation size comes from ``jax.eval_shape`` of the simulator's
+    ``reset`` (shapes only: nothing is compiled or run, unlike Brax's
+    ``env.observation_size``, which runs a real reset).
+    """
+    import jax
+
+    key = _check_name(name)
+    sim, _ = make_simulator(key)
+    state = jax.eval_shape(sim.reset, jax.random.PRNGKey(0))
+    return EnvInfo(name=key, obs_size=int(state.obs.shape[-1]), action_size=int(sim.action_size),
+                   episode_length=int(sim.episode_length),
+                   kind="mjx" if key in BRAX_ENVS else "pure-jax")
 
 
 def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[int] = None,

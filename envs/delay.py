@@ -1,6 +1,6 @@
 """Random observation and action delays as a jittable Brax env transform.
 
-:class:`DelayWrapper` implements DESIGN.md section 3. Per agent step ``t``
+:class:`DelayWrapper` implements docs/design.md section 3. Per agent step ``t``
 (``t = 0, 1, ...`` within an episode):
 
 1. The agent's action ``a_t`` becomes a packet with delay ``d_a ~ P_a`` that

@@ -24,6 +24,8 @@ SECTIONS = ("env", "learner", "train", "peers", "all")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from experiments.run import _Formatter as HelpFormatter  # one default per flag
+
     parser = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="section", required=True, metavar="SECTION")
@@ -31,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
         module = importlib.import_module(f"experiments.bench_{name}")
         p = sub.add_parser(name, help=(module.__doc__ or "").strip().splitlines()[0],
                            description=module.__doc__,
-                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                           formatter_class=HelpFormatter)
         p.add_argument("--json", default=None, help="also write the results to this JSON file")
         module.add_arguments(p)
         p.set_defaults(_module=module)
@@ -39,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from experiments._startup import quiet_dependencies
+
+    quiet_dependencies()  # before the sections import Brax
     args = build_parser().parse_args(argv)
     results = args._module.main(args)
     if args.json:

@@ -6,7 +6,8 @@
 Takes every flag of ``experiments.run`` that makes a config (env, delays,
 budget, network size, preset, ...) plus ``--algos``; runs each algorithm in
 turn with ``--seeds`` seeds vmapped in one program, each in its own run
-directory ``OUT/<algo>/`` (config, metrics, curve, checkpoints), and writes
+directory ``OUT/<algo>/`` (config, metrics, curve, checkpoints; ``OUT`` is
+``--out``, default ``runs/compare-<env>-<delay>-<steps>``), and writes
 
   OUT/results.md    table: final return and area under the curve (mean and
                     std over seeds), env steps, wall time; plus the command
@@ -21,12 +22,17 @@ command's flags followed by the variant's own (later flags win), in
 ``OUT/<algo>-<NAME>/``, labelled ``<algo> <NAME>``; an empty FLAGS is the
 command's own configuration. For example, the discount ablation:
 
-  python -m experiments.compare --env pendulum --algos dadac --preset fast \
+  python -m experiments.compare --env pendulum --algos dadac --preset fast \\
       --variant default= --variant one="--discount-mode one"
 
 Resumable: run the same command again and finished algorithms are read
 back, an interrupted one continues from its newest checkpoint, the rest
 start. Exit code 2 means a bad flag or value.
+
+The ``compare-*`` comparisons committed under ``experiments/results/`` were
+written there by an older default ``--out``, so the commands in their
+``results.md`` name none: add ``--out experiments/results/<name>`` to read
+one back or continue it.
 
 Area under the curve: per seed, the trapezoidal integral of the evaluation
 return over env steps divided by the steps spanned (so it is in return
@@ -62,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "command's (repeatable; see above)")
     run_cli.add_config_arguments(p)
     p.add_argument("--out", default=None,
-                   help="comparison directory [experiments/results/compare-<env>-<delay>-<steps>]")
+                   help="comparison directory [runs/compare-<env>-<delay>-<steps>]")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -149,7 +155,7 @@ def _machine() -> str:
 
 
 def write_results(out: Path, results: list[dict], curves: dict, title: str, command: str) -> None:
-    from dadac_jax.run_log import plot_curves
+    from dadac_jax.run_log import format_mean_std, plot_curves
 
     fields = ["algo", "variant", "flags", "final_mean", "final_std", "auc_mean", "auc_std", "seeds", "steps",
               "wall_s"]
@@ -165,12 +171,15 @@ def write_results(out: Path, results: list[dict], curves: dict, title: str, comm
              "| area under curve (mean ± std) | seeds | env steps | wall |",
              "|---|---|---|---|---|---|"]
     for r in results:
-        lines.append(f"| {r['label']} | {r['final_mean']:.1f} ± {r['final_std']:.1f} | "
-                     f"{r['auc_mean']:.1f} ± {r['auc_std']:.1f} | {r['seeds']} | {r['steps']} | "
+        final = format_mean_std(r["final_mean"], r["final_std"], r["seeds"])
+        auc = format_mean_std(r["auc_mean"], r["auc_std"], r["seeds"])
+        lines.append(f"| {r['label']} | {final} | {auc} | {r['seeds']} | {r['steps']} | "
                      f"{r['wall_s'] / 60:.1f} min |")
     lines += ["", "Final return: the last evaluation (deterministic policy, delayed env), "
               "averaged over its episodes, then mean ± std over seeds. Area under the curve: "
-              "the mean evaluation return over training (trapezoid over env steps / steps spanned).",
+              "the mean evaluation return over training, from the first evaluation (step 0, the "
+              "untrained policy, in runs since that evaluation was added) "
+              "(trapezoid over env steps / steps spanned). One seed: no ± (no spread to show).",
               ""]
     if any(r["variant"] for r in results):
         lines[-1:-1] = ["", "Variants (flags added to the command's):", ""] + [
@@ -185,6 +194,7 @@ def write_results(out: Path, results: list[dict], curves: dict, title: str, comm
 
 
 def main(argv=None) -> int:
+    run_cli.quiet_dependencies()  # before anything imports Brax
     parser = build_parser()
     args = parser.parse_args(argv)
     from dadac_jax import compile_cache, delays, presets
@@ -214,7 +224,7 @@ def main(argv=None) -> int:
     if not first.eval_every:
         parser.error("--eval-every 0 leaves no curve to compare; give a positive interval")
     delay_name = delays.resolve(first.obs_delay).name.replace(":", "")
-    out = Path(args.out or f"experiments/results/compare-{first.env}-{delay_name}-{first.total_steps}")
+    out = Path(args.out or os.path.join("runs", f"compare-{first.env}-{delay_name}-{first.total_steps}"))
     out.mkdir(parents=True, exist_ok=True)
     command = "python -m experiments.compare " + " ".join(shlex.quote(a) for a in (
         argv if argv is not None else sys.argv[1:]))

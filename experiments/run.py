@@ -21,6 +21,13 @@ Checkpoints are written every ``--checkpoint-every`` env steps, at the end,
 and on Ctrl-C (SIGINT) or SIGTERM, which save the last completed chunk and
 exit.
 
+After training, ``python -m experiments.evaluate RUN_DIR`` evaluates the
+policy (under its own delays or others) and ``--render`` shows it moving;
+``dadac_jax.load_policy(RUN_DIR)`` loads it in Python.
+
+``--list`` prints the environments (observation and action sizes, episode
+length), the delay distributions (support, mean) and the algorithms.
+
 Exit codes: 0 done; 2 a bad flag, value or run directory (nothing was
 compiled or changed); 3 training stopped because a loss or parameter became
 NaN or infinite (the newest checkpoint, from before, is kept); 130 / 143
@@ -37,8 +44,65 @@ import sys
 import time
 import warnings
 
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    pass
+from experiments._startup import quiet_dependencies
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Help with one default per flag: ``(default: X)`` is appended only where
+    the flag has a real default (not None, not a bare switch's False) and its
+    help does not state one already in ``[...]`` (``[paper: 256]``: the
+    default that the preset gives)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "[" in text or "%(default)" in text or not _has_real_default(action):
+            return text
+        return text + " (default: %(default)s)"
+
+
+def _has_real_default(action: argparse.Action) -> bool:
+    default = action.default
+    if default is None or default is argparse.SUPPRESS:
+        return False
+    if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+        return False  # a switch: its default is its absence
+    if isinstance(default, (list, tuple)) and not default:
+        return False  # an empty append list
+    return bool(action.option_strings) or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE)
+
+
+def _lower(name: str) -> str:
+    return name.strip().lower()
+
+
+def _short(value) -> str:
+    """A config value as a flag would take it: ``64,64``, ``1e-3``, ``20000``."""
+    if isinstance(value, (list, tuple)):
+        return ",".join(_short(v) for v in value)
+    if isinstance(value, float) and value and abs(value) < 1e-2:
+        mantissa, exponent = f"{value:e}".split("e")
+        return f"{mantissa.rstrip('0').rstrip('.')}e{int(exponent)}"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+def preset_changes(preset: str, base: str = "paper") -> str:
+    """What ``preset`` changes from ``base``, in one line, from the configs
+    themselves (``hidden_sizes 64,64, batch_size 64, lr 1e-3, ...``)."""
+    from dadac_jax import checkpoint, presets
+
+    a, b = presets.make(base).to_dict(), presets.make(preset).to_dict()
+    diffs = {key: new for key, _, new in checkpoint.config_differences(a, b)}
+    diffs.update({key: b[key] for key in checkpoint.RESUMABLE_FIELDS  # budgets, schedules
+                  if key in a and a[key] != b.get(key)})
+    diffs.pop("replay_capacity_per_env", None)  # derived from replay_size and the budget
+    if "learner.critic_lr" in diffs and diffs.get("learner.actor_lr") == diffs["learner.critic_lr"]:
+        diffs["learner.lr"] = diffs.pop("learner.critic_lr")  # what --lr sets
+        del diffs["learner.actor_lr"]
+    order = ["learner." + k for k in ("hidden_sizes", "lr", *b["learner"])] + list(b)
+    keys = sorted(diffs, key=lambda k: order.index(k) if k in order else len(order))
+    return ", ".join(f"{k.removeprefix('learner.')} {_short(diffs[k])}" for k in keys)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,7 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
                                 formatter_class=_Formatter)
-    p.add_argument("--algo", default="dadac", help=f"algorithm: one of {', '.join(presets.algos())}")
+    p.add_argument("--algo", default="dadac", choices=presets.algos(),
+                   help="algorithm (--list describes each)")
     add_config_arguments(p)
     p.add_argument("--out", default=None, help="run directory [runs/<env>-<algo>-<delay>]")
     p.add_argument("--resume", default=None, metavar="DIR",
@@ -55,19 +120,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="start again in a run directory that holds a run, deleting that run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--list", action="store_true",
+                   help="print the environments (observation and action sizes, default episode "
+                        "length), the delay distributions (support, mean) and the algorithms, "
+                        "then exit")
     return p
+
+
+def list_lines():
+    """The lines of ``--list``: envs, delays, algorithms (one line each)."""
+    import envs
+    from dadac_jax import delays
+    from dadac_jax.learner import ALGO_DESCRIPTIONS, ALGOS
+
+    yield "environments (--env): observation size, action size, default episode length, simulator"
+    for name in envs.names():
+        info = envs.describe(name)
+        yield (f"  {name:<12} obs {info.obs_size:<4} action {info.action_size:<3} "
+               f"episode {info.episode_length:<5} {info.kind}")
+    yield ("delays (--delay, --obs-delay, --action-delay), in agent steps: support min..max, "
+           "mean")
+    for name in delays.PRESETS:
+        d = delays.get(name)
+        support = f"{int(d.support.min())}..{int(d.support.max())}"
+        yield f"  {name:<16} {support:<6} mean {float(d.mean):.3f}"
+    yield "  fixed:K          a constant delay of K steps (K..K, mean K)"
+    yield "  uniform:LO:HI    uniform over LO..HI (mean (LO + HI) / 2)"
+    yield "algorithms (--algo):"
+    for name in ALGOS:
+        yield f"  {name:<14} {ALGO_DESCRIPTIONS[name]}"
 
 
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
     """The flags that make a TrainConfig (shared with ``experiments.compare``)."""
-    from dadac_jax import presets
+    import envs
+    from dadac_jax import delays, presets
     from dadac_jax.networks import ACTIVATIONS, MATMUL_DTYPES
     from dadac_jax.train import WARMUP_ACTIONS
 
-    p.add_argument("--env", default="humanoid", help="environment (see envs.names())")
+    p.add_argument("--env", default="humanoid", choices=envs.names(), type=_lower,
+                   help="environment (experiments.run --list gives their sizes)")
+    default_delay = delays.resolve(presets.make("paper").obs_delay).name
     p.add_argument("--delay", default=None,
-                   help="observation delay (shorthand for --obs-delay): gamma, double_gaussian, "
-                        "uniform, none, fixed:K, uniform:LO:HI [default: double_gaussian]")
+                   help=f"observation delay (shorthand for --obs-delay): {', '.join(delays.names())} "
+                        f"(experiments.run --list gives their means) [default: {default_delay}]")
     p.add_argument("--obs-delay", default=None, help="observation delay, same forms as --delay")
     p.add_argument("--action-delay", default=None, help="action delay, same forms as --delay [default: none]")
     p.add_argument("--preset", default="paper", choices=sorted(presets.PRESETS),
@@ -75,7 +171,8 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
                         "official (the authors' code: 20 envs, 1 update per 20 env steps for 1e6 "
                         "updates, discount one, alpha0 = e, log-std <= 0.5, target policy, exact "
                         "GELU, warm-up under the initial policy, eval every 50000 env steps; "
-                        "its critic stays DSAC-T's) or fast (small nets and budget)")
+                        "its critic stays DSAC-T's) or fast (small nets and budget: "
+                        f"{preset_changes('fast')})")
     p.add_argument("--steps", type=int, default=None, help="env steps per seed [paper: 1000000]")
     p.add_argument("--num-envs", type=int, default=None, help="envs stepped together [paper: 1]")
     p.add_argument("--utd", type=float, default=None, help="gradient updates per env step [paper: 1]")
@@ -113,7 +210,8 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
                    help="dense-layer matmul operands: float32, or bfloat16 with float32 "
                         "accumulation (faster on CPUs with AMX / AVX-512 BF16) [float32]")
     p.add_argument("--replay-size", type=int, default=None, help="replay capacity per seed [paper: 1000000]")
-    p.add_argument("--episode-length", type=int, default=None, help="time limit (default: the env's own)")
+    p.add_argument("--episode-length", type=int, default=None,
+                   help="time limit [the env's own: experiments.run --list]")
     p.add_argument("--chunk-steps", type=int, default=None, help="env steps per compiled chunk [1000]")
     p.add_argument("--checkpoint-every", type=int, default=None, help="env steps between checkpoints [50000]")
 
@@ -211,24 +309,50 @@ def default_out(config) -> str:
     return os.path.join("runs", f"{config.env}-{config.learner.algo}-{tag}")
 
 
+def phase_rates(config, rows) -> dict:
+    """``{"warmup": (env steps/s, updates/s), "learning": ...}`` summed over
+    seeds, each phase from its own chunks (total work / total seconds; a
+    chunk that straddles the switch counts in neither); None for a phase
+    with no chunk."""
+    from dadac_jax.progress import phase
+
+    totals = {"warmup": [0.0, 0.0, 0.0], "learning": [0.0, 0.0, 0.0]}  # steps, updates, seconds
+    for r in rows:
+        if r["kind"] != "train" or not r.get("seconds"):
+            continue
+        which = r.get("phase") or phase(r["step"] - config.steps_per_chunk, r["step"],
+                                        config.warmup_steps)  # rows logged before "phase"
+        if which in totals:
+            t = totals[which]
+            t[0] += r["steps_per_s"] * r["seconds"]
+            t[1] += (r.get("updates_per_s") or 0.0) * r["seconds"]
+            t[2] += r["seconds"]
+    return {which: (steps / sec, updates / sec) if sec > 0 else None
+            for which, (steps, updates, sec) in totals.items()}
+
+
 def summary_table(config, rows, wall: float) -> str:
-    import numpy as np
+    from dadac_jax import delays
+    from dadac_jax.run_log import format_mean_std
 
     evals = [r for r in rows if r["kind"] == "eval"]
     final = evals[-1] if evals else None
     best = max(evals, key=lambda r: r["return_mean"]) if evals else None
-    trains = [r for r in rows if r["kind"] == "train"]
-    sps = float(np.median([r["steps_per_s"] for r in trains[1:]])) if len(trains) > 1 else float("nan")
+    rates = phase_rates(config, rows)
+    learning, warmup = rates["learning"], rates["warmup"]
+    final_name = "final eval" + (" (mean ± std over seeds)" if config.seeds > 1 else "")
     lines = [
-        "| algo | env | obs delay | action delay | steps | seeds | final eval (mean ± std) | best eval | steps/s | wall |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        f"| algo | env | obs delay | action delay | steps | seeds | {final_name} | best eval | "
+        "learning env steps/s | updates/s | warm-up env steps/s | wall |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    from dadac_jax import delays
-    fin = f"{final['return_mean']:.1f} ± {final['return_std']:.1f}" if final else "-"
+    fin = format_mean_std(final["return_mean"], final["return_std"], config.seeds) if final else "-"
     bst = f"{best['return_mean']:.1f} @ {best['step']}" if best else "-"
+    rate = lambda r, i: f"{r[i]:.0f}" if r else "-"  # noqa: E731
     lines.append(f"| {config.learner.algo} | {config.env} | {delays.resolve(config.obs_delay).name} | "
                  f"{delays.resolve(config.action_delay).name} | {config.total_steps} | {config.seeds} | "
-                 f"{fin} | {bst} | {sps:.0f} | {wall:.0f} s |")
+                 f"{fin} | {bst} | {rate(learning, 0)} | {rate(learning, 1)} | {rate(warmup, 0)} | "
+                 f"{wall:.0f} s |")
     return "\n".join(lines)
 
 
@@ -237,8 +361,13 @@ def _one_line_warning(message, category, filename, lineno, line=None) -> str:
 
 
 def main(argv=None) -> int:
+    quiet_dependencies()  # before anything imports Brax: our output comes first
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.list:
+        for line in list_lines():
+            print(line, flush=True)
+        return 0
     warnings.formatwarning = _one_line_warning  # for a terminal, not a traceback-like trail
     from dadac_jax import compile_cache, presets
 
@@ -263,6 +392,8 @@ def main(argv=None) -> int:
     with open(os.path.join(out, "summary.md"), "w") as f:
         f.write(table + "\n")
     print(table)
+    print(f"evaluate or watch it: python -m experiments.evaluate {out} [--render FILE]",
+          file=sys.stderr)
     return 0
 
 

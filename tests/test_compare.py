@@ -35,10 +35,11 @@ def test_compare_writes_table_csv_figure_and_resumes(tmp_path, capsys):
     # The table's numbers are the run's own evaluations.
     evals = [json.loads(line) for line in (out / "bpql" / "metrics.jsonl").read_text().splitlines()]
     evals = [e for e in evals if e["kind"] == "eval"]
-    assert [e["step"] for e in evals] == [200, 400]
+    assert [e["step"] for e in evals] == [0, 200, 400]  # step 0: the untrained policy
     final = np.asarray(evals[-1]["returns"])
     assert float(rows[1]["final_mean"]) == pytest.approx(final.mean(), rel=1e-6)
-    auc = (np.asarray(evals[0]["returns"]) + final) / 2  # trapezoid over two points
+    r0, r1 = np.asarray(evals[0]["returns"]), np.asarray(evals[1]["returns"])
+    auc = ((r0 + r1) / 2 + (r1 + final) / 2) / 2  # trapezoid over three evenly spaced points
     assert float(rows[1]["auc_mean"]) == pytest.approx(auc.mean(), rel=1e-6)
     md = (out / "results.md").read_text()
     assert "| bpql |" in md and "Command:" in md and "Machine:" in md

@@ -9,7 +9,7 @@ import pytest
 
 from dadac_jax import delays
 
-# DESIGN.md section 2, probabilities for delay 1, 2, ... (delay 0 has mass 0).
+# docs/design.md section 2, probabilities for delay 1, 2, ... (delay 0 has mass 0).
 GAMMA = [.40438, .29753, .16418, .08053, .03703, .01635]
 DOUBLE_GAUSSIAN = [.03982, .12356, .15381, .13144, .10588, .13168, .15682, .11015, .04098, .00586]
 

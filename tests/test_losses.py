@@ -10,7 +10,7 @@ from dadac_jax.networks import action_from_noise, sample_action
 
 
 def numpy_dsac_t_grads(mu, sigma, y, z, w, b, omega, eps):
-    """DESIGN.md section 4, with the clip done by hand."""
+    """docs/design.md section 4, with the clip done by hand."""
     d_mu = d_sigma = 0.0
     for k in range(len(y)):
         if w[k] == 0:

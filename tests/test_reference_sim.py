@@ -1,4 +1,4 @@
-"""The delay transform against a plain-Python reference of DESIGN.md section 3.
+"""The delay transform against a plain-Python reference of docs/design.md section 3.
 
 The reference below (lists of packets, no JAX) implements the delivery rules
 literally: packets carry the cumulative reward, the agent's reward is the
@@ -50,7 +50,7 @@ class CounterEnv(Env):
 
 
 class ReferenceDelayedEnv:
-    """DESIGN.md section 3, literally, in plain Python."""
+    """docs/design.md section 3, literally, in plain Python."""
 
     def __init__(self, episode_length: int):
         self.L = episode_length

@@ -15,7 +15,7 @@ MODES = ("offset", "one")
 # ----------------------------------------------------------------- references
 
 def ref_weights(pmf, terminated, truncated, in_buffer):
-    """DESIGN.md section 4, one offset at a time."""
+    """docs/design.md section 4, one offset at a time."""
     n = len(pmf)
     valid = np.zeros(n, bool)
     for k in range(n):
@@ -247,7 +247,7 @@ def test_chain_with_episode_ends_fixed_point_matches_linear_solve(mode):
     windows = _enumerate_episode_windows(p_mat, r_vec, q_term, u_trunc, n)
 
     m_mat, c_vec = np.zeros((s, s)), np.zeros(s)
-    for start, prob, trans in windows:  # DESIGN.md section 4, by hand
+    for start, prob, trans in windows:  # docs/design.md section 4, by hand
         length = len(trans)  # offsets 0..length-1 are valid
         total = sum(pmf[:length])
         for k, (r, nxt, term, _) in enumerate(trans):

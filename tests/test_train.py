@@ -42,7 +42,7 @@ def run_cli(*args, env=None, check=True):
 
 def train_rows(out: Path):
     rows = [json.loads(line) for line in open(out / "metrics.jsonl")]
-    drop = {"steps_per_s", "seconds"}
+    drop = {"steps_per_s", "updates_per_s", "seconds"}
     return [{k: v for k, v in r.items() if k not in drop} for r in rows]
 
 
@@ -72,7 +72,7 @@ def test_cli_end_to_end_writes_run_directory(tmp_path):
     assert any((out / "tb").iterdir())
     assert checkpoint.latest(out / "checkpoints") == 400
     evals = [r for r in train_rows(out) if r["kind"] == "eval"]
-    assert [r["step"] for r in evals] == [200, 400]
+    assert [r["step"] for r in evals] == [0, 200, 400]  # 0: the untrained policy
     assert "| dadac | pendulum | gamma |" in proc.stdout
     config = json.load(open(out / "config.json"))
     assert config["num_envs"] == 2 and config["learner"]["hidden_sizes"] == [32, 32]

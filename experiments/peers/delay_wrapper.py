@@ -1,7 +1,7 @@
 """Random observation and action delays for Gymnasium envs, in plain Python.
 
 :class:`DelayedEnv` is the peer-side counterpart of :class:`envs.delay.DelayWrapper`
-(the jittable Brax transform) and follows the same delivery rules (DESIGN.md
+(the jittable Brax transform) and follows the same delivery rules (docs/design.md
 section 3). Per agent step ``t`` (``t = 0, 1, ...`` within an episode):
 
 1. The agent's action ``a_t`` becomes a packet with delay ``d_a ~ P_a`` that

@@ -1,0 +1,308 @@
+"""Evaluate a trained run, under its own delays or others, and watch it.
+
+  python -m experiments.evaluate runs/pendulum-dadac
+  python -m experiments.evaluate runs/hopper-dadac-gamma --obs-delay double_gaussian
+  python -m experiments.evaluate runs/hopper-dadac-gamma --render hopper.html
+
+runs deterministic episodes (the tanh of the actor's mean) of each trained
+seed from the run's newest intact checkpoint (``--step`` for another) on the
+delayed env, by default under the delays the run was trained with, and
+prints the return, mean ± std over episodes per seed and over seeds.
+
+With the run's own delays and episode count (``--episodes`` unset) the
+episodes are the very ones the trainer evaluated at that step (same keys),
+so the return equals the logged one; ``--obs-delay`` / ``--action-delay``
+test the same policy under other delays (the same forms as
+``experiments.run --delay``: gamma, double_gaussian, uniform, none, fixed:K,
+uniform:LO:HI).
+
+Results are kept in ``RUN_DIR/evaluate.json``, one entry per setting
+(checkpoint step, delays, episodes, seeds; a repeat replaces its entry).
+
+``--render FILE`` records the first evaluated episode of the first seed:
+for the MJX tasks an interactive 3-D viewer (``FILE.html``, Brax's viewer,
+which loads three.js from a CDN when opened) with a panel of the
+observation's age at each step; for ``pendulum`` and ``point`` a plot of the
+trajectory (``FILE.png``): the true and the delayed observation, the
+actions and the ages of the observation and action in use.
+
+Exit codes: 0 done; 2 a bad flag or value, or no intact checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import html
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from experiments import _startup
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (experiments.run --out)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="episodes per seed [the run's eval_episodes]")
+    p.add_argument("--seeds", default="all",
+                   help="which of the run's seeds: all, or indices such as 0,2 [all]")
+    p.add_argument("--obs-delay", default=None,
+                   help="observation delay to evaluate under [the one trained with]")
+    p.add_argument("--action-delay", default=None,
+                   help="action delay to evaluate under [the one trained with]")
+    p.add_argument("--step", type=int, default=None,
+                   help="the checkpoint of this env step [the newest intact one]")
+    p.add_argument("--render", default=None, metavar="FILE",
+                   help="record one episode: FILE.html (MJX tasks, 3-D viewer) or FILE.png "
+                        "(pendulum, point: trajectory plot)")
+    p.add_argument("--no-save", action="store_true", help="do not update RUN_DIR/evaluate.json")
+    return p
+
+
+def _parse_seeds(text: str, seeds: int, parser) -> list[int]:
+    if text.strip().lower() == "all":
+        return list(range(seeds))
+    try:
+        chosen = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        parser.error(f"--seeds must be 'all' or comma-separated indices, got {text!r}")
+    bad = [i for i in chosen if not 0 <= i < seeds]
+    if bad or not chosen:
+        parser.error(f"--seeds {text}: the run has seeds 0 .. {seeds - 1}")
+    return sorted(dict.fromkeys(chosen))
+
+
+def _delay_arg(text, flag: str, parser):
+    """The delay a flag names (None: no delay); a bad name exits 2."""
+    from dadac_jax import delays
+
+    spec = None if text.strip().lower() == "none" else text
+    try:
+        delays.resolve(spec)
+    except (ValueError, TypeError) as e:
+        parser.error(f"{flag} {text!r}: {e}")
+    return spec
+
+
+def _mean_std(x) -> str:
+    from dadac_jax.run_log import format_mean_std
+
+    x = np.asarray(x, float)
+    return format_mean_std(x.mean(), x.std(), x.size)
+
+
+def render_kind(env_name: str) -> str:
+    """``"html"`` for the MJX tasks (3-D viewer), ``"png"`` for the others."""
+    import envs
+
+    return "html" if env_name in envs.BRAX_ENVS else "png"
+
+
+def _episode(trajectory, episode: int = 0):
+    """One episode of a recorded trajectory, up to its end, as numpy."""
+    import jax
+
+    traj = jax.tree.map(lambda x: np.asarray(x)[:, episode], trajectory)
+    alive = traj.alive
+    length = int(alive.sum())
+    return jax.tree.map(lambda x: x[:length], traj), length
+
+
+def _age_svg(ages: np.ndarray, width: int = 300, height: int = 120) -> str:
+    """A small step plot of the observation age over the episode."""
+    n, top = len(ages), max(1, int(ages.max()))
+    xs = np.linspace(0, width, max(n, 2))
+    ys = height - 12 - (height - 24) * ages / top
+    points = " ".join(f"{x:.1f},{y:.1f}" for x, y in zip(xs, ys))
+    return (f'<svg width="{width}" height="{height}" style="background:#fff">'
+            f'<polyline fill="none" stroke="#1f77b4" stroke-width="1" points="{points}"/>'
+            f'<text x="2" y="10" font-size="10">{top} steps</text>'
+            f'<text x="2" y="{height - 2}" font-size="10">0 (step 0 .. {n - 1})</text></svg>')
+
+
+def write_html(path: str, env, episode, title: str) -> int:
+    """Brax's 3-D viewer of ``episode`` (its ``frames``), with a side panel
+    that says what the agent saw: the age of the observation it acted on."""
+    from brax import base
+    from brax.io import html as brax_html
+
+    frames = episode.frames
+    states = [base.State(q=None, qd=None, x=base.Transform(pos=frames.pos[t], rot=frames.rot[t]),
+                         xd=None, contact=None) for t in range(len(episode.obs_age))]
+    page = brax_html.render(env.unwrapped.sys, states, height="100vh", colab=False)
+    ages = np.asarray(episode.obs_age, float)
+    panel = (
+        '<div style="position:absolute;top:8px;left:8px;z-index:10;padding:8px;'
+        'background:rgba(255,255,255,0.85);font:13px sans-serif;max-width:320px">'
+        f"<b>{html.escape(title).replace(chr(10), '<br>')}</b><br>"
+        f"age of the observation acted on: mean {ages.mean():.1f}, max {int(ages.max())} steps"
+        f"<br>{_age_svg(ages)}</div>")
+    page = page.replace("<title>Brax visualizer</title>", f"<title>{html.escape(title.replace(chr(10), ' '))}</title>", 1)
+    page = page.replace("<body>", "<body>\n" + panel, 1)
+    with open(path + ".tmp", "w") as f:
+        f.write(page)
+    os.replace(path + ".tmp", path)
+    return len(states)
+
+
+def write_png(path: str, episode, title: str) -> int:
+    """The trajectory of ``episode``: true vs delayed observation, actions,
+    and the ages of the observation and of the action in use."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.arange(len(episode.obs_age))
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 7.0), dpi=110, sharex=True)
+    for i in range(episode.obs.shape[1]):
+        line, = axes[0].plot(t, episode.true_obs[:, i], lw=1, label=f"true obs[{i}]")
+        axes[0].plot(t, episode.obs[:, i], lw=1, ls="--", color=line.get_color(),
+                     label=f"delayed obs[{i}] (acted on)")
+    axes[0].set_ylabel("observation")
+    axes[0].legend(fontsize=7, ncol=2, loc="best")
+    for i in range(episode.action.shape[1]):
+        axes[1].plot(t, episode.action[:, i], lw=1, label=f"action[{i}]")
+    axes[1].set_ylabel("action sent")
+    axes[1].legend(fontsize=7, loc="best")
+    axes[2].step(t, episode.obs_age, where="post", lw=1, label="observation age")
+    axes[2].step(t, episode.action_age, where="post", lw=1, label="action age")
+    axes[2].set_ylabel("age (steps)")
+    axes[2].set_xlabel("agent step")
+    axes[2].legend(fontsize=7, loc="best")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return len(t)
+
+
+def _save_entry(run_dir: str, entry: dict) -> str:
+    """Adds ``entry`` to RUN_DIR/evaluate.json, replacing one of the same setting."""
+    path = os.path.join(run_dir, "evaluate.json")
+    entries = []
+    if os.path.isfile(path):
+        try:
+            with open(path) as f:
+                entries = json.load(f).get("evaluations", [])
+        except (OSError, ValueError, AttributeError) as e:
+            print(f"warning: {path} is unreadable ({e}); starting it again", file=sys.stderr)
+    setting = ("step", "episodes", "obs_delay", "action_delay", "seeds")
+    entries = [e for e in entries if any(e.get(k) != entry[k] for k in setting)] + [entry]
+    with open(path + ".tmp", "w") as f:
+        json.dump({"evaluations": entries}, f, indent=2)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(path + ".tmp", path)
+    return path
+
+
+def main(argv=None) -> int:
+    _startup.quiet_dependencies()
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.episodes is not None and args.episodes < 1:
+        parser.error(f"--episodes must be a positive integer, got {args.episodes}")
+    if args.render is not None and not args.render.lower().endswith((".html", ".png")):
+        parser.error(f"--render {args.render!r}: give a file ending .html (MJX tasks) or .png "
+                     "(pendulum, point)")
+
+    import jax
+
+    from dadac_jax import compile_cache, delays, evaluation, policy, run_log
+    from dadac_jax.errors import ConfigError
+
+    compile_cache.enable()
+    try:
+        run = policy.load_run(args.run_dir, step=args.step)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    config = run.config
+    seeds = _parse_seeds(args.seeds, config.seeds, parser)
+    obs_spec = (config.obs_delay if args.obs_delay is None
+                else _delay_arg(args.obs_delay, "--obs-delay", parser))
+    action_spec = (config.action_delay if args.action_delay is None
+                   else _delay_arg(args.action_delay, "--action-delay", parser))
+    if args.render is not None:
+        want = render_kind(config.env)
+        if not args.render.lower().endswith("." + want):
+            parser.error(f"--render {args.render!r}: {config.env} renders to "
+                         + ("an HTML 3-D viewer (.html)" if want == "html"
+                            else "a trajectory plot (.png): it has no 3-D model"))
+    episodes = args.episodes or config.eval_episodes
+    trained = (delays.resolve(config.obs_delay).name, delays.resolve(config.action_delay).name)
+    under = (delays.resolve(obs_spec).name, delays.resolve(action_spec).name)
+
+    env = policy.make_env(config, run.learner, obs_delay=obs_spec, action_delay=action_spec)
+    print(f"{config.learner.algo} on {config.env} trained under obs delay {trained[0]}, action "
+          f"delay {trained[1]}; checkpoint step {run.step}; {episodes} deterministic episode(s) "
+          f"per seed under obs delay {under[0]}, action delay {under[1]}", file=sys.stderr)
+
+    learner = run.learner
+    act = lambda params, state, key: evaluation.act_on_state(learner, params, state, key)  # noqa: E731
+    chosen = jax.tree.map(lambda x: x[np.asarray(seeds)], run.learner_states)
+    params = jax.vmap(learner.acting_params)(chosen)
+    keys = evaluation.evaluation_keys(config.seed, run.step, config.seeds)[np.asarray(seeds)]
+    record = args.render is not None  # one program: the recorded pass gives the returns too
+    t0 = time.perf_counter()
+    evaluate = jax.jit(jax.vmap(
+        lambda p, k: evaluation.run_episodes(env, act, p, k, episodes, record=record)))
+    out = jax.device_get(evaluate(params, keys))
+    returns, trajectory = (out if record else (out, None))
+    returns = np.asarray(returns)  # [seeds, episodes]
+    seconds = time.perf_counter() - t0
+
+    seed_means = returns.mean(axis=1)
+    for i, seed in enumerate(seeds):
+        print(f"seed {seed} (PRNG seed {config.seed + seed}): return {_mean_std(returns[i])}"
+              + (f" over {episodes} episodes" if episodes > 1 else ""))
+    if len(seeds) > 1:
+        print(f"over {len(seeds)} seeds: {_mean_std(seed_means)} (mean and std of the seed means)")
+    logged = None
+    if under == trained and episodes == config.eval_episodes:
+        row = next((r for r in reversed(run_log.read_rows(args.run_dir))
+                    if r["kind"] == "eval" and r["step"] == run.step), None)
+        if row is not None and len(row.get("returns", [])) == config.seeds:
+            logged = [row["returns"][s] for s in seeds]
+            whose = f"seed {seeds[0]}" if len(seeds) == 1 else "these seeds"
+            print(f"the trainer logged {_mean_std(logged)} for {whose} at step {run.step} "
+                  "(the same episodes)")
+    entry = {"step": run.step, "episodes": episodes, "obs_delay": under[0],
+             "action_delay": under[1], "seeds": seeds, "trained_obs_delay": trained[0],
+             "trained_action_delay": trained[1], "deterministic": True,
+             "returns": returns.tolist(), "seed_means": seed_means.tolist(),
+             "mean": float(seed_means.mean()), "std": float(seed_means.std()),
+             "logged_seed_means": logged, "seconds": round(seconds, 2)}
+
+    if record:
+        first = jax.tree.map(lambda x: x[0], trajectory)  # the first chosen seed
+        episode, length = _episode(first)
+        ret = returns[0, 0]
+        title = (f"{config.learner.algo} on {config.env}, seed {seeds[0]}, step {run.step}\n"
+                 f"obs delay {under[0]}, action delay {under[1]}: return {ret:.1f} "
+                 f"over {length} steps")
+        if render_kind(config.env) == "html":
+            frames = write_html(args.render, env, episode, title)
+        else:
+            frames = write_png(args.render, episode, title)
+        entry["render"] = {"file": os.path.abspath(args.render), "seed": seeds[0], "episode": 0,
+                           "frames": frames, "return": float(ret)}
+        print(f"wrote {args.render}: episode 0 of seed {seeds[0]}, {frames} steps, return "
+              f"{ret:.1f}")
+    if not args.no_save:
+        path = _save_entry(args.run_dir, entry)
+        print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

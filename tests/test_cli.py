@@ -1,0 +1,187 @@
+"""The front door: ``--help`` (one default per flag, every name listed),
+``--list`` (sizes from the envs themselves) and the start-up filter of
+dependency noise. Cheap: help is formatted in-process, no training runs."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _option_blocks(help_text: str) -> dict:
+    """``{first flag: its help, on one line}`` of the options section."""
+    section = help_text.split("\noptions:\n", 1)[1]
+    blocks, current = {}, None
+    for line in section.splitlines():
+        if re.match(r"^  -", line):
+            current = line.split()[0].rstrip(",")
+            blocks[current] = line
+        elif current and line.startswith("   "):
+            blocks[current] += " " + line
+    return {flag: " ".join(text.split()) for flag, text in blocks.items()}
+
+
+def _parsers():
+    from experiments import compare, run
+
+    return {"run": run.build_parser(), "compare": compare.build_parser()}
+
+
+@pytest.mark.parametrize("command", ["run", "compare"])
+def test_help_states_one_default_per_flag(command):
+    blocks = _option_blocks(_parsers()[command].format_help())
+    assert len(blocks) > 30
+    for flag, text in blocks.items():
+        assert not ("[" in text and "(default:" in text), f"{flag} states two defaults: {text}"
+        assert "(default: None)" not in text and "(default: False)" not in text, (flag, text)
+    # Real defaults that no hand-written [...] states are still shown, once.
+    assert blocks["--seeds"].endswith("(default: 1)")
+    assert blocks["--preset"].endswith("(default: paper)")
+    assert blocks["--env"].endswith("(default: humanoid)")
+    assert "[paper: 256]" in blocks["--batch-size"]
+    assert "(default:" not in blocks["--no-progress"]
+    if command == "run":
+        assert blocks["--algo"].endswith("(default: dadac)")
+
+
+def test_bench_help_states_one_default_per_flag():
+    from experiments import bench
+
+    sections = next(a for a in bench.build_parser()._actions
+                    if isinstance(a, argparse._SubParsersAction)).choices
+    assert set(sections) == set(bench.SECTIONS)
+    for name, parser in sections.items():
+        for flag, text in _option_blocks(parser.format_help()).items():
+            assert not ("[" in text and "(default:" in text), (name, flag, text)
+            assert "(default: None)" not in text and text.count("(default:") <= 1, (name, flag, text)
+
+
+def test_help_names_every_env_algo_preset_and_delay_and_what_fast_sets():
+    import envs
+    from dadac_jax import delays, presets
+    from dadac_jax.learner import ALGOS
+
+    text = " ".join(_parsers()["run"].format_help().split())
+    for name in [*envs.names(), *ALGOS, *presets.PRESETS, *delays.names()]:
+        assert re.search(rf"(?<![\w:]){re.escape(name)}(?![\w:])", text), name
+    # The fast preset's description says every field it changes, with its value.
+    fast, paper = presets.make("fast"), presets.make("paper")
+    preset_help = _option_blocks(_parsers()["run"].format_help())["--preset"]
+    changed = [(f.name, getattr(fast, f.name)) for f in dataclasses.fields(fast)
+               if f.name != "learner" and getattr(fast, f.name) != getattr(paper, f.name)]
+    changed += [(f.name, getattr(fast.learner, f.name)) for f in dataclasses.fields(fast.learner)
+                if getattr(fast.learner, f.name) != getattr(paper.learner, f.name)]
+    assert len(changed) >= 8
+    for name, value in changed:
+        if name in ("critic_lr", "actor_lr"):
+            name = "lr"  # both at once, as --lr sets them
+        if isinstance(value, tuple):
+            value = ",".join(map(str, value))
+        expected = f"{name} {value}" if isinstance(value, (int, str)) else f"{name} "
+        assert re.search(rf"(?<!\w){re.escape(expected)}", preset_help), (expected, preset_help)
+
+
+def test_env_names_are_choices_and_case_insensitive():
+    from experiments import run
+
+    parser = run.build_parser()
+    assert parser.parse_args(["--env", " Hopper"]).env == "hopper"
+    assert parser.parse_args(["--algo", "bpql"]).algo == "bpql"
+
+
+def test_list_prints_every_env_delay_and_algo_with_their_sizes(capsys):
+    import envs
+    from dadac_jax import delays
+    from dadac_jax.learner import ALGO_DESCRIPTIONS, ALGOS
+    from experiments import run
+
+    assert run.main(["--list"]) == 0
+    out, err = capsys.readouterr()
+    assert "training" not in err and "training" not in out
+
+    env_rows = re.findall(r"^  (\S+) +obs (\d+) +action (\d+) +episode (\d+) +(mjx|pure-jax)$",
+                          out, re.M)
+    assert [r[0] for r in env_rows] == envs.names()  # one line each
+    for name, obs, action, length, kind in env_rows:
+        info = envs.describe(name)
+        assert (int(obs), int(action), int(length), kind) == (
+            info.obs_size, info.action_size, info.episode_length, info.kind)
+        assert kind == ("mjx" if name in envs.BRAX_ENVS else "pure-jax")
+        if kind == "pure-jax":  # against the env itself, run for real
+            env = envs.make(name)
+            state = env.reset(jax.random.PRNGKey(0))
+            assert int(obs) == state.obs.shape[-1] and int(action) == env.action_size, name
+            assert int(length) == {"pendulum": envs.Pendulum, "point": envs.PointReach}[name].episode_length
+        else:
+            assert int(length) == envs.DEFAULT_EPISODE_LENGTH
+
+    delay_rows = {m[0]: m[1:] for m in re.findall(
+        r"^  (\S+) +(\d+)\.\.(\d+) +mean ([\d.]+)$", out, re.M)}
+    assert list(delay_rows) == list(delays.PRESETS)
+    for name, (lo, hi, mean) in delay_rows.items():
+        pmf = np.asarray(delays.get(name).pmf)
+        support = np.nonzero(pmf > 0)[0]
+        assert (int(lo), int(hi)) == (support.min(), support.max()), name
+        assert float(mean) == pytest.approx(float(delays.get(name).mean), abs=1e-3), name
+    assert re.search(r"^  fixed:K ", out, re.M) and re.search(r"^  uniform:LO:HI ", out, re.M)
+
+    assert set(ALGO_DESCRIPTIONS) == set(ALGOS)
+    algo_rows = re.findall(r"^  (\S+) +(.+)$", out.split("algorithms", 1)[1], re.M)
+    assert algo_rows == [(a, ALGO_DESCRIPTIONS[a]) for a in ALGOS]
+
+
+_NOISE = ("Failed to import warp", "Failed to import mujoco_warp", "not actively being maintained",
+          "settotalmass", "JAXopt is no longer maintained", "pytype_aval_mappings",
+          "directly from `Data` is deprecated")
+
+_SCRIPT = """
+{setup}
+import warnings
+import jax, envs
+sim, _ = envs.make_simulator('hopper')
+jax.eval_shape(sim.reset, jax.random.PRNGKey(0))  # traces an MJX reset
+envs.make_simulator('halfcheetah')  # its XML sets the deprecated settotalmass
+warnings.warn('our own warning')
+print('done')
+"""
+
+
+def _python(code_or_args, cwd) -> subprocess.CompletedProcess:
+    args = ["-c", code_or_args] if isinstance(code_or_args, str) else code_or_args
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+    return subprocess.run([sys.executable, "-W", "default", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_startup_filter_drops_dependency_noise_and_keeps_our_warnings(tmp_path):
+    setup = "from experiments import _startup; _startup.quiet_dependencies()"
+    quiet = _python(_SCRIPT.format(setup=setup), tmp_path)
+    assert quiet.returncode == 0, quiet.stderr
+    both = quiet.stdout + quiet.stderr
+    for noise in _NOISE:
+        assert noise not in both, noise
+    assert "UserWarning: our own warning" in quiet.stderr and quiet.stdout.strip() == "done"
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    # The same without the filter: the noise is there (so the check above means something).
+    loud = _python(_SCRIPT.format(setup=""), tmp_path)
+    for noise in ("Failed to import warp", "not actively being maintained", "settotalmass"):
+        assert noise in loud.stdout + loud.stderr, f"the dependencies no longer print {noise!r}"
+
+
+@pytest.mark.parametrize("module", ["experiments.run", "experiments.compare", "experiments.bench"])
+def test_every_entry_point_starts_with_its_own_output(module, tmp_path):
+    proc = _python(["-m", module, "--help"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("usage: python -m " + module), proc.stdout[:300]
+    assert proc.stderr == ""
