@@ -51,21 +51,20 @@ import jax.numpy as jnp
 from dadac_jax.types import Batch
 
 __all__ = [
-    "BASELINES",
     "CriticView",
-    "history_length",
+    "state_aug_history",
+    "state_aug_fields",
+    "bpql_history",
+    "bpql_fields",
+    "bpql_window",
     "augment",
     "next_history",
-    "replay_fields",
     "state_aug_view",
     "bpql_view",
 ]
 
-#: Baseline algorithm names.
-BASELINES = ("state_aug_mlp", "bpql")
-
-_STATE_AUG_FIELDS = ("action_history", "true_obs", "next_true_obs", "env_reward",
-                     "env_terminated", "env_truncated", "env_stepped")
+_STATE_AUG_FIELDS = ("true_obs", "next_true_obs", "env_reward", "env_terminated",
+                     "env_truncated", "env_stepped")
 
 
 class CriticView(NamedTuple):
@@ -82,23 +81,35 @@ class CriticView(NamedTuple):
     next_actor_input: jax.Array
 
 
-def history_length(algo: str, max_delay: int, mean_delay: float, bpql_delay=None) -> int:
-    """``H``: the number of past actions in the augmented observation (0 for non-baselines)."""
-    if algo == "state_aug_mlp":
-        return int(max_delay)
-    if algo == "bpql":
-        return int(math.floor(float(mean_delay) + 0.5)) if bpql_delay is None else int(bpql_delay)
-    return 0
+def state_aug_history(max_delay: int, mean_delay: float, bpql_delay=None) -> int:
+    """State Augmentation-MLP's ``H``: the largest total delay ``K``."""
+    return int(max_delay)
 
 
-def replay_fields(algo: str, history: int) -> tuple:
-    """Env ``info`` fields the replay must keep for ``algo``."""
-    hist = ("action_history",) if history > 0 else ()
-    if algo == "state_aug_mlp":
-        return hist + _STATE_AUG_FIELDS[1:]
-    if algo == "bpql":
-        return hist
-    return ()
+def bpql_history(max_delay: int, mean_delay: float, bpql_delay=None) -> int:
+    """BPQL's ``H = d``: ``bpql_delay``, or the total delay's mean rounded half up."""
+    return int(math.floor(float(mean_delay) + 0.5)) if bpql_delay is None else int(bpql_delay)
+
+
+def _history_field(history: int) -> tuple:
+    return ("action_history",) if history > 0 else ()
+
+
+def state_aug_fields(history: int) -> tuple:
+    """What the replay keeps for State Augmentation-MLP: the history, and the
+    simulator's own state, reward and flags for the oracle critic."""
+    return _history_field(history) + _STATE_AUG_FIELDS
+
+
+def bpql_fields(history: int) -> tuple:
+    """What the replay keeps for BPQL: the action history."""
+    return _history_field(history)
+
+
+def bpql_window(target_window: int, history: int) -> int:
+    """BPQL samples ``d + 1`` consecutive transitions (its beta transition
+    is at window position ``d``)."""
+    return history + 1
 
 
 def augment(obs: jax.Array, info: Mapping[str, jax.Array]) -> jax.Array:
@@ -137,11 +148,12 @@ def _one_step(obs, action, reward, next_obs, terminated, truncated, mask) -> Bat
                  terminated=w1(terminated), truncated=w1(truncated), mask=w1(mask), extras={})
 
 
-def state_aug_view(batch: Batch, policy_input=augment) -> CriticView:
+def state_aug_view(batch: Batch, history: int = 0, policy_input=augment) -> CriticView:
     """State Augmentation-MLP: the oracle critic's one-step transition (window 1).
 
     ``policy_input(obs, {"action_history": h})`` builds the actor's input
-    (default :func:`augment`)."""
+    (default :func:`augment`); ``history`` is read from the batch's
+    ``action_history`` itself (the argument keeps the views' one signature)."""
     e = batch.extras
     critic = _one_step(e["true_obs"][:, 0], batch.action[:, 0], e["env_reward"][:, 0],
                        e["next_true_obs"][:, 0], e["env_terminated"][:, 0] > 0,

@@ -19,21 +19,31 @@ The four variants (docs/design.md section 4) differ only in two switches:
 | "dsac"   | twin Gaussian (DSAC-T loss) | one-hot at 0           | 1      |
 | "dadac"  | twin Gaussian (DSAC-T loss) | total-delay PMF        | K + 1  |
 
-One update, for a batch of windows ``t .. t+W-1`` (``W = window``):
+One update, for a batch of windows ``t .. t+W-1`` (``W = window``), is made
+of the module's named pure functions (``make_learner`` only assembles them,
+with the static :class:`TargetSpec` of its targets):
 
-1. offset weights ``w [B, W]`` and a per-sample ``valid`` flag
-   (:func:`dadac_jax.targets.offset_weights`, episode ends and buffer mask);
-2. ``a'_k ~ pi(.|next_obs_{t+k})`` and the target twin critic at every offset,
-   all offsets at once (the MLPs see one ``[B * W, ...]`` matmul per layer);
-   the per-offset target maths is ``jax.vmap``-ed over offsets and samples;
-3. mean targets ``y_k`` (and DSAC-T's sampled-return targets ``z_k``);
-4. the critic loss (DSAC-T or expected-value) on ``Q(obs_t, action_t)``,
-   computed once per sample, masked mean over samples with a valid offset;
+1. :func:`prepare_batch`: offset weights ``w [B, W]`` and a per-sample
+   ``valid`` flag (:func:`dadac_jax.targets.offset_weights`, episode ends
+   and buffer mask), the target networks' inputs on the PMF's support
+   (a :class:`PreparedBatch`);
+2. :func:`target_values`: ``a'_k ~ pi(.|next_obs_{t+k})`` and the target twin
+   critic at every offset, all offsets at once (the MLPs see one
+   ``[B * W, ...]`` matmul per layer);
+3. :func:`critic_targets`: mean targets ``y_k`` (and DSAC-T's sampled-return
+   targets ``z_k``), the per-offset maths ``jax.vmap``-ed over samples;
+4. :func:`critic_loss` (DSAC-T or expected-value) on ``Q(obs_t, action_t)``,
+   computed once per sample, masked mean over samples with a valid offset,
+   and one :func:`adam_step`;
 5. every ``policy_delay``-th call (``step % policy_delay == policy_delay - 1``,
    via ``lax.cond``): actor and temperature steps on ``obs_t`` and a Polyak
    update of the target critic (so the ``policy_delay`` critic updates of a
    cycle share one actor, temperature and target critic; ``update_cycle``
-   uses that to batch their target networks).
+   uses that to batch their target networks); the actor's loss is
+   :func:`policy_loss`.
+
+Which critic, target and inputs an ``algo`` uses is its row of the
+algorithm table, :mod:`dadac_jax.algorithms`.
 
 Hyperparameters that may change without recompiling (learning rates,
 ``gamma``, ``tau``, ``tau_b``, target entropy) live in ``state.hparams`` as
@@ -70,7 +80,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dadac_jax import baselines
+from dadac_jax import algorithms, baselines
 from dadac_jax import delays as delays_lib
 from dadac_jax import losses
 from dadac_jax import targets
@@ -89,26 +99,26 @@ __all__ = [
     "Learner",
     "make_learner",
     "default_policy_input",
+    "TargetSpec",
+    "make_target_spec",
+    "PreparedBatch",
+    "prepare_batch",
+    "on_window",
+    "TargetValues",
+    "target_values",
+    "CriticTargets",
+    "critic_targets",
+    "CriticStats",
+    "critic_loss",
+    "policy_loss",
+    "critic_view",
+    "adam_step",
 ]
 
-#: Valid ``LearnerConfig.algo`` values: DADAC, its ablations, the baselines.
-ALGOS = ("dadac", "dsac", "sac_vc", "sac") + baselines.BASELINES
+#: Valid ``LearnerConfig.algo`` values: the rows of :mod:`dadac_jax.algorithms`.
+ALGOS = algorithms.ALGOS
 #: One line per algorithm, for ``--list`` and help texts.
-ALGO_DESCRIPTIONS = {
-    "dadac": "DADAC: distributional critic (DSAC-T's twin Gaussian) + value correction "
-             "(target weighted by the total-delay PMF)",
-    "dsac": "DSAC-T: distributional critic, no value correction (one-step target)",
-    "sac_vc": "SAC + value correction: expected-value twin critic, total-delay PMF in the target",
-    "sac": "plain SAC on the delayed observation (expected-value twin critic, one-step target)",
-    "state_aug_mlp": "State Augmentation-MLP: actor on the delayed obs + last K actions sent "
-                     "(K = largest total delay), critic on the true undelayed state",
-    "bpql": "BPQL: actor on the delayed obs + last d actions sent (d = assumed constant delay), "
-            "beta critic on the obs delivered d steps later",
-}
-_DISTRIBUTIONAL = {"dadac": True, "dsac": True, "sac_vc": False, "sac": False,
-                   "state_aug_mlp": False, "bpql": False}
-_VALUE_CORRECTION = {"dadac": True, "dsac": False, "sac_vc": True, "sac": False,
-                     "state_aug_mlp": False, "bpql": False}
+ALGO_DESCRIPTIONS = {a.name: a.description for a in algorithms.ALGORITHMS.values()}
 
 
 class Hyperparams(NamedTuple):
@@ -182,8 +192,7 @@ class LearnerConfig:
     target_policy_tau: Optional[float] = None
 
     def __post_init__(self):
-        if self.algo not in ALGOS:
-            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        algorithms.get(self.algo)  # a ValueError naming the valid ones
         try:
             hidden = tuple(self.hidden_sizes)
         except TypeError as e:
@@ -238,17 +247,22 @@ class LearnerConfig:
         """How many past actions the actor's input holds for the total ``delay``
         (``K`` for state_aug_mlp, BPQL's ``d``, else 0): the env's ``action_history``."""
         delay = delays_lib.resolve(delay)
-        return baselines.history_length(self.algo, delay.max_delay, delay.mean, self.bpql_delay)
+        return self.algorithm.history(delay.max_delay, delay.mean, self.bpql_delay)
+
+    @property
+    def algorithm(self) -> algorithms.Algorithm:
+        """The row of :mod:`dadac_jax.algorithms` for ``algo``."""
+        return algorithms.ALGORITHMS[self.algo]
 
     @property
     def distributional(self) -> bool:
         """Gaussian twin critic with the DSAC-T loss (dadac, dsac)."""
-        return _DISTRIBUTIONAL[self.algo]
+        return self.algorithm.distributional
 
     @property
     def value_correction(self) -> bool:
         """Targets mix offsets with the total-delay PMF (dadac, sac_vc)."""
-        return _VALUE_CORRECTION[self.algo]
+        return self.algorithm.value_correction
 
     def hyperparams(self, action_size: int) -> Hyperparams:
         """The traced hyperparameters, as float32 scalars."""
@@ -387,8 +401,14 @@ def _positive_int(name, v) -> int:
     return int(v)
 
 
-def _adam_step(params, grads, opt_state, lr, optimizer):
-    """One Adam step with a traced learning rate: ``p - lr * adam(g)``."""
+def adam_step(params, grads, opt_state, lr, optimizer):
+    """One Adam step with a traced learning rate: ``p - lr * adam(g)``.
+
+    (``optax.inject_hyperparams(optax.adam)`` would do the same maths, but
+    its state holds the learning rate and a count beside the moments: a
+    checkpoint written before would no longer restore. The traced rate
+    lives in ``LearnerState.hparams`` instead.)
+    """
     direction, opt_state = optimizer.update(grads, opt_state, params)
     params = jax.tree.map(lambda p, d: p - lr * d, params, direction)
     return params, opt_state
@@ -409,12 +429,246 @@ def _extras_at(extras: Mapping[str, jax.Array], position, nxt: bool) -> dict:
     return out
 
 
+# --------------------------------------------------------------------------
+# The update's parts, as pure functions of explicit inputs. ``B`` samples,
+# windows of ``W`` offsets (``S`` of them on the PMF's support), observation
+# size ``O``, actor-input size ``P``, action size ``A``.
+# --------------------------------------------------------------------------
+
+
+class TargetSpec(NamedTuple):
+    """The static shape of the targets (numpy and Python values, no arrays
+    to trace).
+
+    Attributes:
+      pmf: float32 ``[W]``, the offset PMF of the target (the total-delay
+        PMF with value correction, else one-hot at 0).
+      support: the offsets with ``p_k > 0``: a slice when contiguous, else
+        an int array (the target networks run on these only).
+      full_support: every offset has ``p_k > 0``.
+      discount_mode: ``"one"`` or ``"offset"`` (:mod:`dadac_jax.targets`).
+    """
+
+    pmf: np.ndarray
+    support: Any
+    full_support: bool
+    discount_mode: str
+
+    @property
+    def window(self) -> int:
+        return int(self.pmf.shape[0])
+
+
+def make_target_spec(pmf, discount_mode: str) -> TargetSpec:
+    """The :class:`TargetSpec` of an offset PMF (a vector whose entries sum to 1)."""
+    pmf = np.asarray(pmf, np.float32)
+    targets.check_discount_mode(discount_mode)
+    support = np.nonzero(pmf > 0)[0]
+    full_support = len(support) == pmf.shape[0]
+    if support[-1] - support[0] + 1 == len(support):  # contiguous: slices, not gathers
+        support = slice(int(support[0]), int(support[-1]) + 1)
+    return TargetSpec(pmf, support, bool(full_support), discount_mode)
+
+
+class PreparedBatch(NamedTuple):
+    """Step 1 of an update: what the targets need of one batch.
+
+    ``weights [B, W]`` and ``valid [B]`` (:func:`dadac_jax.targets.offset_weights`),
+    ``reward [B, W]``, and the target networks' inputs on the support:
+    ``next_obs [B, S, O]``, ``next_input [B, S, P]`` (the actor's input at
+    each next observation) and ``noise [B, S, A]`` (standard normal, for
+    ``a'_k``). Every position whose weight is 0 is zeroed.
+    """
+
+    weights: jax.Array
+    valid: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+    next_input: jax.Array
+    noise: jax.Array
+
+
+def prepare_batch(spec: TargetSpec, view: baselines.CriticView, key: jax.Array,
+                  action_size: int) -> PreparedBatch:
+    """Offset weights and the target networks' inputs of one batch.
+
+    ``w_k = p_k v_k / sum_j p_j v_j`` with ``v_k`` = "no episode end before
+    offset ``k`` and ``t..t+k`` written"; positions with ``w_k = 0`` may
+    hold anything (an unwritten slot, the next episode) and are zeroed so
+    that not even a NaN reaches a gradient (a masked-out NaN still poisons
+    backprop through a net). The noise is drawn for the whole window, then
+    cut to the support, so skipping ``p_k = 0`` offsets changes no number.
+    """
+    batch = view.critic
+    pmf = jnp.asarray(spec.pmf)
+    weights, valid = jax.vmap(
+        lambda te, tr, m: targets.offset_weights(pmf, te, tr, in_buffer=m)
+    )(batch.terminated, batch.truncated, batch.mask)
+    used = weights > 0  # [B, W]
+    on_support = lambda x: x if spec.full_support else x[:, spec.support]  # noqa: E731
+    return PreparedBatch(
+        weights=weights, valid=valid,
+        reward=_zero_where_not(used, batch.reward),
+        next_obs=on_support(_zero_where_not(used, batch.next_obs)),
+        next_input=on_support(_zero_where_not(used, view.next_actor_input)),
+        noise=on_support(jax.random.normal(key, batch.reward.shape + (action_size,))),
+    )
+
+
+def on_window(spec: TargetSpec, x: jax.Array) -> jax.Array:
+    """``[B, S, ...]`` values on the support -> ``[B, W, ...]`` (0 elsewhere)."""
+    if spec.full_support:
+        return x
+    out = jnp.zeros((x.shape[0], spec.window) + x.shape[2:], x.dtype)
+    return out.at[:, spec.support].set(x)
+
+
+class TargetValues(NamedTuple):
+    """The target networks at ``a'_k ~ pi(.|s'_k)``: ``mean [..., 2]`` and
+    ``std [..., 2]`` (None for an expected-value critic) of the twin heads,
+    heads last, and the entropy term ``alpha log pi(a'_k|s'_k) [...]``."""
+
+    mean: jax.Array
+    std: Optional[jax.Array]
+    entropy_term: jax.Array
+
+
+def target_values(actor, critic, actor_params, target_critic_params, log_alpha: jax.Array,
+                  next_input: jax.Array, next_obs: jax.Array, noise: jax.Array) -> TargetValues:
+    """Step 2: ``a'_k = tanh(mu + sigma noise_k)`` from ``actor_params`` (the
+    online or the target actor) and the target twin critic at ``(s'_k, a'_k)``.
+
+    The networks map over all leading axes (``[B, S]``, or ``[cycle, B, S]``),
+    so every layer is one matmul over all samples and offsets: what ``vmap``
+    over samples and offsets lowers to, without the head/offset transposes
+    a nested ``vmap`` puts around the twin-head axis. No gradient flows.
+    """
+    alpha = jnp.exp(log_alpha)
+    mean, log_std = actor.apply(actor_params, next_input)
+    a_next, log_prob = action_from_noise(mean, log_std, noise)
+    out = critic.apply(target_critic_params, next_obs, a_next)
+    t_mean, t_std, ent = jax.lax.stop_gradient((out.mean, out.std, alpha * log_prob))
+    t_mean = jnp.moveaxis(t_mean, 0, -1)  # heads last: small arrays
+    t_std = None if t_std is None else jnp.moveaxis(t_std, 0, -1)
+    return TargetValues(t_mean, t_std, ent)
+
+
+class CriticTargets(NamedTuple):
+    """Step 3: per-offset mean targets ``y [B, W]``, their PMF mix
+    ``y_bar [B]`` and DSAC-T's sampled-return targets ``z [B, W]`` (None
+    for an expected-value critic)."""
+
+    y: jax.Array
+    y_bar: jax.Array
+    z: Optional[jax.Array]
+
+
+def critic_targets(spec: TargetSpec, prep: PreparedBatch, terminated: jax.Array,
+                   values: TargetValues, gamma: jax.Array, key: jax.Array,
+                   distributional: bool) -> CriticTargets:
+    """The targets of every offset.
+
+    ``y_k = r_{t+k} + g_k (1 - term_{t+k}) (min_i mu'_i - alpha log pi)``,
+    ``y_bar = sum_k w_k y_k``; with a distributional critic also
+    ``z_k = r_{t+k} + g_k (1 - term_{t+k}) (mu'_* + sigma'_* clip(eps, -3, 3)
+    - alpha log pi)`` from the head ``*`` with the smaller mean, ``eps ~ N(0, 1)``
+    drawn from ``key`` (``g_k`` by ``spec.discount_mode``,
+    :func:`dadac_jax.targets.offset_targets`).
+    """
+    t_mean, ent = on_window(spec, values.mean), on_window(spec, values.entropy_term)
+    t_std = None if values.std is None else on_window(spec, values.std)
+    mode = spec.discount_mode
+    y = jax.vmap(targets.offset_targets, in_axes=(0, 0, 0, None, None))(
+        prep.reward, jnp.min(t_mean, axis=-1) - ent, terminated, gamma, mode)
+    y_bar = jnp.sum(jnp.where(prep.weights > 0, prep.weights * y, 0.0), axis=-1)
+    z = None
+    if distributional:
+        first_head = t_mean[..., 0] <= t_mean[..., 1]  # the head giving the min mean
+        m_sel = jnp.where(first_head, t_mean[..., 0], t_mean[..., 1])
+        s_sel = jnp.where(first_head, t_std[..., 0], t_std[..., 1])
+        z = jax.vmap(targets.sampled_offset_targets, in_axes=(0, 0, 0, 0, 0, 0, None, None))(
+            prep.reward, m_sel, s_sel, jax.random.normal(key, m_sel.shape), ent, terminated,
+            gamma, mode)
+    return CriticTargets(y, y_bar, z)
+
+
+class CriticStats(NamedTuple):
+    """What a critic loss computes beside the loss: the new running ``b``
+    and ``omega`` ``[2]`` (unchanged for an expected-value critic), the
+    batch-mean sigma and the mean Q over valid samples."""
+
+    b: jax.Array
+    omega: jax.Array
+    mean_sigma: jax.Array
+    mean_q: jax.Array
+
+
+def critic_loss(critic, critic_params, obs: jax.Array, action: jax.Array, tgt: CriticTargets,
+                weights: jax.Array, valid: jax.Array, b: jax.Array, omega: jax.Array,
+                first: jax.Array, tau_b: jax.Array, distributional: bool, eps: float,
+                clip_scale: float) -> tuple[jax.Array, CriticStats]:
+    """Step 4: the critic loss on ``Q(obs [B, O], action [B, A])``.
+
+    Distributional (:func:`dadac_jax.losses.dsac_t_loss`, per head and
+    sample): ``b <- running mean of the batch-mean sigma``, ``omega <-
+    running mean of the batch-mean sigma^2`` (rate ``tau_b``; set to the
+    batch value when ``first``), then the DSAC-T surrogate over the offsets
+    with weights ``w``. Expected value: ``sum_i 1/2 (Q_i - y_bar)^2``. Either
+    way a masked mean over ``valid`` samples, summed over the twin heads.
+    """
+    per_head_mean = jax.vmap(losses.masked_mean, in_axes=(0, None))  # [2, B] -> [2]
+    out: CriticOutput = critic.apply(critic_params, obs, action)  # [2, B]
+    if distributional:
+        sigma = jax.lax.stop_gradient(out.std)
+        batch_sigma = per_head_mean(sigma, valid)
+        b = losses.running_average(b, batch_sigma, tau_b, first)
+        omega = losses.running_average(omega, per_head_mean(sigma ** 2, valid), tau_b, first)
+        over_samples = jax.vmap(losses.dsac_t_loss, in_axes=(0, 0, 0, 0, 0, None, None, None, None))
+        over_heads = jax.vmap(over_samples, in_axes=(0, 0, None, None, None, 0, 0, None, None))
+        loss_hb = over_heads(out.mean, out.std, tgt.y, tgt.z, weights, b, omega, eps, clip_scale)
+        mean_sigma = jnp.mean(batch_sigma)
+    else:
+        loss_hb = losses.expected_value_loss(out.mean, tgt.y_bar[None])
+        mean_sigma = jnp.zeros((), jnp.float32)
+    loss = jnp.sum(per_head_mean(loss_hb, valid))
+    mean_q = losses.masked_mean(jnp.mean(out.mean, axis=0), valid)
+    return loss, CriticStats(b, omega, mean_sigma, mean_q)
+
+
+def policy_loss(actor, critic, actor_params, critic_params, actor_input: jax.Array,
+                obs: jax.Array, mask: jax.Array, alpha: jax.Array,
+                key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Step 5's actor loss, ``mean_mask[alpha log pi(a|x) - min_i Q_i(s, a)]``
+    with ``a ~ pi(.|x)`` reparameterised from ``key`` (``x = actor_input
+    [B, P]``, ``s = obs [B, O]``; the critic held fixed). Returns the loss
+    and ``log pi(a|x) [B]`` (no gradient) for the temperature loss."""
+    critic_params = jax.lax.stop_gradient(critic_params)
+    mean, log_std = actor.apply(actor_params, actor_input)
+    a_new, log_prob = action_from_noise(mean, log_std, jax.random.normal(key, mean.shape))
+    q = critic.apply(critic_params, obs, a_new).mean  # [2, B]
+    loss = losses.masked_mean(losses.actor_loss(log_prob, jnp.min(q, axis=0), alpha), mask)
+    return loss, jax.lax.stop_gradient(log_prob)
+
+
+def critic_view(spec: algorithms.Algorithm, batch: Batch, history: int,
+                policy_input: Callable) -> baselines.CriticView:
+    """What the critic and actor see of one batch: the algorithm's own view
+    (the baselines'), or the window as sampled with the actor's inputs at
+    its first step and at every next observation."""
+    if spec.view is not None:
+        return spec.view(batch, history, policy_input)
+    return baselines.CriticView(
+        critic=batch,
+        actor_input=policy_input(batch.obs[:, 0], _extras_at(batch.extras, 0, nxt=False)),
+        next_actor_input=policy_input(batch.next_obs, _extras_at(batch.extras, None, nxt=True)))
+
+
 def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
                  delay: delays_lib.DelayLike = None, *,
                  policy_input: Optional[Callable] = None,
                  policy_input_size: Optional[int] = None,
                  replay_fields: Sequence[str] = ()) -> Learner:
-    """Builds the learner for ``config.algo``.
+    """Builds the learner for ``config.algo`` from the parts above.
 
     Args:
       config: :class:`LearnerConfig`.
@@ -433,13 +687,14 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
     obs_size = _positive_int("obs_size", obs_size)
     action_size = _positive_int("action_size", action_size)
     delay = delays_lib.resolve(delay)
+    spec = config.algorithm
     algo = config.algo
     history = config.action_history(delay)
-    if algo in baselines.BASELINES:  # augmented actor input, fields for the critic's view
+    if spec.augmented:  # the obs and the last actions sent; the fields for the critic's view
         default_input, default_size = baselines.augment, obs_size + history * action_size
-        replay_fields = tuple(replay_fields) + baselines.replay_fields(algo, history)
     else:
         default_input, default_size = default_policy_input, obs_size
+    replay_fields = tuple(replay_fields) + spec.replay_fields(history)
     policy_input_size = default_size if policy_input_size is None else _positive_int(
         "policy_input_size", policy_input_size)
     policy_input = default_input if policy_input is None else policy_input
@@ -448,22 +703,14 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         if not isinstance(f, str) or not f:
             raise ValueError(f"replay_fields must be non-empty strings, got {f!r}")
 
-    if config.value_correction:
-        pmf_np = np.asarray(delay.pmf, np.float32)
-    else:
-        pmf_np = np.ones((1,), np.float32)
+    pmf_np = (np.asarray(delay.pmf, np.float32) if config.value_correction
+              else np.ones((1,), np.float32))
+    tspec = make_target_spec(pmf_np, config.discount_mode)
     # The replay window; the targets run on the critic's view of it, whose
-    # window is len(pmf_np) (the baselines view one step of a longer window).
-    target_window = int(pmf_np.shape[0])
-    window = history + 1 if algo == "bpql" else target_window
-    support = np.nonzero(pmf_np > 0)[0]  # static: offsets that can carry weight
-    full_support = len(support) == target_window
-    if support[-1] - support[0] + 1 == len(support):  # contiguous: slices, not gathers
-        support = slice(int(support[0]), int(support[-1]) + 1)
+    # window is the PMF's length (the baselines view one step of a longer window).
+    window = spec.window(tspec.window, history)
     distributional = config.distributional
-    mode = config.discount_mode
     policy_delay = config.policy_delay
-    eps_dsac, clip_scale = config.dsac_eps, config.clip_scale
 
     actor = TanhGaussianActor(action_size, config.hidden_sizes, config.activation,
                               log_std_min=float(config.log_std_min),
@@ -513,144 +760,40 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         return jax.tree.map(lambda x: x[:, :window], batch)
 
     def view(batch: Batch) -> baselines.CriticView:
-        """The critic's window and the actor's inputs for one (checked) batch."""
-        if algo == "state_aug_mlp":
-            return baselines.state_aug_view(batch, policy_input)
-        if algo == "bpql":
-            return baselines.bpql_view(batch, history, policy_input)
-        return baselines.CriticView(
-            critic=batch,
-            actor_input=policy_input(batch.obs[:, 0], _extras_at(batch.extras, 0, nxt=False)),
-            next_actor_input=policy_input(batch.next_obs,
-                                          _extras_at(batch.extras, None, nxt=True)))
+        return critic_view(spec, batch, history, policy_input)
 
-    def _soft_next(actor_params, critic_params, alpha, next_input, next_obs, noise):
-        """Target twin critic at ``a' ~ pi(.|s')`` (any leading axes ``[...]``).
-
-        Returns ``(mean [2, ...], std [2, ...] or None, alpha log pi(a'|s') [...])``.
-        """
-        mean, log_std = actor.apply(actor_params, next_input)
-        a_next, log_prob = action_from_noise(mean, log_std, noise)
-        out = critic.apply(critic_params, next_obs, a_next)
-        return out.mean, out.std, alpha * log_prob
-
-    def _prepare(state: LearnerState, v: baselines.CriticView, k_next: jax.Array) -> dict:
-        """Step 1: offset weights, and the target networks' inputs for one batch."""
-        batch = v.critic
-        pmf = jnp.asarray(pmf_np)
-        weights, valid = jax.vmap(
-            lambda te, tr, m: targets.offset_weights(pmf, te, tr, in_buffer=m)
-        )(batch.terminated, batch.truncated, batch.mask)
-        # Positions that do not enter the loss may hold anything (unwritten
-        # buffer, the next episode): zero them so not even a NaN reaches a
-        # gradient (a masked-out NaN still poisons backprop through a net).
-        used = weights > 0  # [B, W]
-        next_input = _zero_where_not(used, v.next_actor_input)
-        next_obs = _zero_where_not(used, batch.next_obs)
-        # Offsets with p_k = 0 never enter a target (offset 0 for the paper's
-        # delays): the target networks run on the support only.
-        on_support = lambda x: x if full_support else x[:, support]  # noqa: E731
-        return dict(
-            weights=weights, valid=valid,
-            reward=_zero_where_not(used, batch.reward),
-            next_obs=on_support(next_obs),
-            next_input=on_support(next_input),
-            # drawn for the whole window, so skipping offsets changes no number
-            noise=on_support(jax.random.normal(k_next, batch.reward.shape + (action_size,))),
-        )
-
-    def _to_window(x):
-        """``[B, S, ...]`` values on the support -> ``[B, W, ...]`` (0 elsewhere)."""
-        if full_support:
-            return x
-        out = jnp.zeros((x.shape[0], target_window) + x.shape[2:], x.dtype)
-        return out.at[:, support].set(x)
-
-    def _target_values(state: LearnerState, next_input, next_obs, noise):
-        """Step 2: ``a'_k ~ pi(.|s'_k)`` and the target twin critic at every offset.
-
-        The networks map over all leading axes (``[B, W]``, or ``[cycle, B,
-        W]`` in :func:`update_cycle`), so every layer is one matmul over all
-        samples and offsets: what ``vmap`` over samples and offsets lowers
-        to, without the head/offset transposes a nested ``vmap`` puts around
-        the twin-head axis. Returns ``mean, std [..., 2]`` (std None for
-        expected-value critics) and ``alpha log pi [...]``, all without
-        gradient. ``a'`` comes from the target actor when
-        ``config.target_policy``, else from the online actor.
-        """
-        alpha = jnp.exp(state.params.log_alpha)
+    def _target_values(state: LearnerState, prep: PreparedBatch) -> TargetValues:
         next_actor = state.target_actor if target_policy else state.params.actor
-        t_mean, t_std, ent = jax.lax.stop_gradient(_soft_next(
-            next_actor, state.target_critic, alpha, next_input, next_obs, noise))
-        t_mean = jnp.moveaxis(t_mean, 0, -1)  # heads last: small arrays
-        t_std = None if t_std is None else jnp.moveaxis(t_std, 0, -1)
-        return t_mean, t_std, ent
+        return target_values(actor, critic, next_actor, state.target_critic,
+                             state.params.log_alpha, prep.next_input, prep.next_obs, prep.noise)
 
-    def _critic_update(state: LearnerState, batch: Batch, prep: dict, t_mean, t_std, ent,
-                       k_z: jax.Array):
+    def _critic_update(state: LearnerState, batch: Batch, prep: PreparedBatch,
+                       values: TargetValues, k_z: jax.Array):
         """Steps 3-4: targets y_k (and z_k), then one critic step."""
         hp = state.hparams
-        weights, valid, reward = prep["weights"], prep["valid"], prep["reward"]
-        t_mean, ent = _to_window(t_mean), _to_window(ent)
-        t_std = None if t_std is None else _to_window(t_std)
-        # 3. Mean targets y_k (min over twin target means) and sampled z_k.
-        y = jax.vmap(targets.offset_targets, in_axes=(0, 0, 0, None, None))(
-            reward, jnp.min(t_mean, axis=-1) - ent, batch.terminated, hp.gamma, mode)
-        y_bar = jnp.sum(jnp.where(weights > 0, weights * y, 0.0), axis=-1)
-        if distributional:
-            first_head = t_mean[..., 0] <= t_mean[..., 1]  # the head giving the min mean
-            m_sel = jnp.where(first_head, t_mean[..., 0], t_mean[..., 1])
-            s_sel = jnp.where(first_head, t_std[..., 0], t_std[..., 1])
-            z = jax.vmap(targets.sampled_offset_targets,
-                         in_axes=(0, 0, 0, 0, 0, 0, None, None))(
-                reward, m_sel, s_sel, jax.random.normal(k_z, m_sel.shape), ent,
-                batch.terminated, hp.gamma, mode)
-
+        tgt = critic_targets(tspec, prep, batch.terminated, values, hp.gamma, k_z, distributional)
+        valid = prep.valid
         obs0 = _zero_where_not(valid, batch.obs[:, 0])
         act0 = _zero_where_not(valid, batch.action[:, 0])
-        first = state.step == 0
-        per_head_mean = jax.vmap(losses.masked_mean, in_axes=(0, None))  # [2, B] -> [2]
-
-        # 4. Critic loss on Q(obs_t, action_t), once per sample.
-        def critic_loss_fn(critic_params):
-            out: CriticOutput = critic.apply(critic_params, obs0, act0)  # [2, B]
-            if distributional:
-                sigma = jax.lax.stop_gradient(out.std)
-                batch_sigma = per_head_mean(sigma, valid)
-                b = losses.running_average(state.b, batch_sigma, hp.tau_b, first)
-                omega = losses.running_average(state.omega, per_head_mean(sigma ** 2, valid),
-                                               hp.tau_b, first)
-                over_samples = jax.vmap(
-                    losses.dsac_t_loss, in_axes=(0, 0, 0, 0, 0, None, None, None, None))
-                over_heads = jax.vmap(
-                    over_samples, in_axes=(0, 0, None, None, None, 0, 0, None, None))
-                loss_hb = over_heads(out.mean, out.std, y, z, weights, b, omega,
-                                     eps_dsac, clip_scale)
-                mean_sigma = jnp.mean(batch_sigma)
-            else:
-                loss_hb = losses.expected_value_loss(out.mean, y_bar[None])
-                b, omega = state.b, state.omega
-                mean_sigma = jnp.zeros((), jnp.float32)
-            loss = jnp.sum(per_head_mean(loss_hb, valid))
-            mean_q = losses.masked_mean(jnp.mean(out.mean, axis=0), valid)
-            return loss, (b, omega, mean_sigma, mean_q)
-
+        loss_fn = lambda cp: critic_loss(  # noqa: E731
+            critic, cp, obs0, act0, tgt, prep.weights, valid, state.b, state.omega,
+            state.step == 0, hp.tau_b, distributional, config.dsac_eps, config.clip_scale)
         params = state.params
-        (critic_loss, (b, omega, mean_sigma, mean_q)), grads = jax.value_and_grad(
-            critic_loss_fn, has_aux=True)(params.critic)
-        critic_params, critic_opt = _adam_step(params.critic, grads, state.critic_opt,
-                                               hp.critic_lr, adam)
+        (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params.critic)
+        critic_params, critic_opt = adam_step(params.critic, grads, state.critic_opt,
+                                              hp.critic_lr, adam)
         # ``step`` counts critic steps: advancing it here makes the running b
         # and omega (reset while step == 0) average over every caller's steps,
         # update's and critic_step's alike.
         state = state._replace(params=params._replace(critic=critic_params),
-                               critic_opt=critic_opt, b=b, omega=omega, step=state.step + 1)
+                               critic_opt=critic_opt, b=stats.b, omega=stats.omega,
+                               step=state.step + 1)
         metrics = {
-            "critic_loss": critic_loss,
-            "mean_sigma": mean_sigma,
-            "mean_q": mean_q,
-            "mean_target": losses.masked_mean(y_bar, valid),
-            "mean_valid_offsets": jnp.mean(jnp.sum((weights > 0).astype(jnp.float32), -1)),
+            "critic_loss": loss,
+            "mean_sigma": stats.mean_sigma,
+            "mean_q": stats.mean_q,
+            "mean_target": losses.masked_mean(tgt.y_bar, valid),
+            "mean_valid_offsets": jnp.mean(jnp.sum((prep.weights > 0).astype(jnp.float32), -1)),
             "valid_fraction": jnp.mean(valid.astype(jnp.float32)),
         }
         return state, metrics
@@ -659,10 +802,8 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         """Steps 1-4: one critic update (and the running b, omega); advances ``step``."""
         v = view(_check_batch(batch))
         k_next, k_z = jax.random.split(key)
-        prep = _prepare(state, v, k_next)
-        t_mean, t_std, ent = _target_values(state, prep["next_input"], prep["next_obs"],
-                                            prep["noise"])
-        return _critic_update(state, v.critic, prep, t_mean, t_std, ent, k_z)
+        prep = prepare_batch(tspec, v, k_next, action_size)
+        return _critic_update(state, v.critic, prep, _target_values(state, prep), k_z)
 
     def policy_step(state: LearnerState, batch: Batch, key: jax.Array):
         """Step 5: actor and temperature updates on obs_t, Polyak target update
@@ -674,23 +815,15 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         mask0 = v.critic.mask[:, 0]
         obs0 = _zero_where_not(mask0, v.critic.obs[:, 0])
         actor_input = _zero_where_not(mask0, v.actor_input)
-        critic_params = jax.lax.stop_gradient(params.critic)
-
-        def actor_loss_fn(actor_params):
-            mean, log_std = actor.apply(actor_params, actor_input)
-            a_new, log_prob = action_from_noise(mean, log_std, jax.random.normal(key, mean.shape))
-            q = critic.apply(critic_params, obs0, a_new).mean  # [2, B]
-            loss = losses.masked_mean(losses.actor_loss(log_prob, jnp.min(q, axis=0), alpha),
-                                      mask0)
-            return loss, jax.lax.stop_gradient(log_prob)
-
-        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(params.actor)
-        actor_params, actor_opt = _adam_step(params.actor, a_grads, state.actor_opt,
-                                             hp.actor_lr, adam)
+        (a_loss, log_prob), a_grads = jax.value_and_grad(
+            lambda ap: policy_loss(actor, critic, ap, params.critic, actor_input, obs0, mask0,
+                                   alpha, key), has_aux=True)(params.actor)
+        actor_params, actor_opt = adam_step(params.actor, a_grads, state.actor_opt,
+                                            hp.actor_lr, adam)
         al_loss, al_grad = jax.value_and_grad(lambda la: losses.masked_mean(
             losses.temperature_loss(la, log_prob, hp.target_entropy), mask0))(params.log_alpha)
-        log_alpha, alpha_opt = _adam_step(params.log_alpha, al_grad, state.alpha_opt,
-                                          hp.alpha_lr, adam)
+        log_alpha, alpha_opt = adam_step(params.log_alpha, al_grad, state.alpha_opt,
+                                         hp.alpha_lr, adam)
         target_critic = optax.incremental_update(params.critic, state.target_critic, hp.tau)
         target_actor = state.target_actor
         if target_policy:
@@ -739,14 +872,12 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         keys = jax.random.split(key, lead)
         k_critic, k_policy = zip(*(jax.random.split(k) for k in keys))
         k_next, k_z = zip(*(jax.random.split(k) for k in k_critic))
-        preps = [_prepare(state, b, k) for b, k in zip(subs, k_next)]
-        stack = lambda name: jnp.stack([p[name] for p in preps])  # noqa: E731
-        t_mean, t_std, ent = _target_values(state, stack("next_input"), stack("next_obs"),
-                                            stack("noise"))
+        preps = [prepare_batch(tspec, b, k, action_size) for b, k in zip(subs, k_next)]
+        values = _target_values(state, jax.tree.map(lambda *x: jnp.stack(x), *preps))
         out = []
         for i in range(lead):
-            state, metrics = _critic_update(state, subs[i].critic, preps[i], t_mean[i],
-                                            None if t_std is None else t_std[i], ent[i], k_z[i])
+            values_i = jax.tree.map(lambda x: x[i], values)
+            state, metrics = _critic_update(state, subs[i].critic, preps[i], values_i, k_z[i])
             if i == lead - 1:
                 state = policy_step(state, jax.tree.map(lambda x: x[i], batches), k_policy[i])
             state, metrics = _finish(state, metrics)

@@ -37,7 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-ALGOS = ("sac", "sac_vc", "dsac", "dadac", "state_aug_mlp", "bpql")
+from dadac_jax.algorithms import ALGOS  # every row of the algorithm table
+
 _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 #: XLA CPU options: YNNPACK fusions off (Eigen dots); faster here, see module doc.
 NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}

@@ -1,0 +1,106 @@
+"""The algorithm table: one row per ``LearnerConfig.algo``.
+
+Every algorithm is the same learner (:mod:`dadac_jax.learner`) with the
+switches of its row:
+
+| algo            | critic        | value correction | actor input             | critic view                 | replay window |
+|-----------------|---------------|------------------|-------------------------|-----------------------------|---------------|
+| `dadac`         | distributional | yes             | delayed obs             | the window itself           | K + 1         |
+| `dsac`          | distributional | no              | delayed obs             | the window itself           | 1             |
+| `sac_vc`        | expected value | yes             | delayed obs             | the window itself           | K + 1         |
+| `sac`           | expected value | no              | delayed obs             | the window itself           | 1             |
+| `state_aug_mlp` | expected value | no              | obs + last K actions    | true state, one step        | 1             |
+| `bpql`          | expected value | no              | obs + last d actions    | obs delivered d steps later | d + 1         |
+
+Adding an algorithm is adding a row: its critic and target switches, how
+many past actions its actor reads, which env ``info`` fields the replay must
+keep for it, how its critic sees a replay window and how long that window is.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple, Optional
+
+from dadac_jax import baselines
+
+__all__ = ["Algorithm", "ALGORITHMS", "ALGOS", "get"]
+
+
+def _no_history(max_delay: int, mean_delay: float, bpql_delay: Optional[int]) -> int:
+    return 0
+
+
+def _no_fields(history: int) -> tuple:
+    return ()
+
+
+def _target_window(target_window: int, history: int) -> int:
+    return target_window
+
+
+class Algorithm(NamedTuple):
+    """One row of the table.
+
+    Attributes:
+      name, description: the ``algo`` name and one line for ``--list``.
+      distributional: a twin Gaussian critic with the DSAC-T loss (else a
+        twin expected-value critic).
+      value_correction: the target mixes offsets ``0..K`` with the total-delay
+        PMF (else a one-step target: the PMF one-hot at 0).
+      history: ``history(max_delay, mean_delay, bpql_delay) -> H``, the past
+        actions the actor's input holds (``augment``-ed onto the obs when
+        ``H > 0``) and the env keeps in ``info``.
+      replay_fields: ``replay_fields(H) -> names`` of the env ``info`` fields
+        the replay stores for the critic's view.
+      view: ``view(batch, H, policy_input) -> CriticView`` for the baselines,
+        or None: the critic sees the window as sampled.
+      window: ``window(target_window, H) -> W``, the replay window to sample
+        (``target_window`` = the PMF's length in the target).
+    """
+
+    name: str
+    description: str
+    distributional: bool
+    value_correction: bool
+    history: Callable = _no_history
+    replay_fields: Callable = _no_fields
+    view: Optional[Callable] = None
+    window: Callable = _target_window
+
+    @property
+    def augmented(self) -> bool:
+        """The actor's input is the obs plus past actions (the baselines)."""
+        return self.view is not None
+
+
+ALGORITHMS = {a.name: a for a in (
+    Algorithm("dadac", "DADAC: distributional critic (DSAC-T's twin Gaussian) + value correction "
+              "(target weighted by the total-delay PMF)", distributional=True,
+              value_correction=True),
+    Algorithm("dsac", "DSAC-T: distributional critic, no value correction (one-step target)",
+              distributional=True, value_correction=False),
+    Algorithm("sac_vc", "SAC + value correction: expected-value twin critic, total-delay PMF in "
+              "the target", distributional=False, value_correction=True),
+    Algorithm("sac", "plain SAC on the delayed observation (expected-value twin critic, one-step "
+              "target)", distributional=False, value_correction=False),
+    Algorithm("state_aug_mlp", "State Augmentation-MLP: actor on the delayed obs + last K actions "
+              "sent (K = largest total delay), critic on the true undelayed state",
+              distributional=False, value_correction=False,
+              history=baselines.state_aug_history, replay_fields=baselines.state_aug_fields,
+              view=baselines.state_aug_view),
+    Algorithm("bpql", "BPQL: actor on the delayed obs + last d actions sent (d = assumed constant "
+              "delay), beta critic on the obs delivered d steps later",
+              distributional=False, value_correction=False,
+              history=baselines.bpql_history, replay_fields=baselines.bpql_fields,
+              view=baselines.bpql_view, window=baselines.bpql_window),
+)}
+
+#: The algorithm names, in the table's order.
+ALGOS = tuple(ALGORITHMS)
+
+
+def get(name: str) -> Algorithm:
+    """The row of ``name``; a ValueError naming the valid ones otherwise."""
+    if name not in ALGORITHMS:
+        raise ValueError(f"algo must be one of {ALGOS}, got {name!r}")
+    return ALGORITHMS[name]
