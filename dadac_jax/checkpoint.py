@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from dadac_jax.config import ADDED_FIELDS, RESUMABLE_FIELDS, config_differences
 from dadac_jax.errors import CheckpointError, ConfigError
 
 __all__ = [
@@ -45,21 +46,8 @@ __all__ = [
     "config_differences",
     "IncompatibleCheckpoint",
     "RESUMABLE_FIELDS",
+    "ADDED_FIELDS",
 ]
-
-#: Config fields a resumed run may change: budgets and host-side schedules.
-#: (``replay_size`` and ``replay_capacity`` are compared through the derived
-#: ``replay_capacity_per_env``, the size the saved replay actually has.)
-RESUMABLE_FIELDS = frozenset({"total_steps", "eval_every", "eval_episodes", "checkpoint_every",
-                              "chunk_steps", "replay_size", "replay_capacity"})
-
-#: Config fields added after checkpoints were first written, or whose default
-#: changed since, with the value a config without the field means: the
-#: behaviour the run was trained with (an older run resumes unchanged).
-ADDED_FIELDS = {"learner.matmul_dtype": "float32", "learner.log_std_min": -20.0,
-                "learner.log_std_max": 2.0, "learner.target_policy": False,
-                "learner.target_policy_tau": None, "warmup_actions": "uniform",
-                "learner.discount_mode": "offset"}
 
 _STEP = re.compile(r"^step_(\d+)$")
 
@@ -70,31 +58,6 @@ class IncompatibleCheckpoint(ConfigError):
 
 class DamagedCheckpoint(ValueError):
     """A checkpoint whose files do not match its record (the message says how)."""
-
-
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict) and k not in ("obs_delay", "action_delay"):
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
-def config_differences(saved: dict, current: dict) -> list[tuple[str, Any, Any]]:
-    """``(field, saved value, current value)`` for each field (dotted, e.g.
-    ``learner.discount_mode``) in which a run of ``current`` cannot continue
-    one of ``saved``: every field but :data:`RESUMABLE_FIELDS`, a field
-    missing from either read as its :data:`ADDED_FIELDS` value."""
-    normal = lambda d: json.loads(json.dumps(d, default=str))  # noqa: E731  (tuples -> lists)
-    a, b = _flatten(normal(saved)), _flatten(normal(current))
-    a, b = {**ADDED_FIELDS, **a}, {**ADDED_FIELDS, **b}
-    return [(key, a.get(key, "<missing>"), b.get(key, "<missing>"))
-            for key in sorted(set(a) | set(b))
-            if key.split(".")[0] not in RESUMABLE_FIELDS
-            and a.get(key, "<missing>") != b.get(key, "<missing>")]
 
 
 def check_compatible(saved: dict, current: dict, path: str = "") -> None:

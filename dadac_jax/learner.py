@@ -71,7 +71,6 @@ extras stored as ``"next_<name>"`` under ``<name>``, when present).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence, Tuple
 
@@ -84,9 +83,11 @@ from dadac_jax import algorithms, baselines
 from dadac_jax import delays as delays_lib
 from dadac_jax import losses
 from dadac_jax import targets
+from dadac_jax.config import Hyperparams, LearnerConfig  # defined with the other configs
 from dadac_jax.networks import (CriticOutput, TanhGaussianActor, TwinCritic, action_from_noise,
-                                dense_dot_general, deterministic_action, get_activation)
+                                deterministic_action)
 from dadac_jax.types import Batch
+from dadac_jax.validation import check_int
 
 __all__ = [
     "ALGOS",
@@ -119,157 +120,6 @@ __all__ = [
 ALGOS = algorithms.ALGOS
 #: One line per algorithm, for ``--list`` and help texts.
 ALGO_DESCRIPTIONS = {a.name: a.description for a in algorithms.ALGORITHMS.values()}
-
-
-class Hyperparams(NamedTuple):
-    """Traced hyperparameters (float32 scalars in ``LearnerState.hparams``)."""
-
-    critic_lr: jax.Array
-    actor_lr: jax.Array
-    alpha_lr: jax.Array
-    gamma: jax.Array
-    tau: jax.Array
-    tau_b: jax.Array
-    target_entropy: jax.Array
-
-
-def _is_number(x) -> bool:
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
-
-
-@dataclasses.dataclass(frozen=True)
-class LearnerConfig:
-    """Learner configuration (defaults: the paper's hyperparameter table).
-
-    Static (fix shapes and code paths): ``algo``, ``hidden_sizes``,
-    ``activation`` (``"gelu"``: tanh approximation; ``"gelu_exact"``: the
-    authors' code's), ``batch_size`` (for the caller's sampler; the update
-    accepts any batch size), ``policy_delay``, ``discount_mode``,
-    ``dsac_eps``, ``clip_scale``, ``min_std``, ``adam_eps``, ``bpql_delay``
-    (BPQL's assumed constant delay; None: the rounded mean of the total
-    delay), ``log_std_min`` / ``log_std_max`` (the actor's log-std clip;
-    the authors' code clips to ``[-20, 0.5]``), ``target_policy`` and
-    ``target_policy_tau``:
-
-    * ``target_policy=False`` (default): the next actions of the target,
-      ``a'_k ~ pi(.|s'_k)``, come from the online actor (SAC, DSAC-T's
-      paper);
-    * ``target_policy=True``: from a Polyak-averaged copy of the actor
-      (``LearnerState.target_actor``, as the authors' code and the DSAC-T
-      code do), updated with the target critic after each actor step:
-      ``phi' <- (1 - tau_pi) phi' + tau_pi phi`` with ``tau_pi =
-      target_policy_tau`` (None: ``tau``).
-
-    Traced (copied into ``LearnerState.hparams`` by ``init``): ``critic_lr``,
-    ``actor_lr``, ``alpha_lr``, ``gamma``, ``tau``, ``tau_b``,
-    ``target_entropy`` (None: ``-action_size``). ``init_alpha`` sets the
-    initial temperature (the authors' code: ``e``, log alpha = 1).
-    """
-
-    algo: str = "dadac"
-    hidden_sizes: Tuple[int, ...] = (256, 256, 256)
-    activation: str = "gelu"
-    critic_lr: float = 1e-4
-    actor_lr: float = 1e-4
-    alpha_lr: float = 3e-4
-    init_alpha: float = 0.2
-    target_entropy: Optional[float] = None
-    gamma: float = 0.99
-    tau: float = 0.005
-    tau_b: float = 0.005
-    batch_size: int = 256
-    policy_delay: int = 2
-    discount_mode: str = targets.DEFAULT_DISCOUNT_MODE
-    dsac_eps: float = 0.1
-    clip_scale: float = 3.0
-    min_std: float = 1e-3
-    adam_eps: float = 1e-8
-    bpql_delay: Optional[int] = None
-    matmul_dtype: str = "float32"
-    log_std_min: float = -20.0
-    log_std_max: float = 2.0
-    target_policy: bool = False
-    target_policy_tau: Optional[float] = None
-
-    def __post_init__(self):
-        algorithms.get(self.algo)  # a ValueError naming the valid ones
-        try:
-            hidden = tuple(self.hidden_sizes)
-        except TypeError as e:
-            raise ValueError(f"hidden_sizes must be a sequence of positive ints, "
-                             f"got {self.hidden_sizes!r}") from e
-        if not hidden or any(isinstance(h, bool) or not isinstance(h, (int, np.integer)) or h <= 0
-                             for h in hidden):
-            raise ValueError(f"hidden_sizes must be a non-empty sequence of positive ints, "
-                             f"got {self.hidden_sizes!r}")
-        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in hidden))
-        get_activation(self.activation)
-        for name in ("critic_lr", "actor_lr", "alpha_lr", "init_alpha", "dsac_eps",
-                     "clip_scale", "min_std", "adam_eps"):
-            v = getattr(self, name)
-            if not _is_number(v) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
-        for name in ("gamma", "tau", "tau_b"):
-            v = getattr(self, name)
-            if not _is_number(v) or not 0.0 < v <= 1.0:
-                raise ValueError(f"{name} must be in (0, 1], got {v!r}")
-        if self.target_entropy is not None and (
-                not _is_number(self.target_entropy) or not math.isfinite(self.target_entropy)):
-            raise ValueError(f"target_entropy must be None or a finite number, "
-                             f"got {self.target_entropy!r}")
-        for name in ("batch_size", "policy_delay"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name} must be a positive int, got {v!r}")
-        targets.check_discount_mode(self.discount_mode)
-        dense_dot_general(self.matmul_dtype)  # validates
-        for name in ("log_std_min", "log_std_max"):
-            v = getattr(self, name)
-            if not _is_number(v) or not math.isfinite(v):
-                raise ValueError(f"{name} must be a finite number, got {v!r}")
-        if not self.log_std_min < self.log_std_max:
-            raise ValueError(f"log_std_min ({self.log_std_min!r}) must be below log_std_max "
-                             f"({self.log_std_max!r})")
-        if not isinstance(self.target_policy, (bool, np.bool_)):
-            raise ValueError(f"target_policy must be True or False, got {self.target_policy!r}")
-        if self.target_policy_tau is not None:
-            v = self.target_policy_tau
-            if not _is_number(v) or not 0.0 < v <= 1.0:
-                raise ValueError(f"target_policy_tau must be None or in (0, 1], got {v!r}")
-            if not self.target_policy:
-                raise ValueError(f"target_policy_tau={v!r} is given but target_policy is False")
-        if self.bpql_delay is not None and (
-                isinstance(self.bpql_delay, bool) or not isinstance(self.bpql_delay, (int, np.integer))
-                or self.bpql_delay < 0):
-            raise ValueError(f"bpql_delay must be None or a non-negative int, got {self.bpql_delay!r}")
-
-    def action_history(self, delay: delays_lib.DelayLike) -> int:
-        """How many past actions the actor's input holds for the total ``delay``
-        (``K`` for state_aug_mlp, BPQL's ``d``, else 0): the env's ``action_history``."""
-        delay = delays_lib.resolve(delay)
-        return self.algorithm.history(delay.max_delay, delay.mean, self.bpql_delay)
-
-    @property
-    def algorithm(self) -> algorithms.Algorithm:
-        """The row of :mod:`dadac_jax.algorithms` for ``algo``."""
-        return algorithms.ALGORITHMS[self.algo]
-
-    @property
-    def distributional(self) -> bool:
-        """Gaussian twin critic with the DSAC-T loss (dadac, dsac)."""
-        return self.algorithm.distributional
-
-    @property
-    def value_correction(self) -> bool:
-        """Targets mix offsets with the total-delay PMF (dadac, sac_vc)."""
-        return self.algorithm.value_correction
-
-    def hyperparams(self, action_size: int) -> Hyperparams:
-        """The traced hyperparameters, as float32 scalars."""
-        entropy = -float(action_size) if self.target_entropy is None else self.target_entropy
-        f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
-        return Hyperparams(f(self.critic_lr), f(self.actor_lr), f(self.alpha_lr), f(self.gamma),
-                           f(self.tau), f(self.tau_b), f(entropy))
 
 
 class Params(NamedTuple):
@@ -393,12 +243,6 @@ class Learner(NamedTuple):
     policy_input: Callable
     actor: Any
     critic: Any
-
-
-def _positive_int(name, v) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-        raise ValueError(f"{name} must be a positive int, got {v!r}")
-    return int(v)
 
 
 def adam_step(params, grads, opt_state, lr, optimizer):
@@ -684,8 +528,8 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
     """
     if not isinstance(config, LearnerConfig):
         raise TypeError(f"config must be a LearnerConfig, got {type(config).__name__}")
-    obs_size = _positive_int("obs_size", obs_size)
-    action_size = _positive_int("action_size", action_size)
+    obs_size = check_int("obs_size", obs_size)
+    action_size = check_int("action_size", action_size)
     delay = delays_lib.resolve(delay)
     spec = config.algorithm
     algo = config.algo
@@ -695,7 +539,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
     else:
         default_input, default_size = default_policy_input, obs_size
     replay_fields = tuple(replay_fields) + spec.replay_fields(history)
-    policy_input_size = default_size if policy_input_size is None else _positive_int(
+    policy_input_size = default_size if policy_input_size is None else check_int(
         "policy_input_size", policy_input_size)
     policy_input = default_input if policy_input is None else policy_input
     replay_fields = tuple(dict.fromkeys(replay_fields))

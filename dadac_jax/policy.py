@@ -25,8 +25,8 @@ from typing import Any, NamedTuple, Optional
 import jax
 
 from dadac_jax import checkpoint as ckpt_lib
-from dadac_jax import delays as delays_lib
 from dadac_jax import evaluation
+from dadac_jax.config import Delays
 from dadac_jax.errors import CheckpointError, ConfigError
 
 __all__ = ["Policy", "TrainedDelays", "LoadedRun", "AS_TRAINED", "load_policy", "load_run", "make_env"]
@@ -35,12 +35,8 @@ __all__ = ["Policy", "TrainedDelays", "LoadedRun", "AS_TRAINED", "load_policy", 
 AS_TRAINED = "as trained"
 
 
-class TrainedDelays(NamedTuple):
-    """The delays a policy was trained under."""
-
-    obs: delays_lib.DelayDistribution
-    action: delays_lib.DelayDistribution
-    total: delays_lib.DelayDistribution  # convolve(obs, action): the learner's target PMF
+#: The delays a policy was trained under: ``obs``, ``action`` and ``total``.
+TrainedDelays = Delays
 
 
 class LoadedRun(NamedTuple):
@@ -85,9 +81,7 @@ class Policy:
 
     @property
     def delay(self) -> TrainedDelays:
-        obs = delays_lib.resolve(self.config.obs_delay)
-        action = delays_lib.resolve(self.config.action_delay)
-        return TrainedDelays(obs, action, delays_lib.convolve(obs, action))
+        return self.config.delays
 
     def __call__(self, state, key: Optional[jax.Array] = None) -> jax.Array:
         return evaluation.act_on_state(self.learner, self.params, state, key, self.deterministic)

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dadac_jax.types import Batch, Transition
+from dadac_jax.validation import check_int
 
 __all__ = [
     "ReplayState",
@@ -121,12 +122,6 @@ def replay_bytes(capacity_per_env: int, num_envs: int, example) -> int:
     return int(capacity_per_env) * int(num_envs) * per + 8 * int(num_envs)
 
 
-def _positive_int(name, v) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-        raise ValueError(f"{name} must be a positive int, got {v!r}")
-    return int(v)
-
-
 def make_replay(capacity_per_env: int, num_envs: int, window: int) -> Replay:
     """Builds the replay functions.
 
@@ -136,9 +131,9 @@ def make_replay(capacity_per_env: int, num_envs: int, window: int) -> Replay:
         ``sample`` work on however many rows the state they get holds).
       window: transitions per sample (the learner's ``window``, ``K + 1``).
     """
-    cap = _positive_int("capacity_per_env", capacity_per_env)
-    n_envs = _positive_int("num_envs", num_envs)
-    window = _positive_int("window", window)
+    cap = check_int("capacity_per_env", capacity_per_env)
+    n_envs = check_int("num_envs", num_envs)
+    window = check_int("window", window)
     if cap < window:
         raise ValueError(f"capacity_per_env {cap} is smaller than the window {window}")
 
@@ -190,7 +185,7 @@ def make_replay(capacity_per_env: int, num_envs: int, window: int) -> Replay:
                      terminated=d.terminated, truncated=d.truncated, mask=mask, extras=d.extras)
 
     def sample(state: ReplayState, key: jax.Array, batch_size: int) -> Batch:
-        batch_size = _positive_int("batch_size", batch_size)
+        batch_size = check_int("batch_size", batch_size)
         row, start = sample_indices(state, key, batch_size)
         return gather(state, row, start)
 

@@ -45,22 +45,19 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs as envs_lib
-from dadac_jax import delays as delays_lib
 from dadac_jax import evaluation
 from dadac_jax import learner as learner_lib
 from dadac_jax import replay as replay_lib
 from dadac_jax.errors import (CheckpointError, ConfigError, MemoryLimitError, NonFiniteError,
                               TrainingInterrupted)
+from dadac_jax.config import INT32_MAX, WARMUP_ACTIONS, TrainConfig
 from dadac_jax.stop_signals import StopSignals
 from dadac_jax.types import Transition
 
-#: The largest value the trainer's int32 step and update counters hold.
-INT32_MAX = 2**31 - 1
-#: ``TrainConfig.warmup_actions`` values: uniform random actions, or the initial policy.
-WARMUP_ACTIONS = ("uniform", "policy")
-
 __all__ = [
     "TrainConfig",
+    "WARMUP_ACTIONS",
+    "INT32_MAX",
     "TrainState",
     "make_train",
     "make_evaluate",
@@ -70,168 +67,6 @@ __all__ = [
     "shardings",
     "train",
 ]
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """What to train and for how long. Shapes and counts are static.
-
-    Attributes:
-      env: a registered env name (``envs.names()``).
-      obs_delay / action_delay: a delay name (``"gamma"``, ``"fixed:3"``), a
-        PMF tuple or None (no delay).
-      episode_length: None = the env's default time limit.
-      num_envs: environments stepped together (one vector step).
-      total_steps: env steps per seed (summed over the num_envs envs).
-      utd: gradient updates per env step (1.0 in the paper).
-      warmup_steps: env steps before learning, with ``warmup_actions``.
-      warmup_actions: ``"uniform"`` (actions uniform in [-1, 1]) or
-        ``"policy"`` (the initial policy acts, sampled; the authors' code).
-      replay_size: replay capacity in transitions per seed (capped at
-        total_steps); split evenly over the envs.
-      replay_capacity: replay slots per env, when fixed (a resumed run keeps
-        its saved replay's); None: ``min(replay_size, total_steps) / num_envs``.
-      chunk_steps: env steps per compiled chunk (host touched in between).
-      eval_every / eval_episodes: deterministic evaluation on the delayed env
-        every ``eval_every`` env steps and at the end (0 = never).
-      checkpoint_every: env steps between checkpoints (0 = only at the end).
-      seeds / seed: seeds ``seed .. seed + seeds - 1``, vmapped together.
-      learner: the learner's config (algorithm, nets, hyperparameters).
-      env_kwargs: extra keyword arguments for ``envs.make`` as (key, value) pairs.
-    """
-
-    env: str = "humanoid"
-    obs_delay: Any = "double_gaussian"
-    action_delay: Any = None
-    episode_length: Optional[int] = None
-    num_envs: int = 1
-    total_steps: int = 1_000_000
-    utd: float = 1.0
-    warmup_steps: int = 10_000
-    warmup_actions: str = "uniform"
-    replay_size: int = 1_000_000
-    replay_capacity: Optional[int] = None
-    chunk_steps: int = 1_000
-    eval_every: int = 10_000
-    eval_episodes: int = 10
-    checkpoint_every: int = 50_000
-    seeds: int = 1
-    seed: int = 0
-    learner: learner_lib.LearnerConfig = dataclasses.field(default_factory=learner_lib.LearnerConfig)
-    env_kwargs: tuple = ()
-
-    def __post_init__(self):
-        if not isinstance(self.env, str) or self.env not in envs_lib.names():
-            raise ValueError(f"unknown env {self.env!r}; valid: {', '.join(envs_lib.names())}")
-        for name in ("obs_delay", "action_delay"):
-            value = getattr(self, name)
-            if isinstance(value, list):
-                object.__setattr__(self, name, tuple(value))
-            delays_lib.resolve(getattr(self, name))  # raises on a bad name or PMF
-        positive = ("num_envs", "total_steps", "replay_size", "chunk_steps", "seeds", "eval_episodes")
-        for name in positive:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        for name in ("warmup_steps", "eval_every", "checkpoint_every", "seed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
-        if self.replay_capacity is not None and (
-                isinstance(self.replay_capacity, bool)
-                or not isinstance(self.replay_capacity, (int, np.integer)) or self.replay_capacity < 1):
-            raise ValueError(f"replay_capacity must be a positive integer or None, got {self.replay_capacity!r}")
-        if self.episode_length is not None and (not isinstance(self.episode_length, int) or self.episode_length < 1):
-            raise ValueError(f"episode_length must be a positive integer or None, got {self.episode_length!r}")
-        if not (isinstance(self.utd, (int, float)) and math.isfinite(self.utd) and self.utd > 0):
-            raise ValueError(f"utd must be a positive number of updates per env step, got {self.utd!r}")
-        self.iteration  # validates the utd / num_envs combination
-        self._check_counters()
-        try:
-            self.total_delay()
-        except ValueError as e:
-            raise ValueError(f"total delay (obs_delay + action_delay): {e}") from None
-        if self.warmup_actions not in WARMUP_ACTIONS:
-            raise ValueError(f"unknown warmup_actions {self.warmup_actions!r}; valid: "
-                             f"{', '.join(WARMUP_ACTIONS)}")
-        if self.replay_per_env < 2:
-            raise ValueError(f"replay_size {self.replay_size} leaves under 2 transitions per env "
-                             f"with num_envs={self.num_envs}")
-
-    def _check_counters(self) -> None:
-        """Every count must fit the int32 counters the compiled program keeps
-        (env steps and updates, which overshoot ``total_steps`` by up to one
-        chunk) and the seeds the uint32 PRNG seed range."""
-        limit = INT32_MAX
-        last_step = self.total_steps + self.steps_per_chunk
-        if last_step > limit:
-            raise ValueError(f"total_steps {self.total_steps} (+ a chunk of {self.steps_per_chunk}) "
-                             f"does not fit the int32 step counter: at most {limit - self.steps_per_chunk}")
-        if self.utd * last_step > limit:
-            raise ValueError(f"total_steps {self.total_steps} x utd {self.utd:g} updates do not fit "
-                             f"the int32 update counter (at most {limit})")
-        for name in ("warmup_steps", "eval_every", "checkpoint_every", "chunk_steps",
-                     "episode_length", "replay_size", "replay_capacity"):
-            value = getattr(self, name)
-            if value is not None and value > limit:
-                raise ValueError(f"{name} {value} does not fit the int32 step counters (at most {limit})")
-        if self.seed + self.seeds - 1 > 2**32 - 1:
-            raise ValueError(f"seed {self.seed} (+ {self.seeds} seeds) is outside the PRNG seed "
-                             f"range 0..{2**32 - 1}")
-
-    # -- derived, static ---------------------------------------------------
-    @property
-    def iteration(self) -> tuple[int, int]:
-        """(env_repeats, updates_per_iter): vector steps and updates per iteration."""
-        per_vstep = self.utd * self.num_envs
-        if per_vstep >= 1:
-            g = round(per_vstep)
-            if abs(g - per_vstep) > 1e-9:
-                raise ValueError(f"utd * num_envs = {per_vstep:g} updates per vector step must be a "
-                                 "whole number (or its reciprocal a whole number)")
-            return 1, int(g)
-        m = round(1.0 / per_vstep)
-        if abs(m - 1.0 / per_vstep) > 1e-6:
-            raise ValueError(f"1 / (utd * num_envs) = {1.0 / per_vstep:g} vector steps per update must "
-                             "be a whole number")
-        return int(m), 1
-
-    @property
-    def steps_per_iter(self) -> int:
-        return self.iteration[0] * self.num_envs
-
-    @property
-    def iters_per_chunk(self) -> int:
-        return max(1, self.chunk_steps // self.steps_per_iter)
-
-    @property
-    def steps_per_chunk(self) -> int:
-        return self.iters_per_chunk * self.steps_per_iter
-
-    @property
-    def replay_per_env(self) -> int:
-        if self.replay_capacity is not None:
-            return int(self.replay_capacity)
-        return max(1, min(self.replay_size, self.total_steps) // self.num_envs)
-
-    def make_env(self):
-        kwargs = dict(self.env_kwargs)
-        kwargs.setdefault("action_history", self.learner.action_history(self.total_delay()))
-        return envs_lib.make(self.env, obs_delay=self.obs_delay, action_delay=self.action_delay,
-                             episode_length=self.episode_length, **kwargs)
-
-    def total_delay(self) -> delays_lib.DelayDistribution:
-        return delays_lib.convolve(delays_lib.resolve(self.obs_delay), delays_lib.resolve(self.action_delay))
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["learner"] = dataclasses.asdict(self.learner)
-        for name in ("obs_delay", "action_delay"):
-            d[name] = delays_lib.resolve(getattr(self, name)).to_dict()
-        d["env_kwargs"] = {k: v for k, v in self.env_kwargs}
-        del d["replay_capacity"]  # the derived size below says it, pinned or not
-        d["replay_capacity_per_env"] = self.replay_per_env  # a resumed run must match it
-        return d
 
 
 class TrainState(NamedTuple):
@@ -975,7 +810,7 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
 
 def _label(config: TrainConfig) -> str:
     """``dadac, obs delay gamma`` (``, action delay ...`` when there is one)."""
-    label = f"{config.learner.algo}, obs delay {delays_lib.resolve(config.obs_delay).name}"
+    label = f"{config.learner.algo}, obs delay {config.delays.obs.name}"
     if config.action_delay is not None:
-        label += f", action delay {delays_lib.resolve(config.action_delay).name}"
+        label += f", action delay {config.delays.action.name}"
     return label

@@ -20,6 +20,7 @@ from __future__ import annotations
 import functools
 from typing import Callable, Dict, NamedTuple, Optional
 
+from dadac_jax.validation import check_int
 from envs.delay import SIM_RESET_MODES, STEP_INFO_KEYS, DelayState, DelayWrapper, canonicalize
 from envs.pendulum import Pendulum
 from envs.point import PointReach
@@ -81,14 +82,6 @@ def _check_name(name) -> str:
     return name.strip().lower()
 
 
-def _check_int(what: str, value, minimum: int) -> int:
-    import numbers
-
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or int(value) < minimum:
-        raise ValueError(f"{what} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def make_simulator(name: str, episode_length: Optional[int] = None, **kwargs):
     """The undelayed simulator: the raw env in Brax's ``EpisodeWrapper``.
 
@@ -97,7 +90,7 @@ def make_simulator(name: str, episode_length: Optional[int] = None, **kwargs):
     """
     key = _check_name(name)
     if episode_length is not None:
-        episode_length = _check_int("episode_length", episode_length, 1)
+        episode_length = check_int("episode_length", episode_length)
     raw, default_length, default_reset = _REGISTRY[key](**kwargs)
     length = default_length if episode_length is None else episode_length
     return _episode_wrapper()(raw, length, 1), default_reset
@@ -153,8 +146,8 @@ def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[
     """
     key = _check_name(name)
     if episode_length is not None:
-        episode_length = _check_int("episode_length", episode_length, 1)
-    action_history = _check_int("action_history", action_history, 0)
+        episode_length = check_int("episode_length", episode_length)
+    action_history = check_int("action_history", action_history, minimum=0)
     if sim_reset is not None and sim_reset not in SIM_RESET_MODES:
         raise ValueError(f"sim_reset must be one of {SIM_RESET_MODES} or None, got {sim_reset!r}")
     # Resolve delays before building the (slow) simulator so bad specs fail fast.

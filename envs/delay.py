@@ -100,6 +100,7 @@ from flax import struct
 from jax import lax
 
 from dadac_jax import delays as delays_lib
+from dadac_jax.validation import check_int
 
 __all__ = ["DelayWrapper", "DelayState", "DelayQueues", "canonicalize", "SIM_RESET_MODES",
            "PAYLOAD_FIELDS"]
@@ -229,9 +230,7 @@ class DelayWrapper(Env):
     def __init__(self, env: Env, obs_delay=None, action_delay=None, *,
                  action_history: int = 0, auto_reset: bool = True,
                  sim_reset: str = "fresh", record_delays: bool = False):
-        if isinstance(action_history, bool) or not isinstance(action_history, (int, np.integer)) \
-                or action_history < 0:
-            raise ValueError(f"action_history must be a non-negative integer, got {action_history!r}")
+        action_history = check_int("action_history", action_history, minimum=0)
         if sim_reset not in SIM_RESET_MODES:
             raise ValueError(f"sim_reset must be one of {SIM_RESET_MODES}, got {sim_reset!r}")
         self.env = env

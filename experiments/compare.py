@@ -197,7 +197,7 @@ def main(argv=None) -> int:
     run_cli.quiet_dependencies()  # before anything imports Brax
     parser = build_parser()
     args = parser.parse_args(argv)
-    from dadac_jax import compile_cache, delays, presets
+    from dadac_jax import compile_cache, presets
 
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
     bad = [a for a in algos if a not in presets.algos()]
@@ -223,7 +223,7 @@ def main(argv=None) -> int:
     first = runs[0][-1]
     if not first.eval_every:
         parser.error("--eval-every 0 leaves no curve to compare; give a positive interval")
-    delay_name = delays.resolve(first.obs_delay).name.replace(":", "")
+    delay_name = first.delays.obs.name.replace(":", "")
     out = Path(args.out or os.path.join("runs", f"compare-{first.env}-{delay_name}-{first.total_steps}"))
     out.mkdir(parents=True, exist_ok=True)
     command = "python -m experiments.compare " + " ".join(shlex.quote(a) for a in (
@@ -233,9 +233,9 @@ def main(argv=None) -> int:
     from dadac_jax import checkpoint
     from dadac_jax.run_log import read_rows
 
-    title = f"{first.env}, obs delay {delays.resolve(first.obs_delay).name}"
+    title = f"{first.env}, obs delay {first.delays.obs.name}"
     if first.action_delay is not None:
-        title += f", action delay {delays.resolve(first.action_delay).name}"
+        title += f", action delay {first.delays.action.name}"
     title += f": {first.seeds} seeds, {first.total_steps} steps"
     for label, dirname, *_, config in runs:  # before anything trains
         problem = _saved_run_mismatch(out / dirname, config)

@@ -239,7 +239,7 @@ def main(argv=None) -> int:
                          + ("an HTML 3-D viewer (.html)" if want == "html"
                             else "a trajectory plot (.png): it has no 3-D model"))
     episodes = args.episodes or config.eval_episodes
-    trained = (delays.resolve(config.obs_delay).name, delays.resolve(config.action_delay).name)
+    trained = (config.delays.obs.name, config.delays.action.name)
     under = (delays.resolve(obs_spec).name, delays.resolve(action_spec).name)
 
     env = policy.make_env(config, run.learner, obs_delay=obs_spec, action_delay=action_spec)

@@ -160,7 +160,7 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--env", default="humanoid", choices=envs.names(), type=_lower,
                    help="environment (experiments.run --list gives their sizes)")
-    default_delay = delays.resolve(presets.make("paper").obs_delay).name
+    default_delay = presets.make("paper").delays.obs.name
     p.add_argument("--delay", default=None,
                    help=f"observation delay (shorthand for --obs-delay): {', '.join(delays.names())} "
                         f"(experiments.run --list gives their means) [default: {default_delay}]")
@@ -301,11 +301,9 @@ def _note_replay_capacity(saved: dict, config) -> None:
 
 
 def default_out(config) -> str:
-    from dadac_jax import delays
-
-    tag = delays.resolve(config.obs_delay).name.replace(":", "")
+    tag = config.delays.obs.name.replace(":", "")
     if config.action_delay is not None:
-        tag += "-act" + delays.resolve(config.action_delay).name.replace(":", "")
+        tag += "-act" + config.delays.action.name.replace(":", "")
     return os.path.join("runs", f"{config.env}-{config.learner.algo}-{tag}")
 
 
@@ -332,7 +330,6 @@ def phase_rates(config, rows) -> dict:
 
 
 def summary_table(config, rows, wall: float) -> str:
-    from dadac_jax import delays
     from dadac_jax.run_log import format_mean_std
 
     evals = [r for r in rows if r["kind"] == "eval"]
@@ -349,8 +346,8 @@ def summary_table(config, rows, wall: float) -> str:
     fin = format_mean_std(final["return_mean"], final["return_std"], config.seeds) if final else "-"
     bst = f"{best['return_mean']:.1f} @ {best['step']}" if best else "-"
     rate = lambda r, i: f"{r[i]:.0f}" if r else "-"  # noqa: E731
-    lines.append(f"| {config.learner.algo} | {config.env} | {delays.resolve(config.obs_delay).name} | "
-                 f"{delays.resolve(config.action_delay).name} | {config.total_steps} | {config.seeds} | "
+    lines.append(f"| {config.learner.algo} | {config.env} | {config.delays.obs.name} | "
+                 f"{config.delays.action.name} | {config.total_steps} | {config.seeds} | "
                  f"{fin} | {bst} | {rate(learning, 0)} | {rate(learning, 1)} | {rate(warmup, 0)} | "
                  f"{wall:.0f} s |")
     return "\n".join(lines)

@@ -1,0 +1,486 @@
+"""Configuration: what to train, with which learner, and how runs relate.
+
+* :class:`LearnerConfig` (the learner: algorithm, networks, hyperparameters)
+  and :class:`TrainConfig` (env, delays, budget, schedules, seeds; it holds a
+  ``LearnerConfig``). Both are frozen dataclasses, validated when made;
+  shape fields are static, the traced hyperparameters are derived from the
+  fields named by :class:`Hyperparams`.
+* The named configurations (``paper``, ``official``, ``fast``): :data:`PRESETS`,
+  :func:`make`.
+* How saved configs relate to this version: ``TrainConfig.to_dict`` /
+  :func:`config_from_dict` (a run's ``config.json``), :data:`ADDED_FIELDS`
+  (what a config saved before a field existed means), :data:`RESUMABLE_FIELDS`
+  and :func:`config_differences` (which fields a resumed run may change).
+
+Presets:
+
+* ``paper``: the paper's hyperparameter table (1 update per env step for
+  1e6 env steps, uniform-random warm-up, alpha0 = 0.2, ...).
+* ``official``: the choices of the authors' PyTorch code that made the
+  paper's curves, where the text leaves them open: 20 envs stepped together
+  and one update per iteration (1 update per 20 env steps) for 1e6 updates,
+  the ``one`` discount, alpha0 = e, actor log-std <= 0.5, a Polyak-averaged
+  target policy, the exact GELU, warm-up under the initial policy,
+  evaluation every 2,500 iterations (50,000 env steps) over 10 episodes.
+  The critic stays this project's (DSAC-T's twin Gaussian critic and loss);
+  the authors' single critic with a fixed TD bound is not implemented.
+* ``fast``: small nets and budget, for the cheap env and quick checks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+from typing import Any, NamedTuple, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dadac_jax import algorithms
+from dadac_jax import delays as delays_lib
+from dadac_jax import targets
+from dadac_jax.networks import dense_dot_general, get_activation
+from dadac_jax.validation import check_int, check_number
+
+__all__ = [
+    "LearnerConfig", "Hyperparams", "TrainConfig", "Delays", "WARMUP_ACTIONS", "INT32_MAX",
+    "PRESETS", "make", "algos", "config_from_dict",
+    "ADDED_FIELDS", "RESUMABLE_FIELDS", "config_differences",
+]
+
+
+#: The largest value the trainer's int32 step and update counters hold.
+INT32_MAX = 2**31 - 1
+#: ``TrainConfig.warmup_actions`` values: uniform random actions, or the initial policy.
+WARMUP_ACTIONS = ("uniform", "policy")
+
+
+class Hyperparams(NamedTuple):
+    """Traced hyperparameters (float32 scalars in ``LearnerState.hparams``):
+    each is the :class:`LearnerConfig` field of its name
+    (:meth:`LearnerConfig.hyperparams`)."""
+
+    critic_lr: jax.Array
+    actor_lr: jax.Array
+    alpha_lr: jax.Array
+    gamma: jax.Array
+    tau: jax.Array
+    tau_b: jax.Array
+    target_entropy: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig:
+    """Learner configuration (defaults: the paper's hyperparameter table).
+
+    Static (fix shapes and code paths): ``algo``, ``hidden_sizes``,
+    ``activation`` (``"gelu"``: tanh approximation; ``"gelu_exact"``: the
+    authors' code's), ``batch_size`` (for the caller's sampler; the update
+    accepts any batch size), ``policy_delay``, ``discount_mode``,
+    ``dsac_eps``, ``clip_scale``, ``min_std``, ``adam_eps``, ``bpql_delay``
+    (BPQL's assumed constant delay; None: the rounded mean of the total
+    delay), ``log_std_min`` / ``log_std_max`` (the actor's log-std clip;
+    the authors' code clips to ``[-20, 0.5]``), ``target_policy`` and
+    ``target_policy_tau``:
+
+    * ``target_policy=False`` (default): the next actions of the target,
+      ``a'_k ~ pi(.|s'_k)``, come from the online actor (SAC, DSAC-T's
+      paper);
+    * ``target_policy=True``: from a Polyak-averaged copy of the actor
+      (``LearnerState.target_actor``, as the authors' code and the DSAC-T
+      code do), updated with the target critic after each actor step:
+      ``phi' <- (1 - tau_pi) phi' + tau_pi phi`` with ``tau_pi =
+      target_policy_tau`` (None: ``tau``).
+
+    Traced (copied into ``LearnerState.hparams`` by ``init``): ``critic_lr``,
+    ``actor_lr``, ``alpha_lr``, ``gamma``, ``tau``, ``tau_b``,
+    ``target_entropy`` (None: ``-action_size``). ``init_alpha`` sets the
+    initial temperature (the authors' code: ``e``, log alpha = 1).
+    """
+
+    algo: str = "dadac"
+    hidden_sizes: Tuple[int, ...] = (256, 256, 256)
+    activation: str = "gelu"
+    critic_lr: float = 1e-4
+    actor_lr: float = 1e-4
+    alpha_lr: float = 3e-4
+    init_alpha: float = 0.2
+    target_entropy: Optional[float] = None
+    gamma: float = 0.99
+    tau: float = 0.005
+    tau_b: float = 0.005
+    batch_size: int = 256
+    policy_delay: int = 2
+    discount_mode: str = targets.DEFAULT_DISCOUNT_MODE
+    dsac_eps: float = 0.1
+    clip_scale: float = 3.0
+    min_std: float = 1e-3
+    adam_eps: float = 1e-8
+    bpql_delay: Optional[int] = None
+    matmul_dtype: str = "float32"
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    target_policy: bool = False
+    target_policy_tau: Optional[float] = None
+
+    def __post_init__(self):
+        algorithms.get(self.algo)  # a ValueError naming the valid ones
+        try:
+            hidden = tuple(self.hidden_sizes)
+        except TypeError as e:
+            raise ValueError(f"hidden_sizes must be a sequence of positive integers, "
+                             f"got {self.hidden_sizes!r}") from e
+        try:
+            if not hidden:
+                raise ValueError("empty")
+            hidden = tuple(check_int("a layer size", h) for h in hidden)
+        except ValueError:
+            raise ValueError(f"hidden_sizes must be a non-empty sequence of positive integers, "
+                             f"got {self.hidden_sizes!r}") from None
+        object.__setattr__(self, "hidden_sizes", hidden)
+        get_activation(self.activation)
+        for name in ("critic_lr", "actor_lr", "alpha_lr", "init_alpha", "dsac_eps",
+                     "clip_scale", "min_std", "adam_eps"):
+            check_number(name, getattr(self, name), low=0.0)
+        for name in ("gamma", "tau", "tau_b"):
+            check_number(name, getattr(self, name), low=0.0, high=1.0)
+        check_number("target_entropy", self.target_entropy, allow_none=True)
+        for name in ("batch_size", "policy_delay"):
+            check_int(name, getattr(self, name))
+        targets.check_discount_mode(self.discount_mode)
+        dense_dot_general(self.matmul_dtype)  # validates
+        for name in ("log_std_min", "log_std_max"):
+            check_number(name, getattr(self, name))
+        if not self.log_std_min < self.log_std_max:
+            raise ValueError(f"log_std_min ({self.log_std_min!r}) must be below log_std_max "
+                             f"({self.log_std_max!r})")
+        if not isinstance(self.target_policy, (bool, np.bool_)):
+            raise ValueError(f"target_policy must be True or False, got {self.target_policy!r}")
+        check_number("target_policy_tau", self.target_policy_tau, low=0.0, high=1.0,
+                     allow_none=True)
+        if self.target_policy_tau is not None and not self.target_policy:
+            raise ValueError(f"target_policy_tau={self.target_policy_tau!r} is given but "
+                             "target_policy is False")
+        check_int("bpql_delay", self.bpql_delay, minimum=0, allow_none=True)
+
+    def action_history(self, delay: delays_lib.DelayLike) -> int:
+        """How many past actions the actor's input holds for the total ``delay``
+        (``K`` for state_aug_mlp, BPQL's ``d``, else 0): the env's ``action_history``."""
+        delay = delays_lib.resolve(delay)
+        return self.algorithm.history(delay.max_delay, delay.mean, self.bpql_delay)
+
+    @property
+    def algorithm(self) -> algorithms.Algorithm:
+        """The row of :mod:`dadac_jax.algorithms` for ``algo``."""
+        return algorithms.ALGORITHMS[self.algo]
+
+    @property
+    def distributional(self) -> bool:
+        """Gaussian twin critic with the DSAC-T loss (dadac, dsac)."""
+        return self.algorithm.distributional
+
+    @property
+    def value_correction(self) -> bool:
+        """Targets mix offsets with the total-delay PMF (dadac, sac_vc)."""
+        return self.algorithm.value_correction
+
+    def hyperparams(self, action_size: int) -> Hyperparams:
+        """The traced hyperparameters, as float32 scalars: the fields named
+        by :class:`Hyperparams` (``target_entropy`` None: ``-action_size``)."""
+        values = {name: getattr(self, name) for name in Hyperparams._fields}
+        if values["target_entropy"] is None:
+            values["target_entropy"] = -float(action_size)
+        return Hyperparams(**{k: jnp.asarray(v, jnp.float32) for k, v in values.items()})
+
+
+class Delays(NamedTuple):
+    """A config's delay distributions."""
+
+    obs: delays_lib.DelayDistribution
+    action: delays_lib.DelayDistribution
+    total: delays_lib.DelayDistribution  # convolve(obs, action): the learner's target PMF
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """What to train and for how long. Shapes and counts are static.
+
+    Attributes:
+      env: a registered env name (``envs.names()``).
+      obs_delay / action_delay: a delay name (``"gamma"``, ``"fixed:3"``), a
+        PMF tuple or None (no delay).
+      episode_length: None = the env's default time limit.
+      num_envs: environments stepped together (one vector step).
+      total_steps: env steps per seed (summed over the num_envs envs).
+      utd: gradient updates per env step (1.0 in the paper).
+      warmup_steps: env steps before learning, with ``warmup_actions``.
+      warmup_actions: ``"uniform"`` (actions uniform in [-1, 1]) or
+        ``"policy"`` (the initial policy acts, sampled; the authors' code).
+      replay_size: replay capacity in transitions per seed (capped at
+        total_steps); split evenly over the envs.
+      replay_capacity: replay slots per env, when fixed (a resumed run keeps
+        its saved replay's); None: ``min(replay_size, total_steps) / num_envs``.
+      chunk_steps: env steps per compiled chunk (host touched in between).
+      eval_every / eval_episodes: deterministic evaluation on the delayed env
+        every ``eval_every`` env steps and at the end (0 = never).
+      checkpoint_every: env steps between checkpoints (0 = only at the end).
+      seeds / seed: seeds ``seed .. seed + seeds - 1``, vmapped together.
+      learner: the learner's config (algorithm, nets, hyperparameters).
+      env_kwargs: extra keyword arguments for ``envs.make`` as (key, value) pairs.
+    """
+
+    env: str = "humanoid"
+    obs_delay: Any = "double_gaussian"
+    action_delay: Any = None
+    episode_length: Optional[int] = None
+    num_envs: int = 1
+    total_steps: int = 1_000_000
+    utd: float = 1.0
+    warmup_steps: int = 10_000
+    warmup_actions: str = "uniform"
+    replay_size: int = 1_000_000
+    replay_capacity: Optional[int] = None
+    chunk_steps: int = 1_000
+    eval_every: int = 10_000
+    eval_episodes: int = 10
+    checkpoint_every: int = 50_000
+    seeds: int = 1
+    seed: int = 0
+    learner: LearnerConfig = dataclasses.field(default_factory=LearnerConfig)
+    env_kwargs: tuple = ()
+
+    def __post_init__(self):
+        import envs as envs_lib  # the registry's names (the env itself is built by make_env)
+
+        if not isinstance(self.env, str) or self.env not in envs_lib.names():
+            raise ValueError(f"unknown env {self.env!r}; valid: {', '.join(envs_lib.names())}")
+        for name in ("obs_delay", "action_delay"):
+            value = getattr(self, name)
+            if isinstance(value, list):
+                object.__setattr__(self, name, tuple(value))
+            delays_lib.resolve(getattr(self, name))  # raises on a bad name or PMF
+        for name in ("num_envs", "total_steps", "replay_size", "chunk_steps", "seeds",
+                     "eval_episodes"):
+            check_int(name, getattr(self, name))
+        for name in ("warmup_steps", "eval_every", "checkpoint_every", "seed"):
+            check_int(name, getattr(self, name), minimum=0)
+        for name in ("replay_capacity", "episode_length"):
+            check_int(name, getattr(self, name), allow_none=True)
+        check_number("utd", self.utd, low=0.0)
+        self.iteration  # validates the utd / num_envs combination
+        self._check_counters()
+        try:
+            self.total_delay()
+        except ValueError as e:
+            raise ValueError(f"total delay (obs_delay + action_delay): {e}") from None
+        if self.warmup_actions not in WARMUP_ACTIONS:
+            raise ValueError(f"unknown warmup_actions {self.warmup_actions!r}; valid: "
+                             f"{', '.join(WARMUP_ACTIONS)}")
+        if self.replay_per_env < 2:
+            raise ValueError(f"replay_size {self.replay_size} leaves under 2 transitions per env "
+                             f"with num_envs={self.num_envs}")
+
+    def _check_counters(self) -> None:
+        """Every count must fit the int32 counters the compiled program keeps
+        (env steps and updates, which overshoot ``total_steps`` by up to one
+        chunk) and the seeds the uint32 PRNG seed range."""
+        limit = INT32_MAX
+        last_step = self.total_steps + self.steps_per_chunk
+        if last_step > limit:
+            raise ValueError(f"total_steps {self.total_steps} (+ a chunk of {self.steps_per_chunk}) "
+                             f"does not fit the int32 step counter: at most {limit - self.steps_per_chunk}")
+        if self.utd * last_step > limit:
+            raise ValueError(f"total_steps {self.total_steps} x utd {self.utd:g} updates do not fit "
+                             f"the int32 update counter (at most {limit})")
+        for name in ("warmup_steps", "eval_every", "checkpoint_every", "chunk_steps",
+                     "episode_length", "replay_size", "replay_capacity"):
+            value = getattr(self, name)
+            if value is not None and value > limit:
+                raise ValueError(f"{name} {value} does not fit the int32 step counters (at most {limit})")
+        if self.seed + self.seeds - 1 > 2**32 - 1:
+            raise ValueError(f"seed {self.seed} (+ {self.seeds} seeds) is outside the PRNG seed "
+                             f"range 0..{2**32 - 1}")
+
+    # -- derived, static ---------------------------------------------------
+    @property
+    def iteration(self) -> tuple[int, int]:
+        """(env_repeats, updates_per_iter): vector steps and updates per iteration."""
+        per_vstep = self.utd * self.num_envs
+        if per_vstep >= 1:
+            g = round(per_vstep)
+            if abs(g - per_vstep) > 1e-9:
+                raise ValueError(f"utd * num_envs = {per_vstep:g} updates per vector step must be a "
+                                 "whole number (or its reciprocal a whole number)")
+            return 1, int(g)
+        m = round(1.0 / per_vstep)
+        if abs(m - 1.0 / per_vstep) > 1e-6:
+            raise ValueError(f"1 / (utd * num_envs) = {1.0 / per_vstep:g} vector steps per update must "
+                             "be a whole number")
+        return int(m), 1
+
+    @property
+    def steps_per_iter(self) -> int:
+        return self.iteration[0] * self.num_envs
+
+    @property
+    def iters_per_chunk(self) -> int:
+        return max(1, self.chunk_steps // self.steps_per_iter)
+
+    @property
+    def steps_per_chunk(self) -> int:
+        return self.iters_per_chunk * self.steps_per_iter
+
+    @property
+    def replay_per_env(self) -> int:
+        if self.replay_capacity is not None:
+            return int(self.replay_capacity)
+        return max(1, min(self.replay_size, self.total_steps) // self.num_envs)
+
+    def make_env(self):
+        """The delayed env of this config (``envs.make``, with the action
+        history the learner reads)."""
+        import envs as envs_lib
+
+        kwargs = dict(self.env_kwargs)
+        kwargs.setdefault("action_history", self.learner.action_history(self.total_delay()))
+        return envs_lib.make(self.env, obs_delay=self.obs_delay, action_delay=self.action_delay,
+                             episode_length=self.episode_length, **kwargs)
+
+    @functools.cached_property
+    def delays(self) -> "Delays":
+        """The observation, action and total delay distributions, resolved
+        once (the config's fields keep the names or PMFs given)."""
+        obs, action = delays_lib.resolve(self.obs_delay), delays_lib.resolve(self.action_delay)
+        return Delays(obs, action, delays_lib.convolve(obs, action))
+
+    def total_delay(self) -> delays_lib.DelayDistribution:
+        """``convolve(obs delay, action delay)``: the learner's target PMF."""
+        return self.delays.total
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["learner"] = dataclasses.asdict(self.learner)
+        d["obs_delay"], d["action_delay"] = self.delays.obs.to_dict(), self.delays.action.to_dict()
+        d["env_kwargs"] = {k: v for k, v in self.env_kwargs}
+        del d["replay_capacity"]  # the derived size below says it, pinned or not
+        d["replay_capacity_per_env"] = self.replay_per_env  # a resumed run must match it
+        return d
+
+
+def _paper(env: str, algo: str) -> TrainConfig:
+    return TrainConfig(env=env, learner=LearnerConfig(algo=algo))
+
+
+def _official(env: str, algo: str) -> TrainConfig:
+    learner = LearnerConfig(algo=algo, discount_mode="one", init_alpha=math.e, log_std_max=0.5,
+                            target_policy=True, activation="gelu_exact")
+    return TrainConfig(env=env, learner=learner, num_envs=20, utd=1 / 20,
+                       total_steps=20_000_000, warmup_steps=10_000, warmup_actions="policy",
+                       replay_size=1_000_000, chunk_steps=2_000, eval_every=50_000,
+                       eval_episodes=10, checkpoint_every=1_000_000)
+
+
+def _fast(env: str, algo: str) -> TrainConfig:
+    learner = LearnerConfig(algo=algo, hidden_sizes=(64, 64), batch_size=64,
+                            critic_lr=1e-3, actor_lr=1e-3, alpha_lr=1e-3)
+    return TrainConfig(env=env, learner=learner, total_steps=20_000, warmup_steps=1_000,
+                       replay_size=100_000, num_envs=1, chunk_steps=250, eval_every=2_000,
+                       eval_episodes=5, checkpoint_every=5_000)
+
+
+PRESETS = {"paper": _paper, "official": _official, "fast": _fast}
+
+
+def algos() -> tuple[str, ...]:
+    return tuple(algorithms.ALGOS)
+
+
+def make(preset: str, env: str = "humanoid", algo: str = "dadac") -> TrainConfig:
+    """The config of ``preset`` for ``env`` and ``algo``."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(sorted(PRESETS))}")
+    if algo not in algorithms.ALGOS:
+        raise ValueError(f"unknown algo {algo!r}; valid: {', '.join(algorithms.ALGOS)}")
+    return PRESETS[preset](env, algo)
+
+
+def _delay_spec(d):
+    """Back from ``DelayDistribution.to_dict()``: the name when it resolves
+    to the same PMF, else the PMF itself."""
+    if d is None or isinstance(d, str):
+        return d
+    dist = delays_lib.DelayDistribution.from_dict(d)
+    try:
+        named = delays_lib.get(d.get("name", ""))
+        if named == dist:
+            return d["name"]
+    except (ValueError, TypeError):
+        pass
+    return tuple(float(x) for x in d["pmf"])
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    """Inverse of ``TrainConfig.to_dict`` (reads a run's config.json)."""
+    d = dict(d)
+    learner = dict(d.pop("learner"))
+    for key, old in ADDED_FIELDS.items():  # what a config saved without the field means
+        part, _, name = key.rpartition(".")
+        (learner if part == "learner" else d).setdefault(name, old)
+    for k, v in list(learner.items()):
+        if isinstance(v, list):
+            learner[k] = tuple(v)
+    capacity = d.pop("replay_capacity_per_env", None)
+    if capacity is not None:  # the replay of a saved run cannot be resized: pin it
+        d["replay_capacity"] = int(capacity)
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = set(d) - fields
+    if unknown:
+        raise ValueError(f"config has unknown fields {sorted(unknown)}")
+    d["obs_delay"] = _delay_spec(d.get("obs_delay"))
+    d["action_delay"] = _delay_spec(d.get("action_delay"))
+    d["env_kwargs"] = tuple(sorted((d.get("env_kwargs") or {}).items()))
+    return TrainConfig(learner=LearnerConfig(**learner), **d)
+
+
+#: Config fields a resumed run may change: budgets and host-side schedules.
+#: (``replay_size`` and ``replay_capacity`` are compared through the derived
+#: ``replay_capacity_per_env``, the size the saved replay actually has.)
+RESUMABLE_FIELDS = frozenset({"total_steps", "eval_every", "eval_episodes", "checkpoint_every",
+                              "chunk_steps", "replay_size", "replay_capacity"})
+
+#: Config fields added after checkpoints were first written, or whose default
+#: changed since, with the value a config without the field means: the
+#: behaviour the run was trained with (an older run resumes unchanged).
+ADDED_FIELDS = {"learner.matmul_dtype": "float32", "learner.log_std_min": -20.0,
+                "learner.log_std_max": 2.0, "learner.target_policy": False,
+                "learner.target_policy_tau": None, "warmup_actions": "uniform",
+                "learner.discount_mode": "offset"}
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and k not in ("obs_delay", "action_delay"):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def config_differences(saved: dict, current: dict) -> list[tuple[str, Any, Any]]:
+    """``(field, saved value, current value)`` for each field (dotted, e.g.
+    ``learner.discount_mode``) in which a run of ``current`` cannot continue
+    one of ``saved``: every field but :data:`RESUMABLE_FIELDS`, a field
+    missing from either read as its :data:`ADDED_FIELDS` value."""
+    normal = lambda d: json.loads(json.dumps(d, default=str))  # noqa: E731  (tuples -> lists)
+    a, b = _flatten(normal(saved)), _flatten(normal(current))
+    a, b = {**ADDED_FIELDS, **a}, {**ADDED_FIELDS, **b}
+    return [(key, a.get(key, "<missing>"), b.get(key, "<missing>"))
+            for key in sorted(set(a) | set(b))
+            if key.split(".")[0] not in RESUMABLE_FIELDS
+            and a.get(key, "<missing>") != b.get(key, "<missing>")]
+
+
