@@ -9,9 +9,13 @@ an interrupt by SIGINT / SIGTERM.
 
 from __future__ import annotations
 
-from typing import Optional
+import re
+from typing import Callable, Optional
 
 __all__ = [
+    "option",
+    "render",
+    "api_name",
     "ConfigError",
     "MemoryLimitError",
     "RunDirectoryError",
@@ -21,7 +25,38 @@ __all__ = [
 ]
 
 
-class ConfigError(ValueError):
+_OPTION = re.compile(r"<<([A-Za-z_.]+)\|([^|>]*)\|([^|>]*)>>")
+
+
+def option(name: str, api_value: str = "", cli_value: str = "") -> str:
+    """A placeholder, in an error message, for the option that fixes it:
+    ``name`` is a config field or a :func:`~dadac_jax.train.train` argument
+    (``total_steps``, ``resume``). The library renders it as ``name`` or
+    ``name=api_value`` (:func:`api_name`); a command line renders it as its
+    own flag, followed by ``cli_value`` (``--resume DIR``). So the library's
+    messages never name a flag, and the command line's name no field."""
+    return f"<<{name}|{api_value}|{cli_value}>>"
+
+
+def api_name(name: str, api_value: str, cli_value: str) -> str:
+    """How the library names an option: ``name`` or ``name=value``."""
+    return f"{name}={api_value}" if api_value else name
+
+
+def render(message: str, name_of: Callable[[str, str, str], str] = api_name) -> str:
+    """``message`` with each :func:`option` placeholder named by ``name_of``."""
+    return _OPTION.sub(lambda m: name_of(m.group(1), m.group(2), m.group(3)), message)
+
+
+class _Rendered:
+    """An error whose message may hold :func:`option` placeholders: ``str()``
+    names them as the library does; ``render(e.args[0], ...)`` otherwise."""
+
+    def __str__(self) -> str:
+        return render(super().__str__())
+
+
+class ConfigError(_Rendered, ValueError):
     """A config, flag or run directory that cannot work, found before compiling."""
 
 
@@ -38,7 +73,7 @@ class CheckpointError(ConfigError):
     """No intact checkpoint to resume from (the message lists what is wrong with each)."""
 
 
-class TrainingInterrupted(KeyboardInterrupt):
+class TrainingInterrupted(_Rendered, KeyboardInterrupt):
     """SIGINT or SIGTERM stopped training after saving the last completed chunk.
 
     Attributes: ``signum``, ``step`` (the step saved, or None when no run

@@ -79,7 +79,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dadac_jax import algorithms, baselines
+from dadac_jax import algorithms, baselines, env_info
 from dadac_jax import delays as delays_lib
 from dadac_jax import losses
 from dadac_jax import targets
@@ -265,12 +265,13 @@ def _zero_where_not(keep: jax.Array, x: jax.Array) -> jax.Array:
 
 
 def _extras_at(extras: Mapping[str, jax.Array], position, nxt: bool) -> dict:
-    """Extras of one window position; for ``next_obs``, ``next_<name>`` as ``<name>``."""
+    """Extras of one window position (every position when None), as the
+    actor's input reads them at the state (``nxt=False``) or at the next
+    observation (each field replaced by its next value,
+    :func:`dadac_jax.env_info.at_next`)."""
     take = (lambda v: v) if position is None else (lambda v: v[:, position])
-    out = {k: take(v) for k, v in extras.items() if not k.startswith("next_")}
-    if nxt:
-        out.update({k[len("next_"):]: take(v) for k, v in extras.items() if k.startswith("next_")})
-    return out
+    chosen = env_info.at_next(extras) if nxt else env_info.at_state(extras)
+    return {k: take(v) for k, v in chosen.items()}
 
 
 # --------------------------------------------------------------------------
@@ -544,8 +545,9 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
     policy_input = default_input if policy_input is None else policy_input
     replay_fields = tuple(dict.fromkeys(replay_fields))
     for f in replay_fields:
-        if not isinstance(f, str) or not f:
-            raise ValueError(f"replay_fields must be non-empty strings, got {f!r}")
+        if not isinstance(f, str) or f not in env_info.BY_NAME:
+            raise ValueError(f"replay_fields: {f!r} is not a delayed-env info field; valid: "
+                             f"{', '.join(env_info.BY_NAME)}")
 
     pmf_np = (np.asarray(delay.pmf, np.float32) if config.value_correction
               else np.ones((1,), np.float32))

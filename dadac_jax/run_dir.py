@@ -22,7 +22,7 @@ import os
 import shutil
 from pathlib import Path
 
-from dadac_jax.errors import RunDirectoryError
+from dadac_jax.errors import RunDirectoryError, option
 
 __all__ = ["RunDir", "open_run_dir", "RUN_FILES", "holds_run"]
 
@@ -81,7 +81,7 @@ def _lock(path: Path) -> int:
         os.close(fd)
         raise RunDirectoryError(f"run directory {str(path)!r} is in use by process {holder} "
                                 "(another training run is writing to it); wait for it to end "
-                                "or choose another --out") from None
+                                f"or choose another {option('out')}") from None
     return fd
 
 
@@ -95,12 +95,13 @@ def open_run_dir(path: str | os.PathLike, resume: bool = False,
     """Creates and locks ``path`` for one run.
 
     A fresh run (``resume=False``) into a directory that holds a run is
-    refused, naming ``--resume`` and ``--overwrite``, unless ``overwrite``
+    refused, naming ``resume`` and ``overwrite``, unless ``overwrite``
     (the old run's files are removed once the lock is held). Raises
     :class:`~dadac_jax.errors.RunDirectoryError`.
     """
     if resume and overwrite:
-        raise RunDirectoryError("--resume continues the run in the directory and --overwrite "
+        raise RunDirectoryError(f"{option('resume')} continues the run in the directory and "
+                                f"{option('overwrite')} "
                                 "deletes it: give one of them")
     p = Path(path)
     _check_path(p)
@@ -117,8 +118,9 @@ def open_run_dir(path: str | os.PathLike, resume: bool = False,
             if not overwrite:
                 raise RunDirectoryError(
                     f"run directory {str(p)!r} already holds a run ({', '.join(present)}); "
-                    f"continue it with --resume {p}, start it again with --overwrite (deletes "
-                    "the old run), or choose another --out")
+                    f"continue it with {option('resume', 'True', str(p))}, start it again with "
+                    f"{option('overwrite', 'True')} (deletes the old run), or choose another "
+                    f"{option('out')}")
             for name in RUN_FILES:
                 target = p / name
                 if target.is_dir():

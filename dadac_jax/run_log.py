@@ -30,7 +30,7 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["RunLog", "plot_curves", "format_mean_std", "read_rows"]
+__all__ = ["RunLog", "plot_curves", "read_rows"]
 
 
 def _clean(v):
@@ -39,14 +39,6 @@ def _clean(v):
     if isinstance(v, float) and not math.isfinite(v):
         return None
     return v
-
-
-def format_mean_std(mean: float, std: float, count: int, digits: int = 1) -> str:
-    """``"m ± s"`` over ``count`` values, or ``"m"`` for one value (a spread
-    of one value is not a measurement)."""
-    if count == 1:
-        return f"{mean:.{digits}f}"
-    return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
 def read_rows(out: str | os.PathLike, up_to_step: Optional[int] = None) -> list[dict]:

@@ -100,6 +100,7 @@ from flax import struct
 from jax import lax
 
 from dadac_jax import delays as delays_lib
+from dadac_jax import env_info
 from dadac_jax.validation import check_int
 
 __all__ = ["DelayWrapper", "DelayState", "DelayQueues", "canonicalize", "SIM_RESET_MODES",
@@ -147,8 +148,8 @@ def canonicalize(tree):
 #: ``info`` keys describing the step just taken (not the state after it): a
 #: transition reads these, and every ``next_*`` key, from the state *after*
 #: the step, and the other keys from the state it acted in.
-STEP_INFO_KEYS = ("env_reward", "env_terminated", "env_truncated", "env_stepped", "terminated",
-                  "truncated", "obs_delay_sample", "action_delay_sample")
+#: The ``info`` keys that describe the step just taken (:mod:`dadac_jax.env_info`).
+STEP_INFO_KEYS = env_info.STEP_FIELDS
 
 
 @struct.dataclass

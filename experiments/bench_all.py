@@ -23,17 +23,15 @@ a comparison whose numbers are missing shows n/a.
 from __future__ import annotations
 
 import argparse
-import datetime
 import importlib
 import json
-import os
-import platform
 import shlex
 import sys
 import time
 import traceback
-from importlib import metadata
 from pathlib import Path
+
+from dadac_jax.machine import machine_info
 
 SECTIONS = ("env", "learner", "train", "peers", "gpu")
 
@@ -70,46 +68,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # ------------------------------------------------------------------ machine
-def machine_info() -> dict:
-    info: dict = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                  "python": platform.python_version(), "platform": platform.platform(),
-                  "cpu_count": os.cpu_count()}
-    try:
-        info["cores_available"] = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        info["cores_available"] = os.cpu_count()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    info["cpu_model"] = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemTotal:"):
-                    info["memory_gib"] = round(int(line.split()[1]) / 2**20, 1)
-                    break
-    except OSError:
-        pass
-    try:
-        info["load_average"] = list(os.getloadavg())
-    except OSError:
-        pass
-    import jax
-    info["jax"] = jax.__version__
-    info["jax_devices"] = [str(d) for d in jax.devices()]
-    info["jax_platform"] = jax.devices()[0].platform
-    for pkg in ("jaxlib", "brax", "mujoco", "mujoco-mjx", "gymnasium", "torch", "stable-baselines3"):
-        try:
-            info[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            info[pkg] = None
-    return info
-
-
 def has_gpu() -> bool:
     import jax
     return any(d.platform in ("gpu", "cuda", "rocm") for d in jax.devices())

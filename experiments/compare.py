@@ -45,14 +45,12 @@ import argparse
 import csv
 import json
 import os
-import platform
 import re
 import shlex
 import sys
 from pathlib import Path
 
-import numpy as np
-
+from dadac_jax.results import curve, summarize
 from experiments import run as run_cli
 
 
@@ -128,34 +126,10 @@ def _saved_run_mismatch(run_dir: Path, config) -> str | None:
         + "give another --out, or delete that directory to train it again")
 
 
-def curve(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
-    """``(steps [T], returns [T, seeds])`` of a run's evaluation rows (last row per step wins)."""
-    by_step = {r["step"]: r["returns"] for r in rows if r["kind"] == "eval"}
-    steps = np.asarray(sorted(by_step), float)
-    return steps, np.asarray([by_step[s] for s in sorted(by_step)], float).reshape(len(steps), -1)
-
-
-def summarize(steps: np.ndarray, returns: np.ndarray) -> dict:
-    """Final return and normalised area under the curve, per seed then mean/std."""
-    final = returns[-1]
-    if len(steps) > 1:
-        auc = np.trapezoid(returns, steps, axis=0) / (steps[-1] - steps[0])
-    else:
-        auc = returns[0]
-    return {"final_mean": float(final.mean()), "final_std": float(final.std()),
-            "auc_mean": float(auc.mean()), "auc_std": float(auc.std())}
-
-
-def _machine() -> str:
-    from experiments.bench_all import machine_info
-
-    m = machine_info()
-    return (f"{m.get('cpu_model', platform.processor())}, {m.get('cores_available')} cores, "
-            f"{m.get('memory_gib')} GiB, JAX {m.get('jax')} on {', '.join(m.get('jax_devices', []))}")
-
-
 def write_results(out: Path, results: list[dict], curves: dict, title: str, command: str) -> None:
-    from dadac_jax.run_log import format_mean_std, plot_curves
+    from dadac_jax import machine
+    from dadac_jax.results import format_mean_std
+    from dadac_jax.run_log import plot_curves
 
     fields = ["algo", "variant", "flags", "final_mean", "final_std", "auc_mean", "auc_std", "seeds", "steps",
               "wall_s"]
@@ -166,7 +140,7 @@ def write_results(out: Path, results: list[dict], curves: dict, title: str, comm
         for r in results:
             w.writerow({k: r[k] for k in fields})
     os.replace(tmp, out / "results.csv")
-    lines = [f"# {title}", "", f"Command: `{command}`", "", f"Machine: {_machine()}", "",
+    lines = [f"# {title}", "", f"Command: `{command}`", "", f"Machine: {machine.describe()}", "",
              f"| {'run' if any(r['variant'] for r in results) else 'algo'} | final return (mean ± std) "
              "| area under curve (mean ± std) | seeds | env steps | wall |",
              "|---|---|---|---|---|---|"]
@@ -214,8 +188,7 @@ def main(argv=None) -> int:
         for algo in algos:
             label = algo if variant is None else f"{algo} {variant}"
             try:
-                config = run_cli.config_from_args(
-                    argparse.Namespace(**{**vars(vargs), "algo": algo, "resume": None}), parser)
+                config = run_cli.config_from_args(vargs, parser, algo=algo)
             except (ValueError, TypeError) as e:
                 parser.error(f"{label}: {e}")
             runs.append((label, algo if variant is None else f"{algo}-{variant}", algo,

@@ -90,7 +90,7 @@ def _delay_arg(text, flag: str, parser):
 
 
 def _mean_std(x) -> str:
-    from dadac_jax.run_log import format_mean_std
+    from dadac_jax.results import format_mean_std
 
     x = np.asarray(x, float)
     return format_mean_std(x.mean(), x.std(), x.size)
@@ -224,7 +224,9 @@ def main(argv=None) -> int:
     try:
         run = policy.load_run(args.run_dir, step=args.step)
     except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
+        from experiments.run import cli_message
+
+        print(f"error: {cli_message(e)}", file=sys.stderr)
         return 2
     config = run.config
     seeds = _parse_seeds(args.seeds, config.seeds, parser)

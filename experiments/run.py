@@ -216,10 +216,15 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-every", type=int, default=None, help="env steps between checkpoints [50000]")
 
 
-def config_from_args(args, parser):
-    """The TrainConfig the flags describe (preset first, then explicit flags)."""
+def config_from_args(args, parser, algo=None):
+    """The TrainConfig the flags describe (preset first, then explicit flags);
+    ``algo`` overrides ``--algo`` (``experiments.compare`` runs each of its
+    ``--algos``). A parser without ``--resume`` makes fresh configs."""
     from dadac_jax import presets
 
+    algo = args.algo if algo is None else algo
+    resume = getattr(args, "resume", None)
+    args = argparse.Namespace(**{**vars(args), "algo": algo, "resume": resume})
     if args.resume:
         path = os.path.join(args.resume, "config.json")
         if not os.path.isfile(path):
@@ -307,30 +312,8 @@ def default_out(config) -> str:
     return os.path.join("runs", f"{config.env}-{config.learner.algo}-{tag}")
 
 
-def phase_rates(config, rows) -> dict:
-    """``{"warmup": (env steps/s, updates/s), "learning": ...}`` summed over
-    seeds, each phase from its own chunks (total work / total seconds; a
-    chunk that straddles the switch counts in neither); None for a phase
-    with no chunk."""
-    from dadac_jax.progress import phase
-
-    totals = {"warmup": [0.0, 0.0, 0.0], "learning": [0.0, 0.0, 0.0]}  # steps, updates, seconds
-    for r in rows:
-        if r["kind"] != "train" or not r.get("seconds"):
-            continue
-        which = r.get("phase") or phase(r["step"] - config.steps_per_chunk, r["step"],
-                                        config.warmup_steps)  # rows logged before "phase"
-        if which in totals:
-            t = totals[which]
-            t[0] += r["steps_per_s"] * r["seconds"]
-            t[1] += (r.get("updates_per_s") or 0.0) * r["seconds"]
-            t[2] += r["seconds"]
-    return {which: (steps / sec, updates / sec) if sec > 0 else None
-            for which, (steps, updates, sec) in totals.items()}
-
-
 def summary_table(config, rows, wall: float) -> str:
-    from dadac_jax.run_log import format_mean_std
+    from dadac_jax.results import format_mean_std, phase_rates
 
     evals = [r for r in rows if r["kind"] == "eval"]
     final = evals[-1] if evals else None
@@ -394,6 +377,27 @@ def main(argv=None) -> int:
     return 0
 
 
+#: The flag of each option the library's messages name (others: ``--<name>``).
+OPTION_FLAGS = {"total_steps": "--steps", "warmup_steps": "--warmup", "learner.batch_size":
+                "--batch-size", "learner.hidden_sizes": "--hidden"}
+
+
+def flag_name(name: str, api_value: str = "", cli_value: str = "") -> str:
+    """How the command line names an option of a library message (``--steps``,
+    ``--resume DIR``): see :func:`dadac_jax.errors.option`."""
+    flag = OPTION_FLAGS.get(name, "--" + name.rpartition(".")[2].replace("_", "-"))
+    return f"{flag} {cli_value}" if cli_value else flag
+
+
+def cli_message(error: BaseException) -> str:
+    """The message of a library error, with its options named as flags."""
+    from dadac_jax.errors import render
+
+    if not error.args or not isinstance(error.args[0], str):
+        return str(error)
+    return render(error.args[0], flag_name)
+
+
 def train_or_exit_code(config, what: str = "", after_interrupt: str = "", **train_kwargs):
     """Runs ``train()``; ``(rows, 0)``, or ``(None, exit code)`` with the error
     printed: 2 for a :class:`~dadac_jax.errors.ConfigError`, 3 for a
@@ -407,10 +411,10 @@ def train_or_exit_code(config, what: str = "", after_interrupt: str = "", **trai
         _, _, rows = train_lib.train(config.env, config, **train_kwargs)
         return rows, 0
     except (ConfigError, NonFiniteError) as e:
-        print(f"error: {what}{e}", file=sys.stderr)
+        print(f"error: {what}{cli_message(e)}", file=sys.stderr)
         return None, 2 if isinstance(e, ConfigError) else 3
     except TrainingInterrupted as e:
-        print(f"\n{e}{after_interrupt}", file=sys.stderr)
+        print(f"\n{cli_message(e)}{after_interrupt}", file=sys.stderr)
         return None, e.exit_code
     except KeyboardInterrupt:
         print(f"\ninterrupted before training started: nothing to save{after_interrupt}",

@@ -303,11 +303,11 @@ def test_help_says_what_exit_3_means():
     (["--steps", "10"], "sample window"),
 ])
 def test_limits_are_refused_before_compiling(args, message, capsys, tmp_path, monkeypatch):
-    from dadac_jax import train
+    from dadac_jax import compiling
 
     def no_tracing(*a, **k):
         raise AssertionError("reached the trainer's tracing")
-    monkeypatch.setattr(train, "_make_train", no_tracing)
+    monkeypatch.setattr(compiling, "_make_train", no_tracing)  # what compile_programs traces
     assert main(*FLAGS, *args, "--out", tmp_path / "run") == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err

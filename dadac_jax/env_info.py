@@ -1,0 +1,107 @@
+"""What a delayed env reports in ``state.info``: the contract, defined once.
+
+The delay transform (:class:`envs.delay.DelayWrapper`) writes these keys; the
+trainer stores the ones a learner asks for (``Learner.replay_fields``) as
+replay ``extras``; the learner and the baselines read them back. Each key is
+a :class:`Field` that says what it describes:
+
+* ``"state"``: the state the agent acts on (read from the state the action
+  was chosen in: ``obs_age``, ``true_obs``, ``action_history``, ...);
+* ``"step"``: the step just taken (read from the step's result, before any
+  automatic reset: the rewards and flags, the ``next_*`` values).
+
+A ``"step"`` field can be the *next* value of a ``"state"`` one
+(``next_true_obs`` of ``true_obs``): the learner hands it to the actor's
+input under the state field's name when it builds the input at the next
+observation (:func:`at_next`).
+
+This module imports nothing of the project: the env package and the learner
+both read it (imports run one way: ``dadac_jax``'s assembly modules import
+``envs``, which imports only this module, :mod:`dadac_jax.delays` and
+:mod:`dadac_jax.validation`).
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, NamedTuple, Optional
+
+__all__ = ["Field", "FIELDS", "BY_NAME", "STEP_FIELDS", "describes_step", "next_of", "at_state",
+           "at_next"]
+
+
+class Field(NamedTuple):
+    """One ``state.info`` key.
+
+    Attributes:
+      name: the key.
+      describes: ``"state"`` or ``"step"`` (module docstring).
+      next_of: for a ``"step"`` field that is the pre-reset next value of a
+        ``"state"`` field, that field's name.
+      optional: present only when the env is asked for it
+        (``action_history=H > 0``, ``record_delays=True``).
+      doc: what it holds.
+    """
+
+    name: str
+    describes: str
+    next_of: Optional[str] = None
+    optional: bool = False
+    doc: str = ""
+
+
+FIELDS = (
+    Field("obs_age", "state", doc="steps since the held observation was created"),
+    Field("action_age", "state", doc="steps since the applied action was sent"),
+    Field("true_obs", "state", doc="the simulator's current, undelayed observation"),
+    Field("action_history", "state", optional=True,
+          doc="the last H actions sent, oldest first [H, A]"),
+    Field("env_reward", "step", doc="the simulator's reward this step (0 while frozen)"),
+    Field("env_terminated", "step", doc="the simulator's own termination flag after the step"),
+    Field("env_truncated", "step", doc="the simulator's own time-limit flag after the step"),
+    Field("env_stepped", "step", doc="1 if physics advanced this step, 0 while frozen"),
+    Field("terminated", "step", doc="the termination flag of the delivered packet"),
+    Field("truncated", "step", doc="the time-limit flag of the delivered packet"),
+    Field("next_obs", "step", doc="the delivered observation before any auto-reset"),
+    Field("next_true_obs", "step", next_of="true_obs",
+          doc="the simulator's observation before any auto-reset"),
+    Field("next_action_history", "step", next_of="action_history", optional=True,
+          doc="the action history after this step's action, before any reset"),
+    Field("obs_delay_sample", "step", optional=True, doc="the observation delay drawn this step"),
+    Field("action_delay_sample", "step", optional=True, doc="the action delay drawn this step"),
+)
+
+#: ``name -> Field``.
+BY_NAME = {f.name: f for f in FIELDS}
+#: The fields that describe the step just taken.
+STEP_FIELDS = tuple(f.name for f in FIELDS if f.describes == "step")
+
+
+def _field(name: str) -> Field:
+    if name not in BY_NAME:
+        raise ValueError(f"{name!r} is not a delayed-env info field; valid: {', '.join(BY_NAME)}")
+    return BY_NAME[name]
+
+
+def describes_step(name: str) -> bool:
+    """Whether ``info[name]`` is read from the step's result (else from the
+    state acted on)."""
+    return _field(name).describes == "step"
+
+
+def next_of(name: str) -> Optional[str]:
+    """The state field whose next value ``name`` holds, or None."""
+    return _field(name).next_of
+
+
+def at_state(extras: Mapping) -> dict:
+    """The fields of ``extras`` that the actor's input at the state acted on
+    reads (every field that is not another's next value)."""
+    return {k: v for k, v in extras.items() if next_of(k) is None}
+
+
+def at_next(extras: Mapping) -> dict:
+    """What the actor's input at the next observation reads: the state
+    fields, each replaced by its next value where ``extras`` holds one."""
+    out = at_state(extras)
+    out.update({next_of(k): v for k, v in extras.items() if next_of(k) is not None})
+    return out

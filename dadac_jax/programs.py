@@ -1,0 +1,315 @@
+"""The training programs, pure: ``init`` and ``run_chunk`` of a config, and
+its evaluation.
+
+One *iteration* is ``env_repeats`` vectorised steps of ``num_envs`` delayed
+environments (the policy acts on the delayed observation), each inserted into
+replay, followed by ``updates_per_iter`` gradient updates; the update-to-data
+ratio is ``updates_per_iter / (env_repeats * num_envs)`` (default 1 update
+per env step, as in the paper). ``run_chunk`` scans ``iters_per_chunk``
+iterations, so the host is touched only between chunks (logging, evaluation,
+checkpoints).
+
+Before ``warmup_steps`` env steps have been taken no update is made and the
+actions are uniform in [-1, 1] (``warmup_actions="uniform"``) or drawn from
+the initial, untrained policy (``"policy"``, as the authors' code does); the
+switch is a ``lax.cond`` on a counter shared by all seeds, so it is a real
+branch, not a select.
+
+``seeds = S`` runs S independent trainings in one program: every per-seed
+leaf carries a leading axis of size S and the whole step is ``vmap``-ed over
+it (seed ``s`` uses ``PRNGKey(seed + s)``, so ``seeds=2`` equals two
+single-seed runs). Replay sampling is stratified over env rows and vmapped
+over them, so with the rows split over devices (:mod:`dadac_jax.layout`)
+each device gathers from its own rows.
+
+Nothing here is jitted, sharded or run: the caller decides
+(:mod:`dadac_jax.compiling` compiles them, :mod:`dadac_jax.train` runs them).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from dadac_jax import env_info, evaluation
+from dadac_jax import learner as learner_lib
+from dadac_jax import replay as replay_lib
+from dadac_jax.config import TrainConfig
+from dadac_jax.errors import ConfigError, option
+from dadac_jax.types import Transition
+
+__all__ = ["TrainState", "SeedState", "ChunkMetrics", "Components", "build", "make_train",
+           "make_evaluate", "transition_from_step", "example_transition"]
+
+
+class TrainState(NamedTuple):
+    """The whole training state; per-seed leaves have a leading seed axis."""
+
+    learner: Any        # LearnerState            [S, ...]
+    replay: Any         # ReplayState             [S, N, T, ...]
+    env: Any            # delayed env State       [S, N, ...]
+    key: jax.Array      # PRNG keys               [S, 2]
+    ep_return: jax.Array  # running agent return  [S, N]
+    ep_length: jax.Array  # running length        [S, N]
+    step: jax.Array     # env steps per seed taken so far (shared), int32 scalar
+    updates: jax.Array  # gradient updates per seed so far (shared), int32 scalar
+
+
+class SeedState(NamedTuple):
+    """One seed's part of a chunk's carry (the per-seed leaves of
+    :class:`TrainState`, plus the chunk's running statistics)."""
+
+    learner: Any
+    replay: Any
+    env: Any
+    key: jax.Array
+    ep_return: jax.Array
+    ep_length: jax.Array
+    stats: tuple          # (episodes finished, their return sum, their length sum)
+    metric_sum: dict      # learner metrics summed over the chunk's learning iterations
+
+
+class ChunkMetrics(NamedTuple):
+    """Per-seed statistics of one chunk (each leaf [S])."""
+
+    episodes: jax.Array      # episodes finished in the chunk
+    return_sum: jax.Array    # sum of their agent returns
+    length_sum: jax.Array    # sum of their lengths
+    learner: dict            # learner metrics averaged over the chunk's updates
+
+
+class Components:
+    """The env, learner and replay of a config (from :func:`build`).
+
+    ``example_transition`` (one unbatched transition with the shapes and
+    dtypes replay stores) is computed on first use: it traces the env.
+    """
+
+    def __init__(self, config: TrainConfig, env, learner, replay):
+        self.config, self.env, self.learner, self.replay = config, env, learner, replay
+
+    @functools.cached_property
+    def example_transition(self) -> Transition:
+        return example_transition(self.learner, self.env)
+
+
+def build(config: TrainConfig, env=None, obs_size: Optional[int] = None) -> Components:
+    """Builds the env, learner and replay a config describes.
+
+    ``obs_size``: the env's observation size when the caller knows it (a
+    stored program's record), so the env is not traced to find it.
+    """
+    env = env if env is not None else config.make_env()
+    obs_size = env.observation_size if obs_size is None else int(obs_size)
+    learner = learner_lib.make_learner(config.learner, obs_size, env.action_size,
+                                       env.total_delay)
+    have = getattr(env, "action_history", 0)
+    if learner.action_history and have != learner.action_history:
+        raise ValueError(f"{config.learner.algo} acts on the last {learner.action_history} actions "
+                         f"sent but the env keeps {have} (envs.make(..., action_history="
+                         f"{learner.action_history}))")
+    if config.replay_per_env < learner.window:
+        raise ConfigError(
+            f"the replay holds {config.replay_per_env} transitions per env (replay_size "
+            f"{config.replay_size}, capped at total_steps {config.total_steps}, over "
+            f"{config.num_envs} envs), "
+            f"fewer than the {learner.window} consecutive transitions of one {config.learner.algo} "
+            f"sample window (total delay up to {env.total_delay.max_delay} steps): raise "
+            f"{option('total_steps')} or {option('replay_size')}, or lower {option('num_envs')}")
+    replay = replay_lib.make_replay(config.replay_per_env, config.num_envs, learner.window)
+    return Components(config, env, learner, replay)
+
+
+def transition_from_step(learner, state, action, next_state) -> Transition:
+    """The replay transition of one (batched) env step.
+
+    ``obs`` is the delayed observation acted on, ``next_obs`` the one
+    delivered after the step *before* any auto-reset. A learner's extra
+    field is read from ``state.info`` (its value when acting) when it
+    describes the state, from ``next_state.info`` (pre-reset) when it
+    describes the step (:mod:`dadac_jax.env_info`: ``env_reward``,
+    ``next_true_obs``, ...).
+    """
+    extras = {}
+    for name in learner.replay_fields:
+        src = next_state.info if env_info.describes_step(name) else state.info
+        extras[name] = src[name]
+    return Transition(obs=state.obs, action=action, reward=next_state.reward,
+                      next_obs=next_state.info["next_obs"],
+                      terminated=next_state.info["terminated"] > 0,
+                      truncated=next_state.info["truncated"] > 0, extras=extras)
+
+
+def example_transition(learner, env) -> Transition:
+    """One unbatched transition with the shapes and dtypes replay stores."""
+    def one(key):
+        state = env.reset(key)
+        nxt = env.step(state, jnp.zeros((env.action_size,), jnp.float32))
+        return transition_from_step(learner, state, jnp.zeros((env.action_size,), jnp.float32), nxt)
+    shapes = jax.eval_shape(one, jax.random.PRNGKey(0))
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+
+def _seed_keys(config: TrainConfig) -> jax.Array:
+    return jnp.stack([jax.random.PRNGKey(config.seed + s) for s in range(config.seeds)])
+
+
+def make_train(config: TrainConfig, env=None):
+    """Returns ``(init, run_chunk)``, pure functions the caller may jit.
+
+    ``init(keys=None) -> TrainState`` builds the state of all seeds (keys
+    ``PRNGKey(config.seed + s)`` unless ``keys [S, 2]`` are given). ``run_chunk(state) -> (state, ChunkMetrics)`` advances
+    every seed by ``config.steps_per_chunk`` env steps.
+    """
+    c = build(config, env)
+    return _make_train(c)
+
+
+def _make_train(c: Components):
+    config, env, learner, replay = c.config, c.env, c.learner, c.replay
+    n = config.num_envs
+    env_repeats, updates_per_iter = config.iteration
+    b = config.learner.batch_size
+    groups = math.gcd(n, b)  # min(n, b) when one divides the other
+    rows_per_group, samples_per_group = n // groups, b // groups
+    action_size = env.action_size
+    uniform_warmup = config.warmup_actions == "uniform"
+
+    def init_one(key):
+        k_learner, k_env, k_run = jax.random.split(key, 3)
+        env_state = jax.vmap(env.reset)(jax.random.split(k_env, n))
+        return (learner.init(k_learner), replay.init(c.example_transition), env_state, k_run,
+                jnp.zeros((n,), jnp.float32), jnp.zeros((n,), jnp.int32))
+
+    def init(keys=None):
+        keys = _seed_keys(config) if keys is None else keys
+        parts = jax.vmap(init_one)(keys)
+        return TrainState(*parts, step=jnp.int32(0), updates=jnp.int32(0))
+
+    def sample(replay_state, key):
+        """Stratified over env rows: ``groups`` groups of rows, vmapped."""
+        grouped = jax.tree.map(lambda x: x.reshape((groups, rows_per_group) + x.shape[1:]), replay_state)
+        keys = jax.random.split(key, groups)
+        batch = jax.vmap(lambda s, k: replay.sample(s, k, samples_per_group))(grouped, keys)
+        return jax.tree.map(lambda x: x.reshape((b,) + x.shape[2:]), batch)
+
+    def env_step(carry, key, params, learning):
+        env_state, replay_state, ep_return, ep_length, stats = carry
+        k_act, k_rand = jax.random.split(key)
+        obs = jax.vmap(learner.policy_input)(env_state.obs, env_state.info)
+        policy_action = learner.act(params, obs, k_act)
+        if uniform_warmup:
+            random_action = jax.random.uniform(k_rand, (n, action_size), jnp.float32, -1.0, 1.0)
+            action = jnp.where(learning, policy_action, random_action)
+        else:  # the (initial) policy acts in warm-up too: no update changed it yet
+            action = policy_action
+        next_state = jax.vmap(env.step)(env_state, action)
+        transition = transition_from_step(learner, env_state, action, next_state)
+        replay_state = replay.add(replay_state, transition)
+        done = next_state.done > 0
+        ep_return = ep_return + next_state.reward
+        ep_length = ep_length + 1
+        episodes, return_sum, length_sum = stats
+        stats = (episodes + jnp.sum(done),
+                 return_sum + jnp.sum(jnp.where(done, ep_return, 0.0)),
+                 length_sum + jnp.sum(jnp.where(done, ep_length, 0)))
+        ep_return = jnp.where(done, 0.0, ep_return)
+        ep_length = jnp.where(done, 0, ep_length)
+        return (next_state, replay_state, ep_return, ep_length, stats)
+
+    policy_delay = config.learner.policy_delay
+
+    def do_updates(learner_state, replay_state, key, updates):
+        """``updates_per_iter`` updates; ``updates`` (shared by all seeds, so
+        unbatched under the seeds vmap) schedules the policy half, keeping
+        its ``lax.cond`` a real branch (equal to ``learner_state.step``)."""
+        def one(ls, xs):
+            k, i = xs
+            k_sample, k_update = jax.random.split(k)
+            do_policy = (updates + i) % policy_delay == policy_delay - 1
+            ls, metrics = learner.update(ls, sample(replay_state, k_sample), k_update, do_policy)
+            return ls, metrics
+        xs = (jax.random.split(key, updates_per_iter), jnp.arange(updates_per_iter, dtype=jnp.int32))
+        ls, metrics = jax.lax.scan(one, learner_state, xs)
+        return ls, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+
+    # Behind jit so its trace is cached: the metric-shape queries below and
+    # the step itself trace the learner once (inlined in the chunk program).
+    do_updates = jax.jit(do_updates)
+
+    def iteration_one(seed: SeedState, learning, updates) -> SeedState:
+        key, k_env, k_upd = jax.random.split(seed.key, 3)
+        carry = (seed.env, seed.replay, seed.ep_return, seed.ep_length, seed.stats)
+        params = learner.acting_params(seed.learner)
+        carry, _ = jax.lax.scan(lambda cr, k: (env_step(cr, k, params, learning), None),
+                                carry, jax.random.split(k_env, env_repeats))
+        env_state, replay_state, ep_return, ep_length, stats = carry
+        metrics_shape = jax.eval_shape(do_updates, seed.learner, replay_state, k_upd, updates)[1]
+        learner_state, metrics = jax.lax.cond(
+            learning,
+            lambda: do_updates(seed.learner, replay_state, k_upd, updates),
+            lambda: (seed.learner, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
+                                                metrics_shape)))
+        metric_sum = jax.tree.map(lambda a, m: a + jnp.where(learning, m, 0.0), seed.metric_sum,
+                                  metrics)
+        return SeedState(learner_state, replay_state, env_state, key, ep_return, ep_length, stats,
+                         metric_sum)
+
+    def run_chunk(state: TrainState):
+        s = config.seeds
+        stats0 = (jnp.zeros((s,), jnp.int32), jnp.zeros((s,), jnp.float32), jnp.zeros((s,), jnp.int32))
+        one_ls = jax.tree.map(lambda x: x[0], state.learner)
+        one_rs = jax.tree.map(lambda x: x[0], state.replay)
+        mshape = jax.eval_shape(do_updates, one_ls, one_rs, jax.random.PRNGKey(0), state.updates)[1]
+        msum0 = jax.tree.map(lambda m: jnp.zeros((s,) + m.shape, jnp.float32), mshape)
+        per_seed = SeedState(state.learner, state.replay, state.env, state.key, state.ep_return,
+                             state.ep_length, stats0, msum0)
+
+        def body(carry, _):
+            per_seed, step, updates = carry
+            learning = step >= config.warmup_steps
+            per_seed = jax.vmap(iteration_one, in_axes=(0, None, None))(per_seed, learning, updates)
+            step = step + config.steps_per_iter
+            updates = updates + jnp.where(learning, updates_per_iter, 0)
+            return (per_seed, step, updates), learning
+
+        (per_seed, step, updates), learned = jax.lax.scan(
+            body, (per_seed, state.step, state.updates), None, length=config.iters_per_chunk)
+        n_learn = jnp.maximum(jnp.sum(learned), 1)
+        episodes, return_sum, length_sum = per_seed.stats
+        metrics = ChunkMetrics(episodes=episodes, return_sum=return_sum, length_sum=length_sum,
+                               learner=jax.tree.map(lambda m: m / n_learn, per_seed.metric_sum))
+        new_state = TrainState(per_seed.learner, per_seed.replay, per_seed.env, per_seed.key,
+                               per_seed.ep_return, per_seed.ep_length, step, updates)
+        return new_state, metrics
+
+    return init, run_chunk
+
+
+def make_evaluate(config: TrainConfig, env=None, learner=None):
+    """Returns ``evaluate(learner_states, key) -> returns [S, eval_episodes]``.
+
+    Deterministic policy, ``eval_episodes`` delayed envs per seed, each run
+    to its agent-side episode end (:func:`dadac_jax.evaluation.run_episodes`;
+    seed ``i`` uses ``split(key, seeds)[i]``). Pure; the caller jits it.
+    """
+    if env is None or learner is None:
+        c = build(config, env)
+        env, learner = c.env, c.learner
+    act = functools.partial(evaluation.act_on_state, learner, deterministic=True)
+
+    def one_seed(learner_state, key):
+        return evaluation.run_episodes(env, act, learner.acting_params(learner_state), key,
+                                       config.eval_episodes)
+
+    def evaluate(learner_states, key):
+        keys = jax.random.split(key, config.seeds)
+        return jax.vmap(one_seed)(learner_states, keys)
+
+    return evaluate
+
+
