@@ -12,6 +12,15 @@ or changed file, a missing file, an unreadable record).
 
 A checkpoint from an incompatible config is refused by :func:`check_compatible`
 with a message listing every field that differs.
+
+Why not ``orbax.checkpoint.CheckpointManager`` (step folders, keep-N, JSON
+items): it checks no file against a checksum, so a flipped byte restores
+garbage or fails deep inside tensorstore instead of falling back to the
+older intact checkpoint; and it skips, with only a log line, every save at a
+step below its latest (``should_save``), so a run resumed from an older
+intact checkpoint, after a damaged newer one, would write nothing until it
+passed the damaged step. Orbax still writes and reads the arrays here
+(``StandardCheckpointer``, atomic by its temporary-name-then-rename).
 """
 
 from __future__ import annotations

@@ -42,13 +42,13 @@ import numpy as np
 from dadac_jax import algorithms
 from dadac_jax import delays as delays_lib
 from dadac_jax import targets
-from dadac_jax.networks import dense_dot_general, get_activation
+from dadac_jax.networks import ACTIVATIONS, MATMUL_DTYPES, dense_dot_general, get_activation
 from dadac_jax.validation import check_int, check_number
 
 __all__ = [
     "LearnerConfig", "Hyperparams", "TrainConfig", "Delays", "WARMUP_ACTIONS", "INT32_MAX",
     "PRESETS", "make", "algos", "config_from_dict",
-    "ADDED_FIELDS", "RESUMABLE_FIELDS", "config_differences",
+    "ADDED_FIELDS", "RESUMABLE_FIELDS", "config_differences", "CliOption", "cli_options",
 ]
 
 
@@ -56,6 +56,50 @@ __all__ = [
 INT32_MAX = 2**31 - 1
 #: ``TrainConfig.warmup_actions`` values: uniform random actions, or the initial policy.
 WARMUP_ACTIONS = ("uniform", "policy")
+
+
+def _option(default, help: str, *, flag: Optional[str] = None, choices=None, kind: str = "",
+            none_means: Optional[str] = None, cli: bool = True, factory: bool = False):
+    """A config field with what a command line needs to offer it: ``help``,
+    its ``flag`` (default ``--<field-name>``), ``choices``, a ``kind`` of
+    value beyond its type (``"delay"``: a delay spec, ``none`` for None),
+    what None means (``none_means``), or ``cli=False`` for a field no flag
+    sets. ``experiments.run`` builds its flags from these (:func:`cli_options`)."""
+    metadata = {"help": help, "flag": flag, "choices": choices, "kind": kind,
+                "none_means": none_means, "cli": cli}
+    if factory:
+        return dataclasses.field(default_factory=default, metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+class CliOption(NamedTuple):
+    """A config field offered on the command line (:func:`cli_options`)."""
+
+    path: str           # "total_steps", "learner.batch_size"
+    flag: str           # "--steps"
+    type: Any           # the field's type (int, float, str, bool, Optional[int], Tuple[int, ...])
+    help: str
+    choices: Any
+    kind: str
+    none_means: Optional[str]
+
+
+def cli_options() -> list[CliOption]:
+    """Every field of :class:`TrainConfig` and its :class:`LearnerConfig`
+    that a flag sets, in field order: a new field is a new flag."""
+    import typing
+
+    out = []
+    for cls, prefix in ((TrainConfig, ""), (LearnerConfig, "learner.")):
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            m = f.metadata
+            if not m or not m.get("cli", True):
+                continue
+            flag = m.get("flag") or "--" + f.name.replace("_", "-")
+            out.append(CliOption(prefix + f.name, flag, hints[f.name], m["help"], m.get("choices"),
+                                 m.get("kind", ""), m.get("none_means")))
+    return out
 
 
 class Hyperparams(NamedTuple):
@@ -101,30 +145,41 @@ class LearnerConfig:
     initial temperature (the authors' code: ``e``, log alpha = 1).
     """
 
-    algo: str = "dadac"
-    hidden_sizes: Tuple[int, ...] = (256, 256, 256)
-    activation: str = "gelu"
-    critic_lr: float = 1e-4
-    actor_lr: float = 1e-4
-    alpha_lr: float = 3e-4
-    init_alpha: float = 0.2
-    target_entropy: Optional[float] = None
-    gamma: float = 0.99
-    tau: float = 0.005
-    tau_b: float = 0.005
-    batch_size: int = 256
-    policy_delay: int = 2
-    discount_mode: str = targets.DEFAULT_DISCOUNT_MODE
-    dsac_eps: float = 0.1
-    clip_scale: float = 3.0
-    min_std: float = 1e-3
-    adam_eps: float = 1e-8
-    bpql_delay: Optional[int] = None
-    matmul_dtype: str = "float32"
-    log_std_min: float = -20.0
-    log_std_max: float = 2.0
-    target_policy: bool = False
-    target_policy_tau: Optional[float] = None
+    algo: str = _option("dadac", "the algorithm (dadac_jax.algorithms)", cli=False)
+    hidden_sizes: Tuple[int, ...] = _option((256, 256, 256), "hidden layer sizes, comma separated",
+                                          flag="--hidden")
+    activation: str = _option("gelu", "hidden activation; gelu is the tanh approximation, "
+                              "gelu_exact the exact GELU", choices=tuple(sorted(ACTIVATIONS)))
+    critic_lr: float = _option(1e-4, "critic learning rate")
+    actor_lr: float = _option(1e-4, "actor learning rate")
+    alpha_lr: float = _option(3e-4, "temperature learning rate")
+    init_alpha: float = _option(0.2, "initial temperature")
+    target_entropy: Optional[float] = _option(None, "entropy target of the temperature",
+                                               none_means="-(action size)")
+    gamma: float = _option(0.99, "discount")
+    tau: float = _option(0.005, "Polyak rate of the target critic")
+    tau_b: float = _option(0.005, "rate of DSAC-T's running b and omega")
+    batch_size: int = _option(256, "samples per update")
+    policy_delay: int = _option(2, "critic updates per actor, temperature and target update")
+    discount_mode: str = _option(
+        targets.DEFAULT_DISCOUNT_MODE, "discount of offset k: gamma (one: the authors' code; 3.5x "
+        "the final return of offset on hopper) or gamma^max(k,1) (offset: the equations as printed)",
+        choices=targets.DISCOUNT_MODES)
+    dsac_eps: float = _option(0.1, "DSAC-T's epsilon in its gradient scale")
+    clip_scale: float = _option(3.0, "DSAC-T's clip of the sampled target, in units of b")
+    min_std: float = _option(1e-3, "smallest standard deviation of a critic head")
+    adam_eps: float = _option(1e-8, "Adam's epsilon")
+    bpql_delay: Optional[int] = _option(None, "BPQL's assumed constant delay",
+                                         none_means="the rounded mean of the total delay")
+    matmul_dtype: str = _option(
+        "float32", "dense-layer matmul operands: float32, or bfloat16 with float32 accumulation "
+        "(faster on CPUs with AMX / AVX-512 BF16)", choices=MATMUL_DTYPES)
+    log_std_min: float = _option(-20.0, "lower clip of the actor's log-std")
+    log_std_max: float = _option(2.0, "upper clip of the actor's log-std")
+    target_policy: bool = _option(False, "draw the target's next actions from a Polyak-averaged "
+                                                 "actor")
+    target_policy_tau: Optional[float] = _option(None, "Polyak rate of the target actor",
+                                                  none_means="tau")
 
     def __post_init__(self):
         algorithms.get(self.algo)  # a ValueError naming the valid ones
@@ -232,25 +287,28 @@ class TrainConfig:
       env_kwargs: extra keyword arguments for ``envs.make`` as (key, value) pairs.
     """
 
-    env: str = "humanoid"
-    obs_delay: Any = "double_gaussian"
-    action_delay: Any = None
-    episode_length: Optional[int] = None
-    num_envs: int = 1
-    total_steps: int = 1_000_000
-    utd: float = 1.0
-    warmup_steps: int = 10_000
-    warmup_actions: str = "uniform"
-    replay_size: int = 1_000_000
-    replay_capacity: Optional[int] = None
-    chunk_steps: int = 1_000
-    eval_every: int = 10_000
-    eval_episodes: int = 10
-    checkpoint_every: int = 50_000
-    seeds: int = 1
-    seed: int = 0
-    learner: LearnerConfig = dataclasses.field(default_factory=LearnerConfig)
-    env_kwargs: tuple = ()
+    env: str = _option("humanoid", "a registered env name", cli=False)
+    obs_delay: Any = _option("double_gaussian", "observation delay: "
+                             + ", ".join(delays_lib.names()), kind="delay")
+    action_delay: Any = _option(None, "action delay, the same forms", kind="delay", none_means="none")
+    episode_length: Optional[int] = _option(None, "time limit in env steps",
+                                           none_means="the env's own")
+    num_envs: int = _option(1, "envs stepped together")
+    total_steps: int = _option(1_000_000, "env steps per seed", flag="--steps")
+    utd: float = _option(1.0, "gradient updates per env step")
+    warmup_steps: int = _option(10_000, "env steps before learning", flag="--warmup")
+    warmup_actions: str = _option("uniform", "warm-up actions: uniform in [-1, 1], or the initial "
+                                  "policy's", choices=WARMUP_ACTIONS)
+    replay_size: int = _option(1_000_000, "replay capacity per seed (at most the env steps)")
+    replay_capacity: Optional[int] = _option(None, "replay slots per env, when pinned", cli=False)
+    chunk_steps: int = _option(1_000, "env steps per compiled chunk")
+    eval_every: int = _option(10_000, "env steps between evaluations (0: none)")
+    eval_episodes: int = _option(10, "episodes per evaluation")
+    checkpoint_every: int = _option(50_000, "env steps between checkpoints (0: at the end only)")
+    seeds: int = _option(1, "independent seeds trained in one program (vmapped)")
+    seed: int = _option(0, "first seed; the seeds are seed .. seed + seeds - 1")
+    learner: LearnerConfig = _option(LearnerConfig, "the learner", cli=False, factory=True)
+    env_kwargs: tuple = _option((), "extra envs.make arguments", cli=False)
 
     def __post_init__(self):
         import envs as envs_lib  # the registry's names (the env itself is built by make_env)

@@ -132,7 +132,7 @@ def load_run(run_dir: str | os.PathLike, step: Optional[int] = None) -> LoadedRu
     no run or no intact checkpoint (of ``step``), naming what it found.
     """
     from dadac_jax import presets
-    from dadac_jax import train as train_lib
+    from dadac_jax import programs
 
     run = Path(run_dir)
     if not run.is_dir():
@@ -148,8 +148,8 @@ def load_run(run_dir: str | os.PathLike, step: Optional[int] = None) -> LoadedRu
     except (ValueError, TypeError, KeyError, AttributeError) as e:
         raise CheckpointError(f"checkpoint {ckpt_dir}/step_{step} records a config this "
                               f"version cannot read: {e}") from None
-    components = train_lib.build(config)
-    init, _ = train_lib._make_train(components)
+    components = programs.build(config)
+    init, _ = programs._make_train(components)
     state_shape = jax.eval_shape(init)  # shapes only: no env, replay or learner is allocated
     try:
         learner_states = ckpt_lib.restore_part(ckpt_dir, step, state_shape, lambda s: s.learner)

@@ -151,21 +151,78 @@ def list_lines():
         yield f"  {name:<14} {ALGO_DESCRIPTIONS[name]}"
 
 
+def _parse_sizes(text: str) -> tuple:
+    try:
+        return tuple(int(h) for h in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be comma-separated integers, got {text!r}") from None
+
+
+def _value_type(option):
+    """argparse's ``type`` and ``action`` for a config field's type."""
+    import typing
+
+    t = option.type
+    if typing.get_origin(t) is typing.Union:  # Optional[X]: None is "unset" on the command line
+        t = next(a for a in typing.get_args(t) if a is not type(None))
+    if t is bool:
+        return None, argparse.BooleanOptionalAction
+    if typing.get_origin(t) is tuple:
+        return _parse_sizes, None
+    if t in (int, float):
+        return t, None
+    return str, None  # str fields and delay specs ("none" is read as None when applied)
+
+
+def _shown(value, none_means) -> str:
+    if value is None:
+        return none_means or "none"
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if isinstance(value, dict):  # a delay spec in to_dict form
+        name = value.get("name", "a PMF")
+        return "none" if name == "fixed:0" else name
+    return _short(value)
+
+
+def preset_defaults(path: str, none_means=None) -> str:
+    """``[paper: X; official: Y]``: the value of config field ``path`` in each
+    preset, the paper's first and the others where they differ (``[X]`` when
+    all agree)."""
+    from dadac_jax import presets
+
+    def value(preset):
+        d = presets.make(preset).to_dict()
+        for part in path.split("."):
+            d = d[part]
+        return d
+
+    paper = value("paper")
+    others = [(p, value(p)) for p in sorted(presets.PRESETS) if p != "paper"]
+    differ = [(p, v) for p, v in others if v != paper]
+    if not differ:
+        return f"[{_shown(paper, none_means)}]"
+    return "[" + "; ".join(f"{p}: {_shown(v, none_means)}"
+                           for p, v in [("paper", paper)] + differ) + "]"
+
+
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
-    """The flags that make a TrainConfig (shared with ``experiments.compare``)."""
+    """The flags that make a TrainConfig (shared with ``experiments.compare``):
+    one per config field (:func:`dadac_jax.config.cli_options`, with the
+    presets' values as its default), plus ``--env``, ``--delay`` (the
+    observation delay's short form), ``--preset`` and ``--lr`` (both
+    learning rates)."""
     import envs
+    from dadac_jax import config as config_lib
     from dadac_jax import delays, presets
-    from dadac_jax.networks import ACTIVATIONS, MATMUL_DTYPES
-    from dadac_jax.train import WARMUP_ACTIONS
 
     p.add_argument("--env", default="humanoid", choices=envs.names(), type=_lower,
                    help="environment (experiments.run --list gives their sizes)")
     default_delay = presets.make("paper").delays.obs.name
     p.add_argument("--delay", default=None,
-                   help=f"observation delay (shorthand for --obs-delay): {', '.join(delays.names())} "
-                        f"(experiments.run --list gives their means) [default: {default_delay}]")
-    p.add_argument("--obs-delay", default=None, help="observation delay, same forms as --delay")
-    p.add_argument("--action-delay", default=None, help="action delay, same forms as --delay [default: none]")
+                   help="observation delay (short for --obs-delay): "
+                        f"{', '.join(delays.names())} (experiments.run --list "
+                        f"gives their means) [default: {default_delay}]")
     p.add_argument("--preset", default="paper", choices=sorted(presets.PRESETS),
                    help="defaults for every flag left unset: paper (the paper's table), "
                         "official (the authors' code: 20 envs, 1 update per 20 env steps for 1e6 "
@@ -173,62 +230,36 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
                         "GELU, warm-up under the initial policy, eval every 50000 env steps; "
                         "its critic stays DSAC-T's) or fast (small nets and budget: "
                         f"{preset_changes('fast')})")
-    p.add_argument("--steps", type=int, default=None, help="env steps per seed [paper: 1000000]")
-    p.add_argument("--num-envs", type=int, default=None, help="envs stepped together [paper: 1]")
-    p.add_argument("--utd", type=float, default=None, help="gradient updates per env step [paper: 1]")
-    p.add_argument("--seeds", type=int, default=1, help="independent seeds trained in one program (vmapped)")
-    p.add_argument("--seed", type=int, default=0, help="first seed; seeds are seed..seed+seeds-1")
-    p.add_argument("--eval-every", type=int, default=None, help="env steps between evaluations [paper: 10000]")
-    p.add_argument("--eval-episodes", type=int, default=None, help="episodes per evaluation [paper: 10]")
-    p.add_argument("--discount-mode", default=None, choices=("offset", "one"),
-                   help="discount of offset k: gamma (one: the authors' code; 3.5x the final "
-                        "return of offset on hopper) or gamma^max(k,1) (offset: the equations "
-                        "as printed) [one]")
-    p.add_argument("--warmup", type=int, default=None, help="env steps before learning [paper: 10000]")
-    p.add_argument("--warmup-actions", default=None, choices=WARMUP_ACTIONS,
-                   help="warm-up actions: uniform in [-1, 1], or the initial policy's "
-                        "[paper: uniform; official: policy]")
-    p.add_argument("--init-alpha", type=float, default=None,
-                   help="initial temperature [paper: 0.2; official: e = 2.718...]")
-    p.add_argument("--log-std-max", type=float, default=None,
-                   help="upper clip of the actor's log-std [paper: 2; official: 0.5]")
-    p.add_argument("--target-policy", default=None, action=argparse.BooleanOptionalAction,
-                   help="draw the target's next actions from a Polyak-averaged actor "
-                        "[paper: off; official: on]")
-    p.add_argument("--target-policy-tau", type=float, default=None,
-                   help="Polyak rate of the target actor [tau = 0.005]")
-    p.add_argument("--activation", default=None, choices=sorted(ACTIVATIONS),
-                   help="hidden activation; gelu is the tanh approximation, gelu_exact the "
-                        "exact GELU [paper: gelu; official: gelu_exact]")
-    p.add_argument("--batch-size", type=int, default=None, help="samples per update [paper: 256]")
     p.add_argument("--lr", type=float, default=None,
-                   help="actor and critic learning rate [paper: 1e-4; fast: 1e-3]")
-    p.add_argument("--bpql-delay", type=int, default=None,
-                   help="BPQL's assumed constant delay [the rounded mean of the total delay]")
-    p.add_argument("--hidden", default=None, help="hidden layer sizes, comma separated [paper: 256,256,256]")
-    p.add_argument("--matmul-dtype", default=None, choices=MATMUL_DTYPES,
-                   help="dense-layer matmul operands: float32, or bfloat16 with float32 "
-                        "accumulation (faster on CPUs with AMX / AVX-512 BF16) [float32]")
-    p.add_argument("--replay-size", type=int, default=None, help="replay capacity per seed [paper: 1000000]")
-    p.add_argument("--episode-length", type=int, default=None,
-                   help="time limit [the env's own: experiments.run --list]")
-    p.add_argument("--chunk-steps", type=int, default=None, help="env steps per compiled chunk [1000]")
-    p.add_argument("--checkpoint-every", type=int, default=None, help="env steps between checkpoints [50000]")
+                   help="actor and critic learning rate (sets --critic-lr and --actor-lr) "
+                        + preset_defaults("learner.critic_lr"))
+    for option in config_lib.cli_options():
+        kind, action = _value_type(option)
+        extra = {"choices": option.choices} if option.choices else {}
+        if action is not None:
+            extra["action"] = action
+        else:
+            extra["type"] = kind
+        p.add_argument(option.flag, default=None, dest=option.path.replace(".", "__"),
+                       metavar=None if option.choices or action else
+                       option.flag.lstrip("-").replace("-", "_").upper(),
+                       help=f"{option.help} {preset_defaults(option.path, option.none_means)}",
+                       **extra)
 
 
 def config_from_args(args, parser, algo=None):
     """The TrainConfig the flags describe (preset first, then explicit flags);
     ``algo`` overrides ``--algo`` (``experiments.compare`` runs each of its
     ``--algos``). A parser without ``--resume`` makes fresh configs."""
+    from dadac_jax import config as config_lib
     from dadac_jax import presets
 
     algo = args.algo if algo is None else algo
     resume = getattr(args, "resume", None)
-    args = argparse.Namespace(**{**vars(args), "algo": algo, "resume": resume})
-    if args.resume:
-        path = os.path.join(args.resume, "config.json")
+    if resume:
+        path = os.path.join(resume, "config.json")
         if not os.path.isfile(path):
-            parser.error(f"--resume {args.resume}: no config.json there (not a run directory)")
+            parser.error(f"--resume {resume}: no config.json there (not a run directory)")
         try:
             with open(path) as f:
                 saved = json.load(f)
@@ -236,58 +267,30 @@ def config_from_args(args, parser, algo=None):
         except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
             parser.error(f"{path} is not a readable run config: {e}")
     else:
-        base = presets.make(args.preset, env=args.env, algo=args.algo)
-    if args.resume and args.replay_size is not None:
+        base = presets.make(args.preset, env=args.env, algo=algo)
+    given = {o.path: getattr(args, o.path.replace(".", "__")) for o in config_lib.cli_options()}
+    given = {path: value for path, value in given.items() if value is not None}
+    if resume and "replay_size" in given:
         parser.error("--replay-size cannot change on --resume: the saved replay keeps its size")
-    if args.delay is not None and args.obs_delay is not None:
-        parser.error("give --delay or --obs-delay, not both (--delay is the observation delay)")
-    obs_delay = args.obs_delay if args.obs_delay is not None else args.delay
-    learner_changes = {}
-    if args.discount_mode is not None:
-        learner_changes["discount_mode"] = args.discount_mode
-    if args.batch_size is not None:
-        learner_changes["batch_size"] = args.batch_size
+    if args.delay is not None:
+        if "obs_delay" in given:
+            parser.error("give --delay or --obs-delay, not both (--delay is the observation delay)")
+        given["obs_delay"] = args.delay
+    for name in ("obs_delay", "action_delay"):
+        if isinstance(given.get(name), str) and given[name].strip().lower() == "none":
+            given[name] = None
     if args.lr is not None:
-        learner_changes.update(critic_lr=args.lr, actor_lr=args.lr)
-    if args.bpql_delay is not None:
-        learner_changes["bpql_delay"] = args.bpql_delay
-    for flag in ("matmul_dtype", "init_alpha", "log_std_max", "target_policy",
-                 "target_policy_tau", "activation"):
-        if getattr(args, flag) is not None:
-            learner_changes[flag] = getattr(args, flag)
-    if args.hidden is not None:
-        try:
-            learner_changes["hidden_sizes"] = tuple(int(h) for h in args.hidden.split(","))
-        except ValueError:
-            parser.error(f"--hidden must be comma-separated integers, got {args.hidden!r}")
-    if args.resume and args.algo != parser.get_default("algo"):
-        learner_changes["algo"] = args.algo
-    changes = {}
-    if args.resume:
-        if args.env != parser.get_default("env"):
-            changes["env"] = args.env
-    for flag, field in (("steps", "total_steps"), ("num_envs", "num_envs"), ("utd", "utd"),
-                        ("eval_every", "eval_every"), ("eval_episodes", "eval_episodes"),
-                        ("warmup", "warmup_steps"), ("warmup_actions", "warmup_actions"),
-                        ("replay_size", "replay_size"),
-                        ("episode_length", "episode_length"), ("chunk_steps", "chunk_steps"),
-                        ("checkpoint_every", "checkpoint_every")):
-        value = getattr(args, flag)
-        if value is not None:
-            changes[field] = value
-    if not args.resume or args.seeds != parser.get_default("seeds"):
-        changes["seeds"] = args.seeds
-    if not args.resume or args.seed != parser.get_default("seed"):
-        changes["seed"] = args.seed
-    if obs_delay is not None:
-        changes["obs_delay"] = obs_delay
-    if args.action_delay is not None:
-        changes["action_delay"] = None if args.action_delay.lower() == "none" else args.action_delay
-    if changes.get("obs_delay", "x") is not None and str(changes.get("obs_delay", "x")).lower() == "none":
-        changes["obs_delay"] = None
-    learner = dataclasses.replace(base.learner, **learner_changes)
-    config = dataclasses.replace(base, learner=learner, **changes)
-    if args.resume:
+        given.update({"learner.critic_lr": args.lr, "learner.actor_lr": args.lr})
+    if resume and algo != parser.get_default("algo"):
+        given["learner.algo"] = algo
+    if resume and args.env != parser.get_default("env"):
+        given["env"] = args.env
+    learner = dataclasses.replace(base.learner, **{path.split(".", 1)[1]: value
+                                                   for path, value in given.items()
+                                                   if path.startswith("learner.")})
+    config = dataclasses.replace(base, learner=learner, **{
+        path: value for path, value in given.items() if not path.startswith("learner.")})
+    if resume:
         _note_replay_capacity(saved, config)
     return config
 

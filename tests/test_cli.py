@@ -46,10 +46,10 @@ def test_help_states_one_default_per_flag(command):
         assert not ("[" in text and "(default:" in text), f"{flag} states two defaults: {text}"
         assert "(default: None)" not in text and "(default: False)" not in text, (flag, text)
     # Real defaults that no hand-written [...] states are still shown, once.
-    assert blocks["--seeds"].endswith("(default: 1)")
+    assert blocks["--seeds"].endswith("[1]")  # a config field: the presets' value
     assert blocks["--preset"].endswith("(default: paper)")
     assert blocks["--env"].endswith("(default: humanoid)")
-    assert "[paper: 256]" in blocks["--batch-size"]
+    assert blocks["--batch-size"].endswith("[paper: 256; fast: 64]")
     assert "(default:" not in blocks["--no-progress"]
     if command == "run":
         assert blocks["--algo"].endswith("(default: dadac)")
@@ -185,3 +185,58 @@ def test_every_entry_point_starts_with_its_own_output(module, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.startswith("usage: python -m " + module), proc.stdout[:300]
     assert proc.stderr == ""
+
+
+def _sample_value(option, paper):
+    """A valid value for ``option`` that differs from the paper preset's."""
+    import typing
+
+    if option.choices:
+        return next(c for c in option.choices if c != paper)
+    if option.kind == "delay":
+        return "fixed:2"
+    t = option.type
+    if typing.get_origin(t) is typing.Union:
+        t = next(a for a in typing.get_args(t) if a is not type(None))
+    if t is bool:
+        return not paper
+    if typing.get_origin(t) is tuple:
+        return (7, 5)
+    if t is int:
+        return 3 if paper is None else paper + 1
+    return 0.25 if paper is None else paper * 0.5
+
+
+def test_every_config_field_has_a_flag_that_sets_it():
+    """The flags are generated from the config's fields: each one that a
+    flag may set appears in --help and sets its field, alone."""
+    import dataclasses
+
+    from dadac_jax import config as config_lib, presets
+    from experiments import run
+
+    parser = run.build_parser()
+    help_text = parser.format_help()
+    paper = presets.make("paper")
+    options = config_lib.cli_options()
+    fields = {f.name for f in dataclasses.fields(config_lib.TrainConfig)} | {
+        "learner." + f.name for f in dataclasses.fields(config_lib.LearnerConfig)}
+    not_cli = {"env", "replay_capacity", "learner", "env_kwargs", "learner.algo"}
+    assert {o.path for o in options} == fields - not_cli
+    for option in options:
+        assert option.flag in help_text, option.flag
+        part, _, name = option.path.rpartition(".")
+        holder = paper.learner if part else paper
+        value = _sample_value(option, getattr(holder, name))
+        argv = ["--target-policy"] if name == "target_policy_tau" else []
+        if isinstance(value, bool):
+            argv.append(option.flag if value else "--no-" + option.flag[2:])
+        else:
+            argv += [option.flag, ",".join(map(str, value)) if isinstance(value, tuple) else str(value)]
+        config = run.config_from_args(parser.parse_args(argv), parser)
+        got = getattr(config.learner if part else config, name)
+        assert got == value, (option.flag, got, value)
+        others = {f: v for f, v in dataclasses.asdict(config.learner).items() if f != name}
+        if part:  # the flag changed its field and no other
+            assert others == {f: v for f, v in dataclasses.asdict(paper.learner).items() if f != name} \
+                or name == "target_policy_tau", option.flag
