@@ -19,8 +19,8 @@ __all__ = ["delays", "presets", "TrainConfig", "LearnerConfig", "make_learner",
 __version__ = "0.1.0"
 
 _WHERE = {"delays": ("dadac_jax.delays", None), "presets": ("dadac_jax.presets", None),
-          "TrainConfig": ("dadac_jax.train", "TrainConfig"),
-          "LearnerConfig": ("dadac_jax.learner", "LearnerConfig"),
+          "TrainConfig": ("dadac_jax.config", "TrainConfig"),
+          "LearnerConfig": ("dadac_jax.config", "LearnerConfig"),
           "make_learner": ("dadac_jax.learner", "make_learner"),
           "load_policy": ("dadac_jax.policy", "load_policy"),
           "load_run": ("dadac_jax.policy", "load_run"), "Policy": ("dadac_jax.policy", "Policy")}
