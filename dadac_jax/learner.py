@@ -34,13 +34,13 @@ with the static :class:`TargetSpec` of its targets):
    targets ``z_k``), the per-offset maths ``jax.vmap``-ed over samples;
 4. :func:`critic_loss` (DSAC-T or expected-value) on ``Q(obs_t, action_t)``,
    computed once per sample, masked mean over samples with a valid offset,
-   and one :func:`adam_step`;
+   and one :func:`adam_step` (steps 3-4 together: :func:`critic_update`);
 5. every ``policy_delay``-th call (``step % policy_delay == policy_delay - 1``,
    via ``lax.cond``): actor and temperature steps on ``obs_t`` and a Polyak
    update of the target critic (so the ``policy_delay`` critic updates of a
    cycle share one actor, temperature and target critic; ``update_cycle``
-   uses that to batch their target networks); the actor's loss is
-   :func:`policy_loss`.
+   uses that to batch their target networks): :func:`policy_update`, with
+   the actor's loss :func:`policy_loss`.
 
 Which critic, target and inputs an ``algo`` uses is its row of the
 algorithm table, :mod:`dadac_jax.algorithms`.
@@ -113,6 +113,9 @@ __all__ = [
     "critic_loss",
     "policy_loss",
     "critic_view",
+    "UpdateSpec",
+    "critic_update",
+    "policy_update",
     "adam_step",
 ]
 
@@ -508,6 +511,88 @@ def critic_view(spec: algorithms.Algorithm, batch: Batch, history: int,
         next_actor_input=policy_input(batch.next_obs, _extras_at(batch.extras, None, nxt=True)))
 
 
+class UpdateSpec(NamedTuple):
+    """The static parts of one update: the networks (flax modules), Adam's
+    transform, the targets' :class:`TargetSpec` and the switches and
+    constants of the config."""
+
+    actor: Any
+    critic: Any
+    adam: Any
+    targets: TargetSpec
+    distributional: bool
+    dsac_eps: float
+    clip_scale: float
+    target_policy: bool
+    target_policy_tau: Optional[float]  # None: the traced tau
+
+
+def critic_update(spec: UpdateSpec, state: LearnerState, batch: Batch, prep: PreparedBatch,
+                  values: TargetValues, key: jax.Array) -> tuple[LearnerState, dict]:
+    """Steps 3-4: the targets (:func:`critic_targets`, ``key`` for DSAC-T's
+    sampled returns), the critic loss and one Adam step; ``step`` advanced.
+    ``batch`` is the critic's view of the window."""
+    hp = state.hparams
+    tgt = critic_targets(spec.targets, prep, batch.terminated, values, hp.gamma, key,
+                         spec.distributional)
+    valid = prep.valid
+    obs0 = _zero_where_not(valid, batch.obs[:, 0])
+    act0 = _zero_where_not(valid, batch.action[:, 0])
+    loss_fn = lambda cp: critic_loss(  # noqa: E731
+        spec.critic, cp, obs0, act0, tgt, prep.weights, valid, state.b, state.omega,
+        state.step == 0, hp.tau_b, spec.distributional, spec.dsac_eps, spec.clip_scale)
+    params = state.params
+    (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params.critic)
+    critic_params, critic_opt = adam_step(params.critic, grads, state.critic_opt,
+                                          hp.critic_lr, spec.adam)
+    # ``step`` counts critic steps: advancing it here makes the running b
+    # and omega (reset while step == 0) average over every caller's steps,
+    # update's and critic_step's alike.
+    state = state._replace(params=params._replace(critic=critic_params),
+                           critic_opt=critic_opt, b=stats.b, omega=stats.omega,
+                           step=state.step + 1)
+    metrics = {
+        "critic_loss": loss,
+        "mean_sigma": stats.mean_sigma,
+        "mean_q": stats.mean_q,
+        "mean_target": losses.masked_mean(tgt.y_bar, valid),
+        "mean_valid_offsets": jnp.mean(jnp.sum((prep.weights > 0).astype(jnp.float32), -1)),
+        "valid_fraction": jnp.mean(valid.astype(jnp.float32)),
+    }
+    return state, metrics
+
+
+def policy_update(spec: UpdateSpec, state: LearnerState, view: baselines.CriticView,
+                  key: jax.Array) -> LearnerState:
+    """Step 5: actor (:func:`policy_loss`) and temperature steps on the
+    window's first state, then the Polyak updates of the target critic
+    (``tau``) and, with ``target_policy``, of the target actor."""
+    hp = state.hparams
+    params = state.params
+    alpha = jnp.exp(params.log_alpha)
+    mask0 = view.critic.mask[:, 0]
+    obs0 = _zero_where_not(mask0, view.critic.obs[:, 0])
+    actor_input = _zero_where_not(mask0, view.actor_input)
+    (a_loss, log_prob), a_grads = jax.value_and_grad(
+        lambda ap: policy_loss(spec.actor, spec.critic, ap, params.critic, actor_input, obs0,
+                               mask0, alpha, key), has_aux=True)(params.actor)
+    actor_params, actor_opt = adam_step(params.actor, a_grads, state.actor_opt,
+                                        hp.actor_lr, spec.adam)
+    al_loss, al_grad = jax.value_and_grad(lambda la: losses.masked_mean(
+        losses.temperature_loss(la, log_prob, hp.target_entropy), mask0))(params.log_alpha)
+    log_alpha, alpha_opt = adam_step(params.log_alpha, al_grad, state.alpha_opt,
+                                     hp.alpha_lr, spec.adam)
+    target_critic = optax.incremental_update(params.critic, state.target_critic, hp.tau)
+    target_actor = state.target_actor
+    if spec.target_policy:
+        tau_pi = hp.tau if spec.target_policy_tau is None else spec.target_policy_tau
+        target_actor = optax.incremental_update(actor_params, target_actor, tau_pi)
+    last = PolicyMetrics(a_loss, al_loss, -losses.masked_mean(log_prob, mask0))
+    return state._replace(params=Params(actor_params, params.critic, log_alpha),
+                          target_critic=target_critic, actor_opt=actor_opt,
+                          alpha_opt=alpha_opt, last_policy=last, target_actor=target_actor)
+
+
 def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
                  delay: delays_lib.DelayLike = None, *,
                  policy_input: Optional[Callable] = None,
@@ -567,6 +652,8 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
     critic = TwinCritic(config.hidden_sizes, config.activation, distributional, config.min_std,
                         matmul_dtype=config.matmul_dtype)
     adam = optax.scale_by_adam(eps=config.adam_eps)
+    uspec = UpdateSpec(actor, critic, adam, tspec, distributional, config.dsac_eps,
+                       config.clip_scale, target_policy, tau_pi)
 
     def init(key: jax.Array, hparams: Optional[Hyperparams] = None) -> LearnerState:
         k_actor, k_critic = jax.random.split(key)
@@ -613,72 +700,17 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         return target_values(actor, critic, next_actor, state.target_critic,
                              state.params.log_alpha, prep.next_input, prep.next_obs, prep.noise)
 
-    def _critic_update(state: LearnerState, batch: Batch, prep: PreparedBatch,
-                       values: TargetValues, k_z: jax.Array):
-        """Steps 3-4: targets y_k (and z_k), then one critic step."""
-        hp = state.hparams
-        tgt = critic_targets(tspec, prep, batch.terminated, values, hp.gamma, k_z, distributional)
-        valid = prep.valid
-        obs0 = _zero_where_not(valid, batch.obs[:, 0])
-        act0 = _zero_where_not(valid, batch.action[:, 0])
-        loss_fn = lambda cp: critic_loss(  # noqa: E731
-            critic, cp, obs0, act0, tgt, prep.weights, valid, state.b, state.omega,
-            state.step == 0, hp.tau_b, distributional, config.dsac_eps, config.clip_scale)
-        params = state.params
-        (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params.critic)
-        critic_params, critic_opt = adam_step(params.critic, grads, state.critic_opt,
-                                              hp.critic_lr, adam)
-        # ``step`` counts critic steps: advancing it here makes the running b
-        # and omega (reset while step == 0) average over every caller's steps,
-        # update's and critic_step's alike.
-        state = state._replace(params=params._replace(critic=critic_params),
-                               critic_opt=critic_opt, b=stats.b, omega=stats.omega,
-                               step=state.step + 1)
-        metrics = {
-            "critic_loss": loss,
-            "mean_sigma": stats.mean_sigma,
-            "mean_q": stats.mean_q,
-            "mean_target": losses.masked_mean(tgt.y_bar, valid),
-            "mean_valid_offsets": jnp.mean(jnp.sum((prep.weights > 0).astype(jnp.float32), -1)),
-            "valid_fraction": jnp.mean(valid.astype(jnp.float32)),
-        }
-        return state, metrics
-
     def critic_step(state: LearnerState, batch: Batch, key: jax.Array):
         """Steps 1-4: one critic update (and the running b, omega); advances ``step``."""
         v = view(_check_batch(batch))
         k_next, k_z = jax.random.split(key)
         prep = prepare_batch(tspec, v, k_next, action_size)
-        return _critic_update(state, v.critic, prep, _target_values(state, prep), k_z)
+        return critic_update(uspec, state, v.critic, prep, _target_values(state, prep), k_z)
 
     def policy_step(state: LearnerState, batch: Batch, key: jax.Array):
         """Step 5: actor and temperature updates on obs_t, Polyak target update
         (of the target critic, and of the target actor when ``target_policy``)."""
-        v = view(_check_batch(batch))
-        hp = state.hparams
-        params = state.params
-        alpha = jnp.exp(params.log_alpha)
-        mask0 = v.critic.mask[:, 0]
-        obs0 = _zero_where_not(mask0, v.critic.obs[:, 0])
-        actor_input = _zero_where_not(mask0, v.actor_input)
-        (a_loss, log_prob), a_grads = jax.value_and_grad(
-            lambda ap: policy_loss(actor, critic, ap, params.critic, actor_input, obs0, mask0,
-                                   alpha, key), has_aux=True)(params.actor)
-        actor_params, actor_opt = adam_step(params.actor, a_grads, state.actor_opt,
-                                            hp.actor_lr, adam)
-        al_loss, al_grad = jax.value_and_grad(lambda la: losses.masked_mean(
-            losses.temperature_loss(la, log_prob, hp.target_entropy), mask0))(params.log_alpha)
-        log_alpha, alpha_opt = adam_step(params.log_alpha, al_grad, state.alpha_opt,
-                                         hp.alpha_lr, adam)
-        target_critic = optax.incremental_update(params.critic, state.target_critic, hp.tau)
-        target_actor = state.target_actor
-        if target_policy:
-            target_actor = optax.incremental_update(
-                actor_params, target_actor, hp.tau if tau_pi is None else tau_pi)
-        last = PolicyMetrics(a_loss, al_loss, -losses.masked_mean(log_prob, mask0))
-        return state._replace(params=Params(actor_params, params.critic, log_alpha),
-                              target_critic=target_critic, actor_opt=actor_opt,
-                              alpha_opt=alpha_opt, last_policy=last, target_actor=target_actor)
+        return policy_update(uspec, state, view(_check_batch(batch)), key)
 
     def _finish(state: LearnerState, metrics: dict):
         metrics = dict(metrics,
@@ -723,7 +755,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         out = []
         for i in range(lead):
             values_i = jax.tree.map(lambda x: x[i], values)
-            state, metrics = _critic_update(state, subs[i].critic, preps[i], values_i, k_z[i])
+            state, metrics = critic_update(uspec, state, subs[i].critic, preps[i], values_i, k_z[i])
             if i == lead - 1:
                 state = policy_step(state, jax.tree.map(lambda x: x[i], batches), k_policy[i])
             state, metrics = _finish(state, metrics)
