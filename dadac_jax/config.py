@@ -58,14 +58,15 @@ INT32_MAX = 2**31 - 1
 WARMUP_ACTIONS = ("uniform", "policy")
 
 
-def _option(default, help: str, *, flag: Optional[str] = None, choices=None, kind: str = "",
+def _option(default, help: str, *, cli_name: Optional[str] = None, choices=None, kind: str = "",
             none_means: Optional[str] = None, cli: bool = True, factory: bool = False):
     """A config field with what a command line needs to offer it: ``help``,
-    its ``flag`` (default ``--<field-name>``), ``choices``, a ``kind`` of
+    its option name ``cli_name`` (default: the field's name with dashes),
+    ``choices``, a ``kind`` of
     value beyond its type (``"delay"``: a delay spec, ``none`` for None),
     what None means (``none_means``), or ``cli=False`` for a field no flag
     sets. ``experiments.run`` builds its flags from these (:func:`cli_options`)."""
-    metadata = {"help": help, "flag": flag, "choices": choices, "kind": kind,
+    metadata = {"help": help, "cli_name": cli_name, "choices": choices, "kind": kind,
                 "none_means": none_means, "cli": cli}
     if factory:
         return dataclasses.field(default_factory=default, metadata=metadata)
@@ -76,7 +77,7 @@ class CliOption(NamedTuple):
     """A config field offered on the command line (:func:`cli_options`)."""
 
     path: str           # "total_steps", "learner.batch_size"
-    flag: str           # "--steps"
+    name: str           # the option's name on a command line: "steps", "batch-size"
     type: Any           # the field's type (int, float, str, bool, Optional[int], Tuple[int, ...])
     help: str
     choices: Any
@@ -96,8 +97,8 @@ def cli_options() -> list[CliOption]:
             m = f.metadata
             if not m or not m.get("cli", True):
                 continue
-            flag = m.get("flag") or "--" + f.name.replace("_", "-")
-            out.append(CliOption(prefix + f.name, flag, hints[f.name], m["help"], m.get("choices"),
+            name = m.get("cli_name") or f.name.replace("_", "-")
+            out.append(CliOption(prefix + f.name, name, hints[f.name], m["help"], m.get("choices"),
                                  m.get("kind", ""), m.get("none_means")))
     return out
 
@@ -147,7 +148,7 @@ class LearnerConfig:
 
     algo: str = _option("dadac", "the algorithm (dadac_jax.algorithms)", cli=False)
     hidden_sizes: Tuple[int, ...] = _option((256, 256, 256), "hidden layer sizes, comma separated",
-                                          flag="--hidden")
+                                          cli_name="hidden")
     activation: str = _option("gelu", "hidden activation; gelu is the tanh approximation, "
                               "gelu_exact the exact GELU", choices=tuple(sorted(ACTIVATIONS)))
     critic_lr: float = _option(1e-4, "critic learning rate")
@@ -294,9 +295,9 @@ class TrainConfig:
     episode_length: Optional[int] = _option(None, "time limit in env steps",
                                            none_means="the env's own")
     num_envs: int = _option(1, "envs stepped together")
-    total_steps: int = _option(1_000_000, "env steps per seed", flag="--steps")
+    total_steps: int = _option(1_000_000, "env steps per seed", cli_name="steps")
     utd: float = _option(1.0, "gradient updates per env step")
-    warmup_steps: int = _option(10_000, "env steps before learning", flag="--warmup")
+    warmup_steps: int = _option(10_000, "env steps before learning", cli_name="warmup")
     warmup_actions: str = _option("uniform", "warm-up actions: uniform in [-1, 1], or the initial "
                                   "policy's", choices=WARMUP_ACTIONS)
     replay_size: int = _option(1_000_000, "replay capacity per seed (at most the env steps)")

@@ -240,9 +240,9 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
             extra["action"] = action
         else:
             extra["type"] = kind
-        p.add_argument(option.flag, default=None, dest=option.path.replace(".", "__"),
+        p.add_argument(f"--{option.name}", default=None, dest=option.path.replace(".", "__"),
                        metavar=None if option.choices or action else
-                       option.flag.lstrip("-").replace("-", "_").upper(),
+                       option.name.replace("-", "_").upper(),
                        help=f"{option.help} {preset_defaults(option.path, option.none_means)}",
                        **extra)
 

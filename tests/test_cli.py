@@ -224,19 +224,19 @@ def test_every_config_field_has_a_flag_that_sets_it():
     not_cli = {"env", "replay_capacity", "learner", "env_kwargs", "learner.algo"}
     assert {o.path for o in options} == fields - not_cli
     for option in options:
-        assert option.flag in help_text, option.flag
+        assert f"--{option.name}" in help_text, f"--{option.name}"
         part, _, name = option.path.rpartition(".")
         holder = paper.learner if part else paper
         value = _sample_value(option, getattr(holder, name))
         argv = ["--target-policy"] if name == "target_policy_tau" else []
         if isinstance(value, bool):
-            argv.append(option.flag if value else "--no-" + option.flag[2:])
+            argv.append(f"--{option.name}" if value else "--no-" + option.name)
         else:
-            argv += [option.flag, ",".join(map(str, value)) if isinstance(value, tuple) else str(value)]
+            argv += [f"--{option.name}", ",".join(map(str, value)) if isinstance(value, tuple) else str(value)]
         config = run.config_from_args(parser.parse_args(argv), parser)
         got = getattr(config.learner if part else config, name)
-        assert got == value, (option.flag, got, value)
+        assert got == value, (f"--{option.name}", got, value)
         others = {f: v for f, v in dataclasses.asdict(config.learner).items() if f != name}
         if part:  # the flag changed its field and no other
             assert others == {f: v for f, v in dataclasses.asdict(paper.learner).items() if f != name} \
-                or name == "target_policy_tau", option.flag
+                or name == "target_policy_tau", f"--{option.name}"
