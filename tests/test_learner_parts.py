@@ -7,6 +7,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from dadac_jax import algorithms, baselines, learner as L
@@ -199,3 +200,69 @@ def test_the_algorithm_table_is_what_the_learner_uses():
     assert rows["state_aug_mlp"].view is baselines.state_aug_view
     with pytest.raises(ValueError, match="algo must be one of .*'ppo'"):
         LearnerConfig(algo="ppo")
+
+
+def _uspec(c):
+    cfg = c.learner.config
+    return L.UpdateSpec(c.learner.actor, c.learner.critic, optax.scale_by_adam(eps=cfg.adam_eps),
+                        L.make_target_spec(c.learner.pmf, cfg.discount_mode), cfg.distributional,
+                        cfg.dsac_eps, cfg.clip_scale, cfg.target_policy, cfg.target_policy_tau)
+
+
+@pytest.mark.parametrize("algo", ["dadac", "sac"])
+def test_critic_update_against_the_by_hand_reference(algo):
+    from test_learner_by_hand import reference_update
+
+    c = compiled(algo, "one")
+    state = initial_state(c, "fresh")
+    batch = make_batch()
+    uspec = _uspec(c)
+    k_critic, _ = jax.random.split(KEY)  # the keys update() derives for its critic half
+    k_next, k_z = jax.random.split(k_critic)
+
+    @jax.jit
+    def run(state, batch):
+        window = uspec.targets.window
+        b = jax.tree.map(lambda x: x[:, :window], batch)
+        view = view_of(b)
+        prep = L.prepare_batch(uspec.targets, view, k_next, ACT)
+        values = L.target_values(uspec.actor, uspec.critic, state.params.actor,
+                                 state.target_critic, state.params.log_alpha, prep.next_input,
+                                 prep.next_obs, prep.noise)
+        return L.critic_update(uspec, state, b, prep, values, k_z)
+
+    new_state, metrics = run(state, batch)
+    want = reference_update(c, state, batch, KEY, algo, "one")
+    for name, value in want["metrics"].items():
+        np.testing.assert_allclose(float(metrics[name]), value, rtol=RTOL, atol=ATOL, err_msg=name)
+    np.testing.assert_allclose(new_state.b, want["b"], rtol=RTOL, atol=ATOL)
+    assert int(new_state.step) == 1
+    for after, expected in zip(jax.tree.leaves(new_state.params.critic),
+                               jax.tree.leaves(want["critic"])):
+        np.testing.assert_allclose(after, expected, rtol=1e-4, atol=1e-7)
+
+
+def test_policy_update_polyak_and_temperature_direction():
+    c = compiled("dadac", "one")
+    state = initial_state(c, "fresh")
+    uspec = _uspec(c)
+    batch = make_batch()
+    new = jax.jit(lambda s: L.policy_update(uspec, s, view_of(batch), jax.random.PRNGKey(2)))(state)
+    tau = float(state.hparams.tau)
+    for old_t, online, new_t in zip(jax.tree.leaves(state.target_critic),
+                                    jax.tree.leaves(state.params.critic),
+                                    jax.tree.leaves(new.target_critic)):
+        np.testing.assert_allclose(new_t, (1 - tau) * f64(old_t) + tau * f64(online), rtol=1e-5,
+                                   atol=1e-7)
+    for a, b in zip(jax.tree.leaves(new.params.critic), jax.tree.leaves(state.params.critic)):
+        np.testing.assert_array_equal(a, b)  # the online critic is not the policy step's
+    assert new.target_actor is None
+    # The temperature moves to close the gap between the entropy and its target.
+    entropy, target = float(new.last_policy.entropy), float(state.hparams.target_entropy)
+    moved = float(new.params.log_alpha) - float(state.params.log_alpha)
+    assert moved != 0 and np.sign(moved) == np.sign(target - entropy)
+    # L_alpha = -log(alpha) * mean(log pi + target) = -log(alpha) * (target - entropy)
+    np.testing.assert_allclose(float(new.last_policy.alpha_loss),
+                               -float(state.params.log_alpha) * (target - entropy), rtol=1e-4)
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(new.params.actor),
+                                                        jax.tree.leaves(state.params.actor)))
