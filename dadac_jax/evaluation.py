@@ -20,7 +20,7 @@ from typing import Any, Callable, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Trajectory", "act_on_state", "episode_horizon", "evaluation_key", "evaluation_keys",
+__all__ = ["Trajectory", "act_on_obs", "act_on_state", "episode_horizon", "evaluation_key", "evaluation_keys",
            "run_episodes"]
 
 
@@ -65,22 +65,31 @@ def evaluation_keys(seed: int, step: int, seeds: int) -> jax.Array:
     return jax.random.split(evaluation_key(seed, step), seeds)
 
 
-def act_on_state(learner, params, state, key, deterministic: bool = True) -> jax.Array:
-    """The learner's action for a delayed env state, unbatched (``obs [O]``)
-    or batched over leading axes (``obs [..., O]``); the actor's input is
-    ``learner.policy_input(obs, info)`` (the baselines add the last actions
-    sent from ``state.info['action_history']``)."""
-    if learner.action_history and "action_history" not in state.info:
+def act_on_obs(learner, params, obs, info, key=None, deterministic: bool = True,
+               missing_history: str = "") -> jax.Array:
+    """The learner's action for a delayed observation ``obs`` (``[O]``, or
+    batched over leading axes ``[..., O]``) with its env ``info``: the
+    actor's input is ``learner.policy_input(obs, info)`` (the baselines add
+    the last actions sent from ``info['action_history']``; a ValueError,
+    ending with ``missing_history``, when it is not there). ``key`` None:
+    ``PRNGKey(0)``."""
+    info = {} if info is None else info
+    if learner.action_history and "action_history" not in info:
         raise ValueError(f"this policy acts on the observation and the last "
-                         f"{learner.action_history} actions sent, but the state's info has no "
-                         "'action_history': make the env with envs.make(..., action_history="
-                         f"{learner.action_history}) (Policy.make_env does)")
+                         f"{learner.action_history} actions sent, but the info given has no "
+                         f"'action_history': {missing_history}")
     policy_input = learner.policy_input
-    for _ in range(state.obs.ndim - 1):
+    for _ in range(obs.ndim - 1):
         policy_input = jax.vmap(policy_input)
-    obs = policy_input(state.obs, state.info)
     key = jax.random.PRNGKey(0) if key is None else key
-    return learner.act(params, obs, key, deterministic=deterministic)
+    return learner.act(params, policy_input(obs, info), key, deterministic=deterministic)
+
+
+def act_on_state(learner, params, state, key, deterministic: bool = True) -> jax.Array:
+    """:func:`act_on_obs` for a delayed env state (one, or a batch)."""
+    return act_on_obs(learner, params, state.obs, state.info, key, deterministic,
+                      missing_history="make the env with envs.make(..., action_history="
+                      f"{learner.action_history}) (Policy.make_env does)")
 
 
 def run_episodes(env, act: Callable, params, key: jax.Array, episodes: int,

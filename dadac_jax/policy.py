@@ -17,7 +17,6 @@ trained with whatever delays it is evaluated under.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from pathlib import Path
 from typing import Any, NamedTuple, Optional
@@ -144,7 +143,7 @@ def load_run(run_dir: str | os.PathLike, step: Optional[int] = None) -> LoadedRu
             " (the run has not written one yet)" if has_config else " (not a run directory)"))
     step, record = _checkpoint(ckpt_dir, step)
     try:
-        config = presets.config_from_dict(json.loads(json.dumps(record["config"])))
+        config = presets.config_from_dict(record["config"])
     except (ValueError, TypeError, KeyError, AttributeError) as e:
         raise CheckpointError(f"checkpoint {ckpt_dir}/step_{step} records a config this "
                               f"version cannot read: {e}") from None

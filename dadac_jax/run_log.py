@@ -30,7 +30,7 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["RunLog", "plot_curves", "read_rows"]
+__all__ = ["RunLog", "plot_curves", "read_rows", "write_atomic"]
 
 
 def _clean(v):
@@ -68,9 +68,10 @@ def read_rows(out: str | os.PathLike, up_to_step: Optional[int] = None) -> list[
     return rows
 
 
-def _write_atomic(path: Path, text: str) -> None:
+def write_atomic(path: str | os.PathLike, text: str) -> None:
     """Replaces ``path`` with ``text`` whole (temporary file, then rename): a
     kill mid-write leaves the old file, never half of the new one."""
+    path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:
         f.write(text)
@@ -93,7 +94,7 @@ class RunLog:
         else:
             for name in ("metrics.jsonl", "train.csv", "eval.csv"):
                 (self.out / name).unlink(missing_ok=True)
-        _write_atomic(self.out / "config.json", json.dumps(config, indent=2, default=str))
+        write_atomic(self.out / "config.json", json.dumps(config, indent=2, default=str))
         self._rewrite()
         self._tb = None
         try:
@@ -104,7 +105,7 @@ class RunLog:
 
     # -- files ---------------------------------------------------------------
     def _rewrite(self) -> None:
-        _write_atomic(self.out / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in self.rows))
+        write_atomic(self.out / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in self.rows))
         for kind in ("train", "eval"):
             rows = [r for r in self.rows if r["kind"] == kind]
             path = self.out / f"{kind}.csv"

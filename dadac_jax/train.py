@@ -114,12 +114,9 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
 
     def make_policy(params, deterministic: bool = True):
         def policy(obs, key=None, info=None):
-            if learner.action_history and (info is None or "action_history" not in info):
-                raise ValueError(f"{config.learner.algo} acts on the observation and the last "
-                                 f"{learner.action_history} actions sent: pass info=state.info")
-            key = jax.random.PRNGKey(0) if key is None else key
-            return learner.act(params, learner.policy_input(obs, info or {}), key,
-                               deterministic=deterministic)
+            return evaluation.act_on_obs(learner, params, obs, info, key, deterministic,
+                                         missing_history=f"{config.learner.algo}: pass "
+                                         "info=state.info")
         return policy
 
     return make_policy, acting, rows

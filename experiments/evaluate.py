@@ -40,6 +40,7 @@ import time
 
 import numpy as np
 
+from dadac_jax.run_log import write_atomic
 from experiments import _startup
 
 
@@ -144,9 +145,7 @@ def write_html(path: str, env, episode, title: str) -> int:
         f"<br>{_age_svg(ages)}</div>")
     page = page.replace("<title>Brax visualizer</title>", f"<title>{html.escape(title.replace(chr(10), ' '))}</title>", 1)
     page = page.replace("<body>", "<body>\n" + panel, 1)
-    with open(path + ".tmp", "w") as f:
-        f.write(page)
-    os.replace(path + ".tmp", path)
+    write_atomic(path, page)
     return len(states)
 
 
@@ -197,11 +196,7 @@ def _save_entry(run_dir: str, entry: dict) -> str:
             print(f"warning: {path} is unreadable ({e}); starting it again", file=sys.stderr)
     setting = ("step", "episodes", "obs_delay", "action_delay", "seeds")
     entries = [e for e in entries if any(e.get(k) != entry[k] for k in setting)] + [entry]
-    with open(path + ".tmp", "w") as f:
-        json.dump({"evaluations": entries}, f, indent=2)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(path + ".tmp", path)
+    write_atomic(path, json.dumps({"evaluations": entries}, indent=2))
     return path
 
 

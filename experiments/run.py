@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -87,12 +88,21 @@ def _short(value) -> str:
     return str(value)
 
 
+@functools.lru_cache(maxsize=None)
+def _preset_dict(preset: str) -> dict:
+    """``presets.make(preset).to_dict()``, made once per process (the help
+    text reads it for every flag)."""
+    from dadac_jax import presets
+
+    return presets.make(preset).to_dict()
+
+
 def preset_changes(preset: str, base: str = "paper") -> str:
     """What ``preset`` changes from ``base``, in one line, from the configs
     themselves (``hidden_sizes 64,64, batch_size 64, lr 1e-3, ...``)."""
-    from dadac_jax import checkpoint, presets
+    from dadac_jax import checkpoint
 
-    a, b = presets.make(base).to_dict(), presets.make(preset).to_dict()
+    a, b = _preset_dict(base), _preset_dict(preset)
     diffs = {key: new for key, _, new in checkpoint.config_differences(a, b)}
     diffs.update({key: b[key] for key in checkpoint.RESUMABLE_FIELDS  # budgets, schedules
                   if key in a and a[key] != b.get(key)})
@@ -192,7 +202,7 @@ def preset_defaults(path: str, none_means=None) -> str:
     from dadac_jax import presets
 
     def value(preset):
-        d = presets.make(preset).to_dict()
+        d = _preset_dict(preset)
         for part in path.split("."):
             d = d[part]
         return d
