@@ -140,6 +140,17 @@ class LearnerConfig:
       ``phi' <- (1 - tau_pi) phi' + tau_pi phi`` with ``tau_pi =
       target_policy_tau`` (None: ``tau``).
 
+    Cheaper estimators of the value-corrected target (dadac, sac_vc only;
+    static, one at a time; :mod:`dadac_jax.learner` states the maths):
+
+    * ``offset_samples=M``: each window draws ``M`` offsets from its offset
+      weights and the target networks run on those only (None: every offset,
+      the exact correction);
+    * ``segment_length=L``: the batch is ``batch_size / L`` segments of ``L``
+      consecutive windows of one env row, and the target networks run once
+      per position of a segment, shared by the windows that hold it (1: one
+      window per sample).
+
     Traced (copied into ``LearnerState.hparams`` by ``init``): ``critic_lr``,
     ``actor_lr``, ``alpha_lr``, ``gamma``, ``tau``, ``tau_b``,
     ``target_entropy`` (None: ``-action_size``). ``init_alpha`` sets the
@@ -181,6 +192,14 @@ class LearnerConfig:
                                                  "actor")
     target_policy_tau: Optional[float] = _option(None, "Polyak rate of the target actor",
                                                   none_means="tau")
+    offset_samples: Optional[int] = _option(
+        None, "value correction (dadac, sac_vc) on M offsets drawn per window from its offset "
+        "weights instead of on every offset: an unbiased estimate of the exact update at about "
+        "SAC's cost", none_means="every offset (exact)")
+    segment_length: int = _option(
+        1, "value correction (dadac, sac_vc) on segments of L consecutive windows of one env "
+        "row: the target networks run once per position (L + K rows, not L (K + 1)); the batch "
+        "size must be a multiple of L")
 
     def __post_init__(self):
         algorithms.get(self.algo)  # a ValueError naming the valid ones
@@ -221,6 +240,26 @@ class LearnerConfig:
             raise ValueError(f"target_policy_tau={self.target_policy_tau!r} is given but "
                              "target_policy is False")
         check_int("bpql_delay", self.bpql_delay, minimum=0, allow_none=True)
+        self._check_estimators()
+
+    def _check_estimators(self) -> None:
+        """``offset_samples`` and ``segment_length``: cheaper estimates of the
+        value-corrected target, so only for algorithms that have one."""
+        check_int("offset_samples", self.offset_samples, allow_none=True)
+        check_int("segment_length", self.segment_length)
+        sampled, segmented = self.offset_samples is not None, self.segment_length != 1
+        if (sampled or segmented) and not self.value_correction:
+            name = "offset_samples" if sampled else "segment_length"
+            value = self.offset_samples if sampled else self.segment_length
+            raise ValueError(f"{name}={value} applies to the value-corrected target only "
+                             f"(dadac, sac_vc); {self.algo} has a one-step target")
+        if sampled and segmented:
+            raise ValueError(f"offset_samples={self.offset_samples} and segment_length="
+                             f"{self.segment_length} are two estimators of the same target: "
+                             "choose one")
+        if self.batch_size % self.segment_length:
+            raise ValueError(f"batch_size {self.batch_size} is not a multiple of segment_length "
+                             f"{self.segment_length}")
 
     def action_history(self, delay: delays_lib.DelayLike) -> int:
         """How many past actions the actor's input holds for the total ``delay``
@@ -516,7 +555,8 @@ RESUMABLE_FIELDS = frozenset({"total_steps", "eval_every", "eval_episodes", "che
 ADDED_FIELDS = {"learner.matmul_dtype": "float32", "learner.log_std_min": -20.0,
                 "learner.log_std_max": 2.0, "learner.target_policy": False,
                 "learner.target_policy_tau": None, "warmup_actions": "uniform",
-                "learner.discount_mode": "offset"}
+                "learner.discount_mode": "offset", "learner.offset_samples": None,
+                "learner.segment_length": 1}
 
 def _flatten(d: dict, prefix: str = "") -> dict:
     out = {}

@@ -82,6 +82,7 @@ import optax
 from dadac_jax import algorithms, baselines, env_info
 from dadac_jax import delays as delays_lib
 from dadac_jax import losses
+from dadac_jax import replay as replay_lib
 from dadac_jax import targets
 from dadac_jax.config import Hyperparams, LearnerConfig  # defined with the other configs
 from dadac_jax.networks import (CriticOutput, TanhGaussianActor, TwinCritic, action_from_noise,
@@ -104,7 +105,9 @@ __all__ = [
     "make_target_spec",
     "PreparedBatch",
     "prepare_batch",
+    "draw_offsets",
     "on_window",
+    "entry_values",
     "TargetValues",
     "target_values",
     "CriticTargets",
@@ -295,37 +298,61 @@ class TargetSpec(NamedTuple):
         an int array (the target networks run on these only).
       full_support: every offset has ``p_k > 0``.
       discount_mode: ``"one"`` or ``"offset"`` (:mod:`dadac_jax.targets`).
+      offset_samples: ``M`` offsets drawn per window (:func:`draw_offsets`),
+        or None: every offset on the support (the exact correction).
+      segment_length: ``L`` windows per segment of consecutive transitions
+        (:func:`dadac_jax.replay.segment_windows`); 1: one window per sample.
     """
 
     pmf: np.ndarray
     support: Any
     full_support: bool
     discount_mode: str
+    offset_samples: Optional[int] = None
+    segment_length: int = 1
 
     @property
     def window(self) -> int:
         return int(self.pmf.shape[0])
 
+    @property
+    def span(self) -> int:
+        """Transitions per sample: ``window``, or ``L + window - 1`` per segment."""
+        return self.window + self.segment_length - 1
 
-def make_target_spec(pmf, discount_mode: str) -> TargetSpec:
+
+def make_target_spec(pmf, discount_mode: str, offset_samples: Optional[int] = None,
+                     segment_length: int = 1) -> TargetSpec:
     """The :class:`TargetSpec` of an offset PMF (a vector whose entries sum to 1)."""
     pmf = np.asarray(pmf, np.float32)
     targets.check_discount_mode(discount_mode)
+    check_int("offset_samples", offset_samples, allow_none=True)
+    check_int("segment_length", segment_length)
     support = np.nonzero(pmf > 0)[0]
     full_support = len(support) == pmf.shape[0]
     if support[-1] - support[0] + 1 == len(support):  # contiguous: slices, not gathers
         support = slice(int(support[0]), int(support[-1]) + 1)
-    return TargetSpec(pmf, support, bool(full_support), discount_mode)
+    return TargetSpec(pmf, support, bool(full_support), discount_mode, offset_samples,
+                      int(segment_length))
 
 
 class PreparedBatch(NamedTuple):
     """Step 1 of an update: what the targets need of one batch.
 
-    ``weights [B, W]`` and ``valid [B]`` (:func:`dadac_jax.targets.offset_weights`),
-    ``reward [B, W]``, and the target networks' inputs on the support:
-    ``next_obs [B, S, O]``, ``next_input [B, S, P]`` (the actor's input at
-    each next observation) and ``noise [B, S, A]`` (standard normal, for
-    ``a'_k``). Every position whose weight is 0 is zeroed.
+    The loss's *entries* per sample: the window's ``W`` offsets (exact, and
+    segments), or its ``M`` drawn offsets (``offset_samples``).
+
+    ``weights [B, E]`` (the loss's weight of each entry: the offset weights
+    of :func:`dadac_jax.targets.offset_weights`, or :func:`draw_offsets`'s)
+    and ``valid [B]``, ``reward [B, E]``, and the target networks' inputs
+    ``next_obs [.., O]``, ``next_input [.., P]`` (the actor's input at each
+    next observation) and ``noise [.., A]`` (standard normal, for ``a'``):
+    ``[B, S]`` on the PMF's support (exact), ``[B, M]`` at the draws, or
+    ``[B / L, L + W - 1]`` at the positions of each segment. Every entry
+    whose weight is 0 is zeroed, and so is every unwritten segment position.
+    With draws, ``terminated [B, M]`` and ``offsets [B, M]`` (int32) give
+    each draw's end flag and offset (None otherwise: the entries are the
+    window's positions).
     """
 
     weights: jax.Array
@@ -334,6 +361,47 @@ class PreparedBatch(NamedTuple):
     next_obs: jax.Array
     next_input: jax.Array
     noise: jax.Array
+    terminated: Optional[jax.Array] = None
+    offsets: Optional[jax.Array] = None
+
+
+def draw_offsets(key: jax.Array, weights: jax.Array,
+                 num_samples: int) -> tuple[jax.Array, jax.Array]:
+    """``M`` offsets of one window drawn from its offset weights ``w [W]``.
+
+    ``k_j ~ w / sum(w)`` independently for ``j < M`` (with replacement), each
+    draw weighted ``sum(w) / M``. For any per-offset quantity ``f``,
+
+        E[sum_j (sum(w) / M) f(k_j)] = M (sum(w) / M) sum_k (w_k / sum(w)) f(k)
+                                     = sum_k w_k f(k),
+
+    so a loss that is linear in the offset weights gets an unbiased
+    estimate of its exact value and gradient. Both critic losses are (given
+    the targets, which carry no gradient): the DSAC-T surrogate is
+    ``sum_k w_k l_k(theta)`` (:func:`dadac_jax.losses.dsac_t_loss`), and the
+    expected-value loss ``1/2 (Q - sum_k w_k y_k)^2`` has the gradient
+    ``(Q - sum_k w_k y_k) dQ/dtheta``, linear in ``w`` (its value, not its
+    gradient, is biased by the draws' variance). The target networks' own
+    noise is drawn per draw, as the exact path draws it per offset.
+
+    A window without weight (``sum(w) = 0``, a sample left out of the loss)
+    draws offset 0 with weight 0.
+
+    Returns ``(offsets int32 [M], draw weights float32 [M])``.
+    """
+    m = check_int("num_samples", num_samples)
+    used = weights > 0
+    total = jnp.sum(weights)
+    logits = jnp.where(used, jnp.log(jnp.where(used, weights, 1.0)), -jnp.inf)
+    k = jax.random.categorical(key, logits, shape=(m,))
+    k = jnp.where(total > 0, k, 0).astype(jnp.int32)
+    return k, jnp.full((m,), total / m, jnp.float32)
+
+
+def _window_weights(spec: TargetSpec, windows: Batch) -> tuple[jax.Array, jax.Array]:
+    pmf = jnp.asarray(spec.pmf)
+    return jax.vmap(lambda te, tr, m: targets.offset_weights(pmf, te, tr, in_buffer=m))(
+        windows.terminated, windows.truncated, windows.mask)
 
 
 def prepare_batch(spec: TargetSpec, view: baselines.CriticView, key: jax.Array,
@@ -346,12 +414,19 @@ def prepare_batch(spec: TargetSpec, view: baselines.CriticView, key: jax.Array,
     that not even a NaN reaches a gradient (a masked-out NaN still poisons
     backprop through a net). The noise is drawn for the whole window, then
     cut to the support, so skipping ``p_k = 0`` offsets changes no number.
+
+    With ``spec.offset_samples`` the entries are :func:`draw_offsets`'s
+    draws (keys split from ``key``); with ``spec.segment_length > 1``
+    ``view.critic`` holds segments (:func:`dadac_jax.replay.segment_windows`
+    gives their windows) and the networks' inputs are the segments'
+    positions.
     """
+    if spec.segment_length > 1:
+        return _prepare_segments(spec, view, key, action_size)
     batch = view.critic
-    pmf = jnp.asarray(spec.pmf)
-    weights, valid = jax.vmap(
-        lambda te, tr, m: targets.offset_weights(pmf, te, tr, in_buffer=m)
-    )(batch.terminated, batch.truncated, batch.mask)
+    weights, valid = _window_weights(spec, batch)
+    if spec.offset_samples is not None:
+        return _prepare_draws(spec, view, weights, valid, key, action_size)
     used = weights > 0  # [B, W]
     on_support = lambda x: x if spec.full_support else x[:, spec.support]  # noqa: E731
     return PreparedBatch(
@@ -363,12 +438,53 @@ def prepare_batch(spec: TargetSpec, view: baselines.CriticView, key: jax.Array,
     )
 
 
+def _prepare_draws(spec, view, weights, valid, key, action_size) -> PreparedBatch:
+    """:func:`prepare_batch` at ``M`` drawn offsets per window."""
+    batch = view.critic
+    k_draw, k_noise = jax.random.split(key)
+    b, m = weights.shape[0], spec.offset_samples
+    offsets, draw_w = jax.vmap(lambda k, w: draw_offsets(k, w, m))(
+        jax.random.split(k_draw, b), weights)
+    used = draw_w > 0  # [B, M]
+    at_draws = lambda x: _zero_where_not(used, x[jnp.arange(b)[:, None], offsets])  # noqa: E731
+    return PreparedBatch(
+        weights=draw_w, valid=valid, reward=at_draws(batch.reward),
+        next_obs=at_draws(batch.next_obs), next_input=at_draws(view.next_actor_input),
+        noise=jax.random.normal(k_noise, (b, m, action_size)),
+        terminated=at_draws(batch.terminated), offsets=offsets)
+
+
+def _prepare_segments(spec, view, key, action_size) -> PreparedBatch:
+    """:func:`prepare_batch` on segments: the windows' weights and rewards,
+    the networks' inputs at every written position of every segment."""
+    seg = view.critic
+    windows = replay_lib.segment_windows(seg, spec.window)
+    weights, valid = _window_weights(spec, windows)
+    return PreparedBatch(
+        weights=weights, valid=valid, reward=_zero_where_not(weights > 0, windows.reward),
+        next_obs=_zero_where_not(seg.mask, seg.next_obs),
+        next_input=_zero_where_not(seg.mask, view.next_actor_input),
+        noise=jax.random.normal(key, seg.reward.shape + (action_size,)))
+
+
 def on_window(spec: TargetSpec, x: jax.Array) -> jax.Array:
     """``[B, S, ...]`` values on the support -> ``[B, W, ...]`` (0 elsewhere)."""
     if spec.full_support:
         return x
     out = jnp.zeros((x.shape[0], spec.window) + x.shape[2:], x.dtype)
     return out.at[:, spec.support].set(x)
+
+
+def entry_values(spec: TargetSpec, x: jax.Array) -> jax.Array:
+    """The target networks' outputs ``x`` (at :class:`PreparedBatch`'s
+    network inputs) at the loss's entries, ``[B, E, ...]``: on the window
+    (:func:`on_window`), as drawn, or from the shared segment positions
+    (window ``i`` of a segment reads positions ``i .. i + W - 1``)."""
+    if spec.segment_length > 1:
+        return replay_lib.windows_of_positions(x, spec.segment_length, spec.window)
+    if spec.offset_samples is not None:
+        return x
+    return on_window(spec, x)
 
 
 class TargetValues(NamedTuple):
@@ -423,20 +539,26 @@ def critic_targets(spec: TargetSpec, prep: PreparedBatch, terminated: jax.Array,
     drawn from ``key`` (``g_k`` by ``spec.discount_mode``,
     :func:`dadac_jax.targets.offset_targets`).
     """
-    t_mean, ent = on_window(spec, values.mean), on_window(spec, values.entropy_term)
-    t_std = None if values.std is None else on_window(spec, values.std)
+    t_mean, ent = entry_values(spec, values.mean), entry_values(spec, values.entropy_term)
+    t_std = None if values.std is None else entry_values(spec, values.std)
     mode = spec.discount_mode
-    y = jax.vmap(targets.offset_targets, in_axes=(0, 0, 0, None, None))(
-        prep.reward, jnp.min(t_mean, axis=-1) - ent, terminated, gamma, mode)
+    if prep.offsets is None:  # the entries are the window's offsets
+        one_step = lambda v: jax.vmap(  # noqa: E731
+            targets.offset_targets, in_axes=(0, 0, 0, None, None))(
+                prep.reward, v, terminated, gamma, mode)
+    else:  # each draw at its own offset's discount
+        discount = targets.offset_discounts(spec.window - 1, gamma, mode)[prep.offsets]
+        one_step = lambda v: targets.one_step_target(  # noqa: E731
+            prep.reward, v, prep.terminated, discount)
+    y = one_step(jnp.min(t_mean, axis=-1) - ent)
     y_bar = jnp.sum(jnp.where(prep.weights > 0, prep.weights * y, 0.0), axis=-1)
     z = None
     if distributional:
         first_head = t_mean[..., 0] <= t_mean[..., 1]  # the head giving the min mean
         m_sel = jnp.where(first_head, t_mean[..., 0], t_mean[..., 1])
         s_sel = jnp.where(first_head, t_std[..., 0], t_std[..., 1])
-        z = jax.vmap(targets.sampled_offset_targets, in_axes=(0, 0, 0, 0, 0, 0, None, None))(
-            prep.reward, m_sel, s_sel, jax.random.normal(key, m_sel.shape), ent, terminated,
-            gamma, mode)
+        z = one_step(targets.sampled_value(m_sel, s_sel, jax.random.normal(key, m_sel.shape),
+                                           ent))
     return CriticTargets(y, y_bar, z)
 
 
@@ -636,7 +758,9 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
 
     pmf_np = (np.asarray(delay.pmf, np.float32) if config.value_correction
               else np.ones((1,), np.float32))
-    tspec = make_target_spec(pmf_np, config.discount_mode)
+    tspec = make_target_spec(pmf_np, config.discount_mode, config.offset_samples,
+                             config.segment_length)
+    segment_length = tspec.segment_length
     # The replay window; the targets run on the critic's view of it, whose
     # window is the PMF's length (the baselines view one step of a longer window).
     window = spec.window(tspec.window, history)
@@ -677,23 +801,31 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
             target_actor=jax.tree.map(jnp.copy, actor_params) if target_policy else None,
         )
 
+    span = window + segment_length - 1  # transitions per sample (per segment)
+
     def _check_batch(batch: Batch) -> Batch:
         if batch.reward.ndim != 2:
             raise ValueError(f"batch.reward must be [B, W], got shape {batch.reward.shape}")
         w = batch.reward.shape[1]
-        if w < window:
-            raise ValueError(f"batch window {w} is shorter than the learner's window {window} "
+        if w < span:
+            what = (f"the learner's window {window}" if segment_length == 1 else
+                    f"the {span} transitions of a segment of {segment_length} windows of {window}")
+            raise ValueError(f"batch window {w} is shorter than {what} "
                              f"({algo} with delay {delay.name!r}); sample longer windows")
         if batch.obs.shape[-1] != obs_size or batch.action.shape[-1] != action_size:
             raise ValueError(f"batch obs/action sizes {batch.obs.shape[-1]}/"
                              f"{batch.action.shape[-1]} do not match the learner's "
                              f"{obs_size}/{action_size}")
-        if w == window:
+        if w == span:
             return batch
-        return jax.tree.map(lambda x: x[:, :window], batch)
+        return jax.tree.map(lambda x: x[:, :span], batch)
 
     def view(batch: Batch) -> baselines.CriticView:
         return critic_view(spec, batch, history, policy_input)
+
+    def windows(batch: Batch) -> Batch:
+        """The windows a sample holds: itself, or a segment's ``L``."""
+        return batch if segment_length == 1 else replay_lib.segment_windows(batch, window)
 
     def _target_values(state: LearnerState, prep: PreparedBatch) -> TargetValues:
         next_actor = state.target_actor if target_policy else state.params.actor
@@ -705,12 +837,13 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         v = view(_check_batch(batch))
         k_next, k_z = jax.random.split(key)
         prep = prepare_batch(tspec, v, k_next, action_size)
-        return critic_update(uspec, state, v.critic, prep, _target_values(state, prep), k_z)
+        return critic_update(uspec, state, windows(v.critic), prep, _target_values(state, prep),
+                             k_z)
 
     def policy_step(state: LearnerState, batch: Batch, key: jax.Array):
         """Step 5: actor and temperature updates on obs_t, Polyak target update
         (of the target critic, and of the target actor when ``target_policy``)."""
-        return policy_update(uspec, state, view(_check_batch(batch)), key)
+        return policy_update(uspec, state, view(windows(_check_batch(batch))), key)
 
     def _finish(state: LearnerState, metrics: dict):
         metrics = dict(metrics,
@@ -755,7 +888,8 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         out = []
         for i in range(lead):
             values_i = jax.tree.map(lambda x: x[i], values)
-            state, metrics = critic_update(uspec, state, subs[i].critic, preps[i], values_i, k_z[i])
+            state, metrics = critic_update(uspec, state, windows(subs[i].critic), preps[i],
+                                           values_i, k_z[i])
             if i == lead - 1:
                 state = policy_step(state, jax.tree.map(lambda x: x[i], batches), k_policy[i])
             state, metrics = _finish(state, metrics)

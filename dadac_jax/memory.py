@@ -41,10 +41,17 @@ def memory_estimate(c: Components, state_shape: TrainState) -> dict:
     per_env = _nbytes(state_shape.env) // (s * n)
     return {
         "training state x2 (replay, env delay queues, learner)": 2 * _nbytes(state_shape),
-        "sampled windows": s * config.learner.batch_size * c.learner.window
+        "sampled windows": s * _sampled_transitions(config.learner, c.learner.window)
         * _bytes_per_transition(config, state_shape),
         "evaluation envs": s * config.eval_episodes * per_env if config.eval_every else 0,
     }
+
+
+def _sampled_transitions(learner_config, window: int) -> int:
+    """Transitions an update gathers: ``B`` windows of ``W``, and with segments
+    also the ``B / L`` segments of ``L + W - 1`` they are cut from."""
+    b, length = learner_config.batch_size, learner_config.segment_length
+    return b * window + (b // length * (length + window - 1) if length > 1 else 0)
 
 
 def total_memory_bytes() -> int:

@@ -112,14 +112,21 @@ def build(config: TrainConfig, env=None, obs_size: Optional[int] = None) -> Comp
         raise ValueError(f"{config.learner.algo} acts on the last {learner.action_history} actions "
                          f"sent but the env keeps {have} (envs.make(..., action_history="
                          f"{learner.action_history}))")
-    if config.replay_per_env < learner.window:
+    segment_length = config.learner.segment_length
+    span = learner.window + segment_length - 1
+    if config.replay_per_env < span:
+        what = (f"the {learner.window} consecutive transitions of one {config.learner.algo} "
+                f"sample window" if segment_length == 1 else
+                f"the {span} consecutive transitions of one segment of {segment_length} "
+                f"{config.learner.algo} windows of {learner.window}")
+        lower = f"lower {option('num_envs')}" + (
+            f" or {option('segment_length')}" if segment_length > 1 else "")
         raise ConfigError(
             f"the replay holds {config.replay_per_env} transitions per env (replay_size "
             f"{config.replay_size}, capped at total_steps {config.total_steps}, over "
-            f"{config.num_envs} envs), "
-            f"fewer than the {learner.window} consecutive transitions of one {config.learner.algo} "
-            f"sample window (total delay up to {env.total_delay.max_delay} steps): raise "
-            f"{option('total_steps')} or {option('replay_size')}, or lower {option('num_envs')}")
+            f"{config.num_envs} envs), fewer than {what} (total delay up to "
+            f"{env.total_delay.max_delay} steps): raise "
+            f"{option('total_steps')} or {option('replay_size')}, or {lower}")
     replay = replay_lib.make_replay(config.replay_per_env, config.num_envs, learner.window)
     return Components(config, env, learner, replay)
 
@@ -174,8 +181,10 @@ def _make_train(c: Components):
     n = config.num_envs
     env_repeats, updates_per_iter = config.iteration
     b = config.learner.batch_size
-    groups = math.gcd(n, b)  # min(n, b) when one divides the other
-    rows_per_group, samples_per_group = n // groups, b // groups
+    segment_length = config.learner.segment_length
+    draws = b // segment_length  # samples (windows, or segments of windows) per update
+    groups = math.gcd(n, draws)  # min(n, draws) when one divides the other
+    rows_per_group, samples_per_group = n // groups, draws // groups
     action_size = env.action_size
     uniform_warmup = config.warmup_actions == "uniform"
 
@@ -190,12 +199,18 @@ def _make_train(c: Components):
         parts = jax.vmap(init_one)(keys)
         return TrainState(*parts, step=jnp.int32(0), updates=jnp.int32(0))
 
+    if segment_length == 1:
+        sample_group = lambda s, k: replay.sample(s, k, samples_per_group)  # noqa: E731
+    else:
+        sample_group = lambda s, k: replay.sample_segments(  # noqa: E731
+            s, k, samples_per_group, segment_length)
+
     def sample(replay_state, key):
         """Stratified over env rows: ``groups`` groups of rows, vmapped."""
         grouped = jax.tree.map(lambda x: x.reshape((groups, rows_per_group) + x.shape[1:]), replay_state)
         keys = jax.random.split(key, groups)
-        batch = jax.vmap(lambda s, k: replay.sample(s, k, samples_per_group))(grouped, keys)
-        return jax.tree.map(lambda x: x.reshape((b,) + x.shape[2:]), batch)
+        batch = jax.vmap(sample_group)(grouped, keys)
+        return jax.tree.map(lambda x: x.reshape((draws,) + x.shape[2:]), batch)
 
     def env_step(carry, key, params, learning):
         env_state, replay_state, ep_return, ep_length, stats = carry

@@ -39,6 +39,8 @@ __all__ = [
     "ReplayState",
     "Replay",
     "make_replay",
+    "segment_windows",
+    "windows_of_positions",
     "stored_dtype",
     "bytes_per_transition",
     "replay_bytes",
@@ -70,9 +72,18 @@ class Replay(NamedTuple):
       sample: ``sample(state, key, batch_size) -> Batch``: rows uniform over
         the rows in ``state``, start times uniform over each row's stored
         transitions; leaves ``[B, window, ...]`` plus ``mask [B, window]``.
+      sample_segments: ``sample_segments(state, key, num_segments, length)
+        -> Batch``: ``num_segments`` segments of ``length`` consecutive
+        windows, each gathered once as ``length + window - 1`` consecutive
+        transitions of one row (leaves ``[num_segments, length + window - 1,
+        ...]``); rows and start times drawn as in ``sample``, so window ``i``
+        of a segment starts ``i`` steps after the drawn time (it is masked
+        where it runs past the newest transition).
+        :func:`segment_windows` gives the windows.
       sample_indices: ``sample_indices(state, key, batch_size) -> (rows,
         starts)``, int32 ``[B]`` each (start = logical time).
-      gather: ``gather(state, rows, starts) -> Batch`` for given indices.
+      gather: ``gather(state, rows, starts, span=window) -> Batch`` for given
+        indices: ``span`` consecutive transitions from each start.
       size: ``size(state) -> int32 [N]``, transitions currently stored per row.
       capacity_per_env, num_envs, window: ints.
     """
@@ -80,6 +91,7 @@ class Replay(NamedTuple):
     init: Callable
     add: Callable
     sample: Callable
+    sample_segments: Callable
     sample_indices: Callable
     gather: Callable
     size: Callable
@@ -176,8 +188,8 @@ def make_replay(capacity_per_env: int, num_envs: int, window: int) -> Replay:
                                    dtype=jnp.int32)
         return row, start
 
-    def gather(state: ReplayState, row: jax.Array, start: jax.Array) -> Batch:
-        times = start[:, None] + jnp.arange(window, dtype=jnp.int32)[None, :]  # [B, W]
+    def gather(state: ReplayState, row: jax.Array, start: jax.Array, span: int = window) -> Batch:
+        times = start[:, None] + jnp.arange(span, dtype=jnp.int32)[None, :]  # [B, span]
         slot = times % cap
         mask = times < state.count[row][:, None]
         d = jax.tree.map(lambda x: x[row[:, None], slot], state.data)
@@ -189,5 +201,38 @@ def make_replay(capacity_per_env: int, num_envs: int, window: int) -> Replay:
         row, start = sample_indices(state, key, batch_size)
         return gather(state, row, start)
 
-    return Replay(init=init, add=add, sample=sample, sample_indices=sample_indices,
-                  gather=gather, size=size, capacity_per_env=cap, num_envs=n_envs, window=window)
+    def sample_segments(state: ReplayState, key: jax.Array, num_segments: int,
+                        length: int) -> Batch:
+        num_segments = check_int("num_segments", num_segments)
+        span = check_int("length", length) + window - 1
+        if span > cap:
+            raise ValueError(f"segments of {length} windows span {span} transitions, more than "
+                             f"the {cap} slots per env row")
+        row, start = sample_indices(state, key, num_segments)
+        return gather(state, row, start, span)
+
+    return Replay(init=init, add=add, sample=sample, sample_segments=sample_segments,
+                  sample_indices=sample_indices, gather=gather, size=size,
+                  capacity_per_env=cap, num_envs=n_envs, window=window)
+
+
+def windows_of_positions(x: jax.Array, length: int, window: int) -> jax.Array:
+    """Per-position values of segments, ``[N, length + window - 1, ...]``, as
+    the values of their windows, ``[N * length, window, ...]``: window
+    ``n * length + i`` holds positions ``i .. i + window - 1`` of segment ``n``."""
+    if x.shape[1] != length + window - 1:
+        raise ValueError(f"segments of {length} windows of {window} hold {length + window - 1} "
+                         f"positions, got {x.shape[1]}")
+    idx = np.arange(length)[:, None] + np.arange(window)[None, :]  # [L, W], static
+    return x[:, idx].reshape((x.shape[0] * length, window) + x.shape[2:])
+
+
+def segment_windows(segments: Batch, window: int) -> Batch:
+    """The windows of a batch of segments (``Replay.sample_segments``): a
+    :class:`~dadac_jax.types.Batch` of ``N * L`` windows of ``window``
+    transitions, ``L = positions - window + 1`` (see :func:`windows_of_positions`)."""
+    length = segments.reward.shape[1] - window + 1
+    if length < 1:
+        raise ValueError(f"segments of {segments.reward.shape[1]} positions are shorter than "
+                         f"the window {window}")
+    return jax.tree.map(lambda x: windows_of_positions(x, length, window), segments)

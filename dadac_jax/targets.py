@@ -45,6 +45,7 @@ __all__ = [
     "one_step_target",
     "offset_targets",
     "sampled_offset_targets",
+    "sampled_value",
     "corrected_target",
     "clip_to_bound",
 ]
@@ -185,9 +186,16 @@ def sampled_offset_targets(reward: jax.Array, next_mean: jax.Array, next_std: ja
 
     with ``entropy_term = alpha log pi(a' | s')`` and ``noise ~ N(0, 1)``.
     """
+    return offset_targets(reward, sampled_value(next_mean, next_std, noise, entropy_term, noise_clip),
+                          terminated, gamma, discount_mode)
+
+
+def sampled_value(next_mean: jax.Array, next_std: jax.Array, noise: jax.Array,
+                  entropy_term: jax.Array, noise_clip: float = 3.0) -> jax.Array:
+    """DSAC-T's sampled soft next value (elementwise, any shape):
+    ``next_mean + next_std clip(noise, -c, c) - entropy_term``."""
     eps = jnp.clip(noise, -noise_clip, noise_clip)
-    sampled_value = next_mean + next_std * eps - entropy_term
-    return offset_targets(reward, sampled_value, terminated, gamma, discount_mode)
+    return next_mean + next_std * eps - entropy_term
 
 
 def corrected_target(reward: jax.Array, next_value: jax.Array, terminated: jax.Array,
