@@ -42,6 +42,7 @@ import numpy as np
 from dadac_jax import algorithms
 from dadac_jax import delays as delays_lib
 from dadac_jax import targets
+from dadac_jax.errors import ConfigError, option
 from dadac_jax.networks import ACTIVATIONS, MATMUL_DTYPES, dense_dot_general, get_activation
 from dadac_jax.validation import check_int, check_number
 
@@ -248,18 +249,17 @@ class LearnerConfig:
         check_int("offset_samples", self.offset_samples, allow_none=True)
         check_int("segment_length", self.segment_length)
         sampled, segmented = self.offset_samples is not None, self.segment_length != 1
+        given = lambda name: option(name, str(getattr(self, name)), str(getattr(self, name)))  # noqa: E731
         if (sampled or segmented) and not self.value_correction:
-            name = "offset_samples" if sampled else "segment_length"
-            value = self.offset_samples if sampled else self.segment_length
-            raise ValueError(f"{name}={value} applies to the value-corrected target only "
-                             f"(dadac, sac_vc); {self.algo} has a one-step target")
+            raise ConfigError(f"{given('offset_samples' if sampled else 'segment_length')} "
+                              f"applies to the value-corrected target only (dadac, sac_vc); "
+                              f"{self.algo} has a one-step target")
         if sampled and segmented:
-            raise ValueError(f"offset_samples={self.offset_samples} and segment_length="
-                             f"{self.segment_length} are two estimators of the same target: "
-                             "choose one")
+            raise ConfigError(f"{given('offset_samples')} and {given('segment_length')} are two "
+                              "estimators of the same target: choose one")
         if self.batch_size % self.segment_length:
-            raise ValueError(f"batch_size {self.batch_size} is not a multiple of segment_length "
-                             f"{self.segment_length}")
+            raise ConfigError(f"{option('batch_size')} {self.batch_size} is not a multiple of "
+                              f"{option('segment_length')} {self.segment_length}")
 
     def action_history(self, delay: delays_lib.DelayLike) -> int:
         """How many past actions the actor's input holds for the total ``delay``

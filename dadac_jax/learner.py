@@ -45,6 +45,21 @@ with the static :class:`TargetSpec` of its targets):
 Which critic, target and inputs an ``algo`` uses is its row of the
 algorithm table, :mod:`dadac_jax.algorithms`.
 
+Two cheaper estimators of the value-corrected target (dadac, sac_vc), static
+switches of :class:`LearnerConfig` (docs/design.md section 4.8):
+
+* ``offset_samples=M``: step 1 draws ``M`` offsets per window from its
+  offset weights (:func:`draw_offsets`, each weighted ``sum(w) / M``) and
+  steps 2-4 run on those entries only: an unbiased estimate of the exact
+  critic gradient, whose losses are linear in the weights;
+* ``segment_length=L``: ``update`` takes ``B / L`` *segments* of ``L + W - 1``
+  consecutive transitions (``Replay.sample_segments``); step 2 runs once per
+  position and window ``i`` of a segment reads positions ``i .. i + W - 1``
+  (:func:`entry_values`); steps 3-5 see the ``B`` windows
+  (:func:`dadac_jax.replay.segment_windows`).
+
+None and 1 are the exact correction, the same program as before they existed.
+
 Hyperparameters that may change without recompiling (learning rates,
 ``gamma``, ``tau``, ``tau_b``, target entropy) live in ``state.hparams`` as
 float32 scalars: replace them for a sweep, or ``vmap`` ``init`` over
@@ -192,7 +207,8 @@ class Learner(NamedTuple):
         ``state.step % policy_delay == policy_delay - 1``, an actor,
         temperature and target update, after the critic step). ``batch`` is
         a :class:`~dadac_jax.types.Batch` with window >= ``window`` (extra
-        positions are ignored). ``do_policy`` overrides
+        positions are ignored); with ``segment_length = L > 1``, ``B / L``
+        segments of at least ``L + window - 1`` positions. ``do_policy`` overrides
         the schedule with a bool; pass an *unbatched* one when vmapping over
         seeds (e.g. from a shared update counter, ``in_axes=(0, 0, 0,
         None)``): a predicate batched by vmap turns the ``lax.cond`` into a

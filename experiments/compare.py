@@ -190,7 +190,7 @@ def main(argv=None) -> int:
             try:
                 config = run_cli.config_from_args(vargs, parser, algo=algo)
             except (ValueError, TypeError) as e:
-                parser.error(f"{label}: {e}")
+                parser.error(f"{label}: {run_cli.cli_message(e)}")
             runs.append((label, algo if variant is None else f"{algo}-{variant}", algo,
                          variant or "", flags, config))
     first = runs[0][-1]

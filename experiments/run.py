@@ -369,7 +369,7 @@ def main(argv=None) -> int:
     try:
         config = config_from_args(args, parser)
     except (ValueError, TypeError) as e:
-        parser.error(str(e))
+        parser.error(cli_message(e))
     out = args.resume or args.out or default_out(config)
     compile_cache.enable()
 

@@ -104,10 +104,10 @@ POINT = make_env(delays.uniform(0, 2))
 MATCH = make_env(delays.uniform(1, 3), match=True)
 
 
-def make_setup(algo, task=POINT, matmul_dtype="float32"):
+def make_setup(algo, task=POINT, matmul_dtype="float32", **estimator):
     cfg = LearnerConfig(algo=algo, hidden_sizes=(64, 64), batch_size=128, gamma=0.9,
                         critic_lr=1e-3, actor_lr=1e-3, alpha_lr=1e-3, tau=0.01,
-                        matmul_dtype=matmul_dtype)
+                        matmul_dtype=matmul_dtype, **estimator)
     learner = make_learner(cfg, 1, 1, task.delay)
     replay = make_replay(4096, N_ENVS, learner.window)
     return learner, replay
@@ -137,6 +137,12 @@ def make_run(learner, replay, task=POINT, iterations=500, warmup=60, updates_per
     example = Transition(jnp.zeros((1,)), jnp.zeros((1,)), jnp.zeros(()), jnp.zeros((1,)),
                          jnp.zeros((), bool), jnp.zeros((), bool))
 
+    length, batch_size = learner.config.segment_length, learner.config.batch_size
+    if length == 1:
+        sample = lambda rs, k: replay.sample(rs, k, batch_size)  # noqa: E731
+    else:
+        sample = lambda rs, k: replay.sample_segments(rs, k, batch_size // length, length)  # noqa: E731
+
     def iteration(carry, inp):
         ls, rs, es = carry
         i, k = inp
@@ -150,7 +156,7 @@ def make_run(learner, replay, task=POINT, iterations=500, warmup=60, updates_per
 
         def one_update(ls, k):
             k_s, k_u = jax.random.split(k)
-            return learner.update(ls, replay.sample(rs, k_s, learner.config.batch_size), k_u)
+            return learner.update(ls, sample(rs, k_s), k_u)
 
         updates = lambda l: jax.lax.scan(one_update, l, jax.random.split(k_upd, updates_per_step))  # noqa: E731
         no_metrics = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), jax.eval_shape(updates, ls)[1])
@@ -221,6 +227,32 @@ def test_variant_learns(algo, matmul_dtype):
 SEEDS = 2
 
 
+def match_returns(algo, **estimator):
+    """Per-seed returns on MATCH after training (seeds vmapped), and the
+    untrained policy's."""
+    k_eval = jax.random.key(123)
+    learner, replay = make_setup(algo, MATCH, **estimator)
+    run = jax.jit(jax.vmap(make_run(learner, replay, MATCH, iterations=300)))
+    init_ls, ls, metrics = run(jax.random.split(jax.random.key(0), SEEDS))
+    assert all(np.isfinite(np.asarray(v)).all() for v in metrics.values()), algo
+    per_seed = jax.vmap(lambda params: evaluate(
+        lambda o, k: learner.act(params, o, k, deterministic=True), k_eval, MATCH)[0])
+    return np.asarray(per_seed(ls.params)), np.asarray(per_seed(init_ls.params))
+
+
+@pytest.mark.parametrize("algo, estimator", [
+    ("dadac", dict(offset_samples=1)), ("dadac", dict(segment_length=8)),
+    ("sac_vc", dict(offset_samples=1)),
+])
+def test_cheap_estimators_learn_when_the_reward_arrives_late(algo, estimator):
+    """Sampled offsets and shared segments meet, on every seed, the bound the
+    exact value correction meets on MATCH (below), which SAC and DSAC miss."""
+    returns, frozen = match_returns(algo, **estimator)
+    print(algo, estimator, np.round(returns, 2).tolist(), "frozen", np.round(frozen, 2).tolist())
+    assert np.all(frozen < -8.0)
+    assert np.all(returns > -3.0), (algo, estimator, returns)
+
+
 def test_value_correction_learns_when_the_reward_arrives_late():
     """On MATCH, DADAC and SAC + VC (every seed) reach a return that SAC, DSAC,
     the random and the frozen policies do not come near: the value correction
@@ -228,15 +260,9 @@ def test_value_correction_learns_when_the_reward_arrives_late():
     k_eval = jax.random.key(123)
     returns = {}
     for algo in ("dadac", "sac_vc", "sac", "dsac"):
-        learner, replay = make_setup(algo, MATCH)
-        run = jax.jit(jax.vmap(make_run(learner, replay, MATCH, iterations=300)))
-        init_ls, ls, metrics = run(jax.random.split(jax.random.key(0), SEEDS))
-        assert all(np.isfinite(np.asarray(v)).all() for v in metrics.values()), algo
-        per_seed = jax.vmap(lambda params: evaluate(
-            lambda o, k: learner.act(params, o, k, deterministic=True), k_eval, MATCH)[0])
-        returns[algo] = np.asarray(per_seed(ls.params))
+        returns[algo], untrained = match_returns(algo)
         if algo == "dadac":
-            frozen = np.asarray(per_seed(init_ls.params))
+            frozen = untrained
     random_ret = float(evaluate(lambda o, k: jax.random.uniform(k, o.shape, minval=-1.0, maxval=1.0),
                                 k_eval, MATCH)[0])
     print({a: np.round(r, 2).tolist() for a, r in returns.items()}, "random", round(random_ret, 2),
