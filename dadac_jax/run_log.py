@@ -30,7 +30,7 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["RunLog", "plot_curves", "read_rows", "write_atomic"]
+__all__ = ["RunLog", "plot_curves", "plot_panels", "read_rows", "write_atomic"]
 
 
 def _clean(v):
@@ -175,26 +175,36 @@ def plot_curves(curves: dict, path: str | os.PathLike, title: str = "",
     """One line per entry: ``name -> (steps [T], returns [T, seeds])``, the
     mean over seeds with a marker at each evaluation and, with several seeds,
     a band of one standard deviation; the legend says how many seeds."""
+    return plot_panels([(title, curves)], path, ylabel)
+
+
+def plot_panels(panels: list, path: str | os.PathLike,
+                ylabel: str = "evaluation return") -> Path:
+    """One figure, one panel per ``(title, curves)`` side by side, each drawn
+    as :func:`plot_curves` draws one; written atomically."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
-    for name, (steps, returns) in curves.items():
-        returns = np.atleast_2d(np.asarray(returns, float))
-        mean = np.nanmean(returns, axis=1)
-        std = np.nanstd(returns, axis=1)
-        seeds = returns.shape[1]
-        what = f"mean ± std of {seeds} seeds" if seeds > 1 else "1 seed"
-        line, = ax.plot(steps, mean, marker="o", markersize=3, label=f"{name} ({what})")
-        if seeds > 1:
-            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel(ylabel)
-    if title:
-        ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.4 * len(panels), 4.2), dpi=120,
+                             squeeze=False)
+    for ax, (title, curves) in zip(axes[0], panels):
+        for name, (steps, returns) in curves.items():
+            returns = np.atleast_2d(np.asarray(returns, float))
+            mean = np.nanmean(returns, axis=1)
+            std = np.nanstd(returns, axis=1)
+            seeds = returns.shape[1]
+            what = f"mean ± std of {seeds} seeds" if seeds > 1 else "1 seed"
+            line, = ax.plot(steps, mean, marker="o", markersize=3, label=f"{name} ({what})")
+            if seeds > 1:
+                ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2,
+                                lw=0)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(ylabel)
+        if title:
+            ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     tmp = Path(str(path) + ".tmp.png")
     fig.savefig(tmp)

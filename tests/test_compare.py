@@ -123,3 +123,30 @@ def test_compare_refuses_a_variant_named_twice(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         compare.main([*FLAGS, "--out", str(tmp_path / "x"), "--variant", "a=", "--variant", "a=--lr 1"])
     assert e.value.code == 2 and "twice" in capsys.readouterr().err
+
+
+def test_estimator_variants_train_and_plot_as_panels(tmp_path, capsys):
+    """The estimators through the whole command line: compare variants of
+    dadac (drawn offsets, segments) train end to end, and experiments.plot
+    draws the comparison as a panel from the runs' own logs."""
+    from experiments import plot
+
+    out = tmp_path / "estimators"
+    args = [*FLAGS, "--algos", "dadac", "--out", str(out),
+            "--variant", "m1=--offset-samples 1", "--variant", "l4=--segment-length 4"]
+    assert compare.main(args) == 0
+    for v, (m, length) in {"m1": (1, 1), "l4": (None, 4)}.items():
+        saved = json.loads((out / f"dadac-{v}" / "config.json").read_text())["learner"]
+        assert (saved["offset_samples"], saved["segment_length"]) == (m, length)
+        rows = [json.loads(x) for x in (out / f"dadac-{v}" / "metrics.jsonl").read_text().splitlines()]
+        train = [r for r in rows if r["kind"] == "train" and r.get("critic_loss") is not None]
+        assert train and all(np.isfinite(r["critic_loss"]) for r in train), v
+    title, curves = plot.comparison_curves(out)
+    assert title.startswith("point, obs delay uniform:0:2: 2 seeds, 400 steps")
+    assert list(curves) == ["dadac m1", "dadac l4"]
+    assert all(list(s) == [0, 200, 400] and r.shape == (3, 2) for s, r in curves.values())
+    png = tmp_path / "panels.png"
+    assert plot.main([str(out), str(out), "--out", str(png)]) == 0
+    assert png.stat().st_size > 1000
+    assert plot.main([str(tmp_path), "--out", str(png)]) == 2
+    assert "is not a comparison directory" in capsys.readouterr().err
