@@ -180,15 +180,19 @@ def plot_curves(curves: dict, path: str | os.PathLike, title: str = "",
 
 def plot_panels(panels: list, path: str | os.PathLike,
                 ylabel: str = "evaluation return") -> Path:
-    """One figure, one panel per ``(title, curves)`` side by side, each drawn
+    """One figure, one panel per ``(title, curves)``, two to a row, each drawn
     as :func:`plot_curves` draws one; written atomically."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(panels), figsize=(6.4 * len(panels), 4.2), dpi=120,
+    cols = min(2, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6.4 * cols, 4.2 * rows), dpi=120,
                              squeeze=False)
-    for ax, (title, curves) in zip(axes[0], panels):
+    for ax in axes.flat[len(panels):]:
+        ax.remove()
+    for ax, (title, curves) in zip(axes.flat, panels):
         for name, (steps, returns) in curves.items():
             returns = np.atleast_2d(np.asarray(returns, float))
             mean = np.nanmean(returns, axis=1)
