@@ -2,7 +2,8 @@
 
 Traced programs are read back from the program store
 (:mod:`dadac_jax.program_cache`) when a previous start left them, and the
-init and chunk programs compile concurrently.
+init, chunk and evaluation programs compile concurrently, with the XLA
+options of :func:`compiler_options`.
 """
 
 from __future__ import annotations
@@ -19,17 +20,47 @@ from dadac_jax.layout import make_mesh, shardings
 from dadac_jax.memory import check_memory
 from dadac_jax.programs import Components, TrainState, _make_train, build, make_evaluate
 
-__all__ = ["Programs", "compile_programs"]
+__all__ = ["Programs", "compile_programs", "compiler_options", "NO_YNN"]
+
+#: XLA CPU options with YNNPACK fusions off: dots go to Eigen (see :func:`compiler_options`).
+NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+def compiler_options(config: TrainConfig, mesh: jax.sharding.Mesh) -> dict | None:
+    """The XLA options a config's programs compile with: :data:`NO_YNN` on CPU
+    for a float32 learner with the exact value correction (dadac and sac_vc
+    with neither ``offset_samples`` nor segments), else XLA's defaults (None).
+
+    Measured on the 2-core CPU this project targets (humanoid, 1 update per
+    env step, the chunk program alone, both settings timed in alternate
+    chunks): exact DADAC made 1.10x the env steps/s with YNNPACK fusions off
+    (1.14x best chunk; 1.08x twice more under load), its target networks
+    running on 2,560 rows per update, where Eigen's dots are faster. With
+    SAC-sized target matmuls (256 rows: sac, dsac, the baselines, one
+    sampled offset) neither setting is reliably faster: SAC 1.05x quiet and
+    0.94x under load, DADAC with ``offset_samples=1`` 0.96x, within the
+    runs' noise; they keep XLA's defaults. bfloat16 always does: YNNPACK is
+    what runs its dots on AMX. Compile options are part of the compilation
+    cache's key; the program store holds traced programs, which they do
+    not change.
+    """
+    learner = config.learner
+    exact = (learner.value_correction and learner.offset_samples is None
+             and learner.segment_length == 1)
+    cpu = all(d.platform == "cpu" for d in mesh.devices.flat)
+    return dict(NO_YNN) if cpu and exact and learner.matmul_dtype == "float32" else None
 
 
 class Programs(NamedTuple):
     """A config's compiled programs (from :func:`compile_programs`).
 
     ``init() -> TrainState`` and ``run_chunk(state) -> (state, ChunkMetrics)``
-    (its input not donated: the caller may keep it) are compiled; ``evaluate(learner_states, key)`` is
-    jitted and compiles at its first call. ``state_shape`` is the state's
-    pytree of ``jax.ShapeDtypeStruct`` with its shardings. ``stored`` says whether the traced programs came
-    from the program store (no tracing this start).
+    (its input not donated: the caller may keep it) are compiled, and so is
+    ``evaluate(learner_states, key)`` when the config evaluates
+    (``eval_every > 0``; else it compiles at its first call). ``state_shape``
+    is the state's pytree of ``jax.ShapeDtypeStruct`` with its shardings.
+    ``stored`` says whether the traced programs came from the program store
+    (no tracing this start).
     """
 
     components: Components
@@ -57,8 +88,12 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
       ``(state.learner, key)``. An entry that is unreadable, fails those
       checks or fails to compile is traced again and overwritten, with a
       warning (as is a record that is not what it should be).
-    * ``init`` and ``run_chunk`` compile concurrently (XLA compiles outside
-      the GIL), so a cold start waits for the longer compile, not the sum.
+    * ``init``, ``run_chunk`` and, when the config evaluates, ``evaluate``
+      compile concurrently (XLA compiles outside the GIL; ``evaluate``'s
+      compile also overlaps the other two's tracing), so a cold start waits
+      for the longest compile, not the sum, and no evaluation stalls the run
+      to compile (about 21 s cold for the MJX humanoid).
+    * Every program compiles with :func:`compiler_options`.
     """
     import warnings
 
@@ -90,11 +125,15 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
     c = build(config, env, obs_size=meta["obs_size"] if meta else None)
     init, run_chunk = _make_train(c)
     evaluate = make_evaluate(config, c.env, c.learner)
+    options = compiler_options(config, mesh)
+    key_shape = jax.ShapeDtypeStruct((2,), jnp.uint32)
 
     if store is None:
         init_fn, run_fn = init, run_chunk
         state_shape = jax.eval_shape(init)
-        eval_j = jax.jit(evaluate)
+
+        def lower_evaluate(learner_shape):  # for these (sharded) learner states and a key
+            return jax.jit(evaluate, compiler_options=options).lower(learner_shape, key_shape)
     else:
         def stored_programs(rebuild=False):  # init and run_chunk, read back where they check out
             init_fn = store.function("init", init, lambda: (), rebuild=rebuild,
@@ -108,51 +147,60 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
 
         init_fn, run_fn = stored_programs()
         state_shape = init_fn.out_shape
-        learner_shape = state_shape.learner
-        key_shape = jax.ShapeDtypeStruct((2,), jnp.uint32)
 
-        @functools.lru_cache(maxsize=None)
-        def stored_evaluate():  # traced (or read back) at the first evaluation
+        def lower_evaluate(learner_shape):  # traced, or read back where it lowers here
             shapes = lambda: (learner_shape, key_shape)  # noqa: E731
+            lower = lambda fn: jax.jit(fn, compiler_options=options).lower(*shapes())  # noqa: E731
             fn = store.function("evaluate", evaluate, shapes)
-            if fn.from_store:
-                try:  # a program that cannot run here fails to lower
-                    jax.jit(fn).lower(*shapes())
-                except Exception as e:
-                    warnings.warn(f"program store entry {store.files('evaluate')[0]} failed to "
-                                  f"lower ({e!r}); tracing it again")
-                    fn = store.function("evaluate", evaluate, shapes, rebuild=True)
-            return jax.jit(fn)
+            try:  # a stored program that cannot run here fails to lower
+                return lower(fn)
+            except Exception as e:
+                if not fn.from_store:
+                    raise
+                warnings.warn(f"program store entry {store.files('evaluate')[0]} failed to "
+                              f"lower ({e!r}); tracing it again")
+                return lower(store.function("evaluate", evaluate, shapes, rebuild=True))
 
-        eval_j = lambda learner_states, key: stored_evaluate()(learner_states, key)  # noqa: E731
         if meta is None:
             store.save_meta({"obs_size": c.learner.obs_size})
     check_memory(c, state_shape)  # shapes only: nothing allocated or compiled yet
 
-    def compile_both(init_fn, run_fn, state_shape):  # -> init, run_chunk, sharded state shapes
+    def with_shardings(state_shape):  # -> its shardings, and its shapes carrying them
         sh = shardings(state_shape, mesh)
-        init_j = jax.jit(init_fn, out_shardings=sh)
+        return sh, jax.tree.map(lambda s, d: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=d),
+                                state_shape, sh)
+
+    def compile_both(init_fn, run_fn, state_shape, pool):  # -> init, run_chunk, sharded shapes
+        sh, state_shape = with_shardings(state_shape)
+        init_j = jax.jit(init_fn, out_shardings=sh, compiler_options=options)
         # Not donated: the trainer keeps the last completed state while the next chunk runs.
-        run_j = jax.jit(run_fn, in_shardings=(sh,))
-        state_shape = jax.tree.map(lambda s, d: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=d),
-                                   state_shape, sh)
-        # Lowering is Python (serial); the two compiles then overlap.
+        run_j = jax.jit(run_fn, in_shardings=(sh,), compiler_options=options)
+        # Lowering is Python (serial); the compiles then overlap.
         lowered = (init_j.lower(), run_j.lower(state_shape))
-        with concurrent.futures.ThreadPoolExecutor(2) as pool:
-            init_c, run_c = pool.map(lambda low: low.compile(), lowered)
+        init_c, run_c = pool.map(lambda low: low.compile(), lowered)
         return init_c, run_c, state_shape
 
-    try:
-        init_c, run_c, state_shape = compile_both(init_fn, run_fn, state_shape)
-    except Exception as e:
-        if store is None or not (init_fn.from_store or run_fn.from_store):
-            raise
-        warnings.warn(f"program store entries {store.files('init')[0]} and "
-                      f"{store.files('run_chunk')[0]} failed to compile ({e!r}); "
-                      "tracing them again")
-        init_fn, run_fn = stored_programs(rebuild=True)
-        init_c, run_c, state_shape = compile_both(init_fn, run_fn, init_fn.out_shape)
+    learner_shape = with_shardings(state_shape)[1].learner
+    with concurrent.futures.ThreadPoolExecutor(3) as pool:
+        # evaluate first: its compile overlaps the tracing and compiles of the other two
+        eval_future = (pool.submit(lower_evaluate(learner_shape).compile) if config.eval_every
+                       else None)
+        try:
+            init_c, run_c, state_shape = compile_both(init_fn, run_fn, state_shape, pool)
+        except Exception as e:
+            if store is None or not (init_fn.from_store or run_fn.from_store):
+                raise
+            warnings.warn(f"program store entries {store.files('init')[0]} and "
+                          f"{store.files('run_chunk')[0]} failed to compile ({e!r}); "
+                          "tracing them again")
+            init_fn, run_fn = stored_programs(rebuild=True)
+            init_c, run_c, state_shape = compile_both(init_fn, run_fn, init_fn.out_shape, pool)
+    if eval_future is not None:
+        eval_c = eval_future.result()
+    else:  # a config that never evaluates: compiled for the caller's first evaluation
+        lazy = functools.lru_cache(maxsize=None)(lambda: lower_evaluate(learner_shape).compile())
+        eval_c = lambda learner_states, key: lazy()(learner_states, key)  # noqa: E731
     stored = store is not None and meta is not None and init_fn.from_store and run_fn.from_store
-    return Programs(c, mesh, state_shape, init_c, run_c, eval_j, stored=stored)
+    return Programs(c, mesh, state_shape, init_c, run_c, eval_c, stored=stored)
 
 

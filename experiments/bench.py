@@ -4,7 +4,7 @@ Sections (each a module ``experiments.bench_<section>`` exposing
 ``add_arguments(parser)`` and ``main(args) -> dict``):
 
   env      env steps/s of raw Brax envs and of the delayed env
-  learner  updates/s and GFLOP/s of the four learner variants
+  learner  updates/s and GFLOP/s of every algorithm and value-correction estimator
   train    end-to-end trainer: time to first update, steps/s, seeds, devices
   peers    Gymnasium MuJoCo + a Python delay wrapper, and Stable-Baselines3 SAC
            (needs the optional extra: pip install -e ".[peers]")

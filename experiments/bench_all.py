@@ -15,6 +15,17 @@ comparison as a ratio of two numbers measured in this run:
   SAC       our SAC end to end (train section, steady env steps/s at 1 update
             per env step) vs SB3 SAC with the same 3 x 256 GELU nets; target >= 2.5x
   DADAC     our DADAC end to end vs the same SB3 SAC; target >= 1.0x
+  DADAC M=1 DADAC with one sampled offset per window (``offset_samples=1``)
+            end to end vs the same SB3 SAC, float32 and bfloat16 matmuls;
+            target >= 1.8x each
+  learner   the learner section's estimator table at its first delay (K = 10
+            by default): DADAC M=1 updates/s vs our SAC's, target >= 1/1.2
+            (M=1 within 1.2x of SAC's update time), and DADAC L=8 vs exact
+            DADAC, target >= 2.5x
+
+Every peer figure is the peer's best setting measured in this run (SB3: its
+fastest torch thread count; the rollouts: the fastest vector setting), and
+the summary names it.
 
 A section that fails is recorded as ``{"error": ...}`` and the run goes on;
 a comparison whose numbers are missing shows n/a.
@@ -39,7 +50,8 @@ SECTIONS = ("env", "learner", "train", "peers", "gpu")
 QUICK = {
     "env": ["--num-envs", "1,64", "--steps", "50", "--repeats", "2"],
     "learner": ["--algos", "sac,dadac", "--seconds", "2", "--matmul-size", "1024",
-                "--k-values", "1,10"],
+                "--k-values", "1,10", "--offset-samples", "1", "--segment-lengths", "8",
+                "--estimator-algos", "dadac", "--estimator-delays", "double_gaussian"],
     "train": ["--sections", "first", "--chunks", "2", "--chunk-steps", "32"],
     "peers": ["--rollout-steps", "1000", "--vector-sizes", "1,2,4", "--learning-starts", "100",
               "--train-warmup", "20", "--train-steps", "200", "--rollout-repeats", "1"],
@@ -52,7 +64,12 @@ GPU_FULL = {
     "gpu_learner": ["--batch-size", "1024"],
 }
 #: Target ratio (ours / peer) of each comparison.
-TARGETS = {"rollouts": 1.0, "sac": 2.5, "dadac": 1.0}
+TARGETS = {"rollouts": 1.0, "sac": 2.5, "dadac": 1.0, "dadac_m1": 1.8, "dadac_m1_bf16": 1.8,
+           "learner_m1": 1 / 1.2, "learner_l8": 2.5}
+#: End-to-end comparisons against SB3 SAC: (key, name, train-section variant).
+END_TO_END = (("sac", "SAC", "sac"), ("dadac", "DADAC", "dadac"),
+              ("dadac_m1", "DADAC M=1 (float32)", "dadac:M=1"),
+              ("dadac_m1_bf16", "DADAC M=1 (bfloat16 matmuls)", "dadac:M=1:dtype=bfloat16"))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -130,10 +147,23 @@ def train_steps_per_s(train_res, algo):
 
 
 def sb3_steps_per_s(peers_res, net):
+    """SB3 SAC's figure at its best torch thread count, naming it and the others tried."""
     r = _get(peers_res, "train", "variants", net)
     if r is None:
         return None
-    return r["steps_per_s"], f"SB3 SAC {net}, {r['torch_threads']} torch thread(s)"
+    tried = ", ".join(str(t) for t in r["by_threads"])
+    return r["steps_per_s"], (f"SB3 SAC {net}, {r['torch_threads']} torch thread(s): its best "
+                              f"of {tried}")
+
+
+def estimator_rate(learner_res, algo, estimator):
+    """updates/s of one row of the learner section's estimator table, at the table's
+    first delay (double_gaussian, K = 10, by default)."""
+    rows = _get(learner_res, "estimators", "rows") or []
+    for r in rows:
+        if (r["algo"], r["estimator"], r["delay"]) == (algo, estimator, rows[0]["delay"]):
+            return r["updates_per_s"], f"{algo} {estimator}, {r['delay']} (K = {r['max_delay']})"
+    return None
 
 
 def comparisons(results: dict) -> list:
@@ -158,9 +188,15 @@ def comparisons(results: dict) -> list:
         peer_ro)
     sb3 = sb3_steps_per_s(peers, "gelu3x256")
     train_env = _get(results, "train", "env") or "?"
-    for key, algo in (("sac", "SAC"), ("dadac", "DADAC")):
-        add(key, f"{algo} end to end ({train_env}) vs SB3 SAC ({peer_env}), same 3x256 GELU nets, "
-            "env steps/s at 1 update/step", train_steps_per_s(results.get("train"), key), sb3)
+    for key, name, variant in END_TO_END:
+        add(key, f"{name} end to end ({train_env}) vs SB3 SAC ({peer_env}), same 3x256 GELU nets, "
+            "env steps/s at 1 update/step", train_steps_per_s(results.get("train"), variant), sb3)
+    learner = results.get("learner")
+    sac, exact = estimator_rate(learner, "sac", "exact"), estimator_rate(learner, "dadac", "exact")
+    add("learner_m1", "learner, float32: DADAC M=1 vs our SAC, updates/s (>= 0.83: within 1.2x "
+        "of SAC's update time)", estimator_rate(learner, "dadac", "M=1"), sac)
+    add("learner_l8", "learner, float32: DADAC L=8 vs exact DADAC, updates/s",
+        estimator_rate(learner, "dadac", "L=8"), exact)
     gpu_env = _get(results, "gpu", "env")
     if gpu_env and best_delayed_rollout(gpu_env):
         add("gpu_rollouts", f"GPU: delayed MJX {_get(gpu_env, 'env') or '?'} rollouts (best batch) "
@@ -179,7 +215,7 @@ def summary_table(rows) -> str:
         ours = _fmt(r["ours"]) + (f" ({r['ours_setting']})" if r["ours_setting"] else "")
         peer = _fmt(r["peer"]) + (f" ({r['peer_setting']})" if r["peer_setting"] else "")
         ratio = "n/a" if r["ratio"] is None else f"{r['ratio']:.2f}x"
-        target = "-" if r["target"] is None else f">= {r['target']:g}x"
+        target = "-" if r["target"] is None else f">= {r['target']:.3g}x"
         met = {None: "n/a", True: "yes", False: "no"}[r["met"]]
         lines.append(f"| {r['comparison']} | {ours} | {peer} | {ratio} | {target} | {met} |")
     return "\n".join(lines)
@@ -250,6 +286,21 @@ def _md_learner(results, key="learner", title="learner") -> list:
                        f"{_fmt(r['matmul_gflop_per_s'], 0)} | {100 * r['ratio']:.0f}% | "
                        f"{100 * r['ratio_to_float32_matmul']:.0f}% |")
         out.append("")
+    est = _get(learner, "estimators")
+    if _get(est, "rows"):
+        out += [f"### {title}: value-correction estimators (float32, update(), each row at its "
+                "faster compiler setting)", "",
+                "| algo | delay (K) | estimator | updates/s | setting | GFLOP/update "
+                "| vs exact DADAC | vs SAC |", "|---|---|---|---:|---|---:|---:|---:|"]
+        for r in est["rows"]:
+            vs_dadac = "-" if r["vs_exact_dadac"] is None else f"{r['vs_exact_dadac']:.2f}x"
+            out.append(f"| {r['algo']} | {r['delay']} ({r['max_delay']}) | {r['estimator']} | "
+                       f"{r['updates_per_s']:.1f} | {r['compiler']} | "
+                       f"{r['gflop_per_update']:.2f} | {vs_dadac} | {r['vs_sac']:.2f}x |")
+        out.append("")
+        out += [f"- {t['target']} at {t['delay']} (K = {t['max_delay']}): {t['value']:.2f}x, "
+                f"target {t['bound']}: {'met' if t['met'] else 'missed'}" for t in est["targets"]]
+        out.append("")
     return out
 
 
@@ -291,9 +342,10 @@ def _md_peers(results) -> list:
         for r in ro["vector"]:
             out.append(f"| delayed, {r['mode']} x{r['num_envs']} | {_fmt(r['steps_per_s'], 0)} |")
     for net, best in (_get(peers, "train", "variants") or {}).items():
-        for r in best["runs"]:
-            out.append(f"| SB3 SAC {net}, 1 update/step, {r['torch_threads']} torch thread(s) | "
-                       f"{_fmt(r['steps_per_s'])} |")
+        for threads, rate in best["by_threads"].items():
+            mark = " (its best setting)" if str(threads) == str(best["torch_threads"]) else ""
+            out.append(f"| SB3 SAC {net}, 1 update/step, {threads} torch thread(s){mark} | "
+                       f"{_fmt(rate)} |")
     out.append("")
     return out
 

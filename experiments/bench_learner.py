@@ -1,4 +1,4 @@
-"""Learner throughput: updates/s and GFLOP/s of every algorithm; update time against K.
+"""Learner throughput: updates/s and GFLOP/s of each algorithm and value-correction estimator.
 
 For each algorithm and matmul dtype (``--matmul-dtypes``: float32, and
 bfloat16 mixed precision, ``LearnerConfig.matmul_dtype``), the compiled
@@ -8,8 +8,10 @@ humanoid-sized inputs (obs 244, action 17 by default), and so is
 batched over the cycle). float32 programs are compiled twice: with XLA's
 default CPU options, and with YNNPACK fusions off
 (``xla_cpu_experimental_ynn_fusion_type=""``, dots then go to Eigen), which
-is faster for these shapes on the 2-core CPU this project targets; a caller
-opts in with ``jax.jit(..., compiler_options=NO_YNN)``. bfloat16 programs use
+is faster for the exact value correction's large target matmuls on the 2-core
+CPU this project targets (the trainer compiles those so,
+:func:`dadac_jax.compiling.compiler_options`; a caller opts in with
+``jax.jit(..., compiler_options=NO_YNN)``). bfloat16 programs use
 the default options only (YNNPACK is what runs bfloat16 dots on the AMX
 units; without it they are slower than float32).
 
@@ -25,6 +27,18 @@ the matmul of its own dtype; bfloat16 rows also give the ratio against the
 float32 matmul. The "best" columns use the fastest block of each, the least
 disturbed by other load. ``jax.log_compiles`` guards the timed loops: any
 compile there is counted and reported.
+
+The estimator table (``--estimator-algos`` at each of ``--estimator-delays``)
+times the cheaper value corrections against the exact one: ``M=m``
+(``LearnerConfig.offset_samples``, ``--offset-samples``) and ``L=l``
+(``segment_length``, ``--segment-lengths``: a batch of ``batch_size / l``
+segments of ``l + W - 1`` transitions). Every row, and SAC on the same batch
+size and nets, is timed in float32 as ``update()`` in whole policy cycles,
+under both compiler settings (which one is faster depends on the row: YNNPACK
+for matmuls of a few hundred rows, Eigen for the exact target's thousands),
+all in the same interleaved blocks. Each row is quoted at its faster setting,
+named, with its update rate as a ratio to exact DADAC's at the same delay and
+to SAC's, and the issue's targets are checked (:data:`ESTIMATOR_TARGETS`).
 """
 
 from __future__ import annotations
@@ -38,13 +52,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from dadac_jax.algorithms import ALGOS  # every row of the algorithm table
+from dadac_jax.compiling import NO_YNN  # the trainer's setting for exact float32 DADAC
 
 _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-#: XLA CPU options: YNNPACK fusions off (Eigen dots); faster here, see module doc.
-NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
 COMPILERS = (("default", {}), ("no_ynn", NO_YNN))
 #: The compiler settings measured for each matmul dtype (see the module doc).
 COMPILERS_FOR = {"float32": COMPILERS, "bfloat16": COMPILERS[:1]}
+#: The estimator table's targets (issue 16; float32, this project's 2-core CPU), each
+#: ``(DADAC's estimator, what, its value from the row, bound, "max" or "min")``: with
+#: M=1 at most 1.2x SAC's update time, with L=8 at least 2.5x exact DADAC's updates/s.
+ESTIMATOR_TARGETS = (
+    ("M=1", "update time / SAC's", lambda row: 1 / row["vs_sac"], 1.2, "max"),
+    ("L=8", "updates/s / exact DADAC's", lambda row: row["vs_exact_dadac"], 2.5, "min"),
+)
 
 
 def add_arguments(parser) -> None:
@@ -68,6 +88,17 @@ def add_arguments(parser) -> None:
                         help="K-scaling table: update time against the largest delay K "
                              "(delay uniform over 1..K) for --k-algos; empty to skip")
     parser.add_argument("--k-algos", default="dadac,state_aug_mlp")
+    parser.add_argument("--offset-samples", default="1,2",
+                        help="estimator table: offsets drawn per window, M (comma-separated; "
+                             "LearnerConfig.offset_samples)")
+    parser.add_argument("--segment-lengths", default="4,8,16",
+                        help="estimator table: windows per segment, L (comma-separated; "
+                             "LearnerConfig.segment_length)")
+    parser.add_argument("--estimator-algos", default="dadac,sac_vc",
+                        help="estimator table: value-corrected algorithms to time")
+    parser.add_argument("--estimator-delays", default="double_gaussian,uniform:1:20",
+                        help="estimator table: total delays (K = 10 and 20 by default); "
+                             "empty to skip the table")
 
 
 class _CompileCounter(logging.Handler):
@@ -153,15 +184,79 @@ def _matmul_timer(n, options, dtype="float32"):
     return _Timer(lambda: f(a, a).block_until_ready(), 2.0 * n ** 3 / 1e9)
 
 
-def _setup(algo, args, delay, hidden, matmul_dtype="float32"):
-    """The learner for ``algo``, its initial state and a synthetic batch for it."""
+def _setup(algo, args, delay, hidden, matmul_dtype="float32", **estimator):
+    """The learner for ``algo`` (``estimator``: ``offset_samples`` or ``segment_length``
+    for :class:`LearnerConfig`), its initial state and a synthetic batch for it: ``B``
+    windows of ``W``, or with segments of ``L`` windows ``B / L`` rows of ``L + W - 1``."""
     from dadac_jax.learner import LearnerConfig, make_learner
     cfg = LearnerConfig(algo=algo, hidden_sizes=hidden, activation=args.activation,
-                        batch_size=args.batch_size, matmul_dtype=matmul_dtype)
+                        batch_size=args.batch_size, matmul_dtype=matmul_dtype, **estimator)
     learner = make_learner(cfg, args.obs_size, args.action_size, delay)
-    batch = _synthetic_batch(jax.random.key(1), args.batch_size, learner.window,
-                             args.obs_size, args.action_size, learner)
+    length = cfg.segment_length
+    batch = _synthetic_batch(jax.random.key(1), args.batch_size // length,
+                             learner.window + length - 1, args.obs_size, args.action_size, learner)
     return learner, learner.init(jax.random.key(0)), batch
+
+
+def _update_flops(learner, state, batch, key) -> tuple:
+    """XLA's FLOPs of ``(critic_step, policy_step, one update)``: an update is the
+    critic half every call plus the policy half every ``policy_delay``-th call
+    (XLA counts a ``lax.cond`` as its costlier branch, so the whole update is not used)."""
+    critic = _flops(jax.jit(learner.critic_step).lower(state, batch, key).compile())
+    policy = _flops(jax.jit(learner.policy_step).lower(state, batch, key).compile())
+    return critic, policy, critic + policy / learner.config.policy_delay
+
+
+def _compile(fn, options, *args):
+    """``fn`` jitted with its state (first argument) donated, compiled for ``args``;
+    returns it and its compile seconds."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn, donate_argnums=0, compiler_options=options or None).lower(
+        *args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def _looped(program, state, data, keys, calls):
+    """A warmed-up run of ``calls`` calls ``state, metrics = program(state, data, key)``
+    (the keys in turn), threading its own copy of ``state``; the box holds the state
+    and the last metrics. Time it with ``_Timer(run, updates per run)``."""
+    box = {"state": jax.tree.map(jnp.copy, state), "i": 0, "metrics": None}
+
+    def run():
+        st = box["state"]
+        for _ in range(calls):
+            st, box["metrics"] = program(st, data, keys[box["i"] % len(keys)])
+            box["i"] += 1
+        box["state"] = jax.block_until_ready(st)
+
+    run()  # warm-up
+    return run, box
+
+
+def _update_timer(learner, state, batch, keys, options):
+    """``update()`` compiled with ``options`` and timed in whole policy cycles (two per
+    run), so both branches of the policy cond mix as in training: ``(timer, box,
+    compile seconds)``."""
+    update, compile_s = _compile(learner.update, options, state, batch, keys[0])
+    calls = 2 * learner.config.policy_delay
+    run, box = _looped(update, state, batch, keys, calls)
+    return _Timer(run, calls), box, compile_s
+
+
+def _time_interleaved(timers, seconds, block, counter, extra=()) -> int:
+    """Times every timer of ``timers`` and ``extra`` (reference work, such as the
+    matmuls) in turns of ``block`` seconds until each of ``timers`` has ``seconds``,
+    so all see the same load; returns the compiles seen meanwhile."""
+    before = counter.count
+    with jax.log_compiles(True):
+        while min(t.total_s for t in timers) < seconds:
+            for t in list(timers) + list(extra):
+                t.block(block)
+    return counter.count - before
+
+
+def _finite(metrics) -> bool:
+    return bool(all(np.isfinite(np.asarray(v, np.float64)).all() for v in metrics.values()))
 
 
 def bench_variant(algo, dtype, args, delay, hidden, counter, matmuls) -> dict:
@@ -172,65 +267,22 @@ def bench_variant(algo, dtype, args, delay, hidden, counter, matmuls) -> dict:
     batches = jax.tree.map(lambda x: jnp.stack([x] * d), batch)
     key = jax.random.key(2)
     keys = list(jax.random.split(key, 4 * d))  # a list: no indexing ops while timing
-
-    critic_flops = _flops(jax.jit(learner.critic_step).lower(state, batch, key).compile())
-    policy_flops = _flops(jax.jit(learner.policy_step).lower(state, batch, key).compile())
-    flops = critic_flops + policy_flops / d  # per update, as the schedule mixes them
+    critic_flops, policy_flops, flops = _update_flops(learner, state, batch, key)
 
     timers, info = {}, {}
     for cname, options in compilers:
-        t0 = time.perf_counter()
-        update = jax.jit(learner.update, donate_argnums=0,
-                         compiler_options=options or None).lower(state, batch, key).compile()
-        compile_s = time.perf_counter() - t0
-        cycle = jax.jit(learner.update_cycle, donate_argnums=0,
-                        compiler_options=options or None).lower(state, batches, key).compile()
-        info[cname] = {"update_compile_s": compile_s,
+        timers[f"update/{cname}"], box, compile_s = _update_timer(learner, state, batch, keys,
+                                                                   options)
+        cycle, _ = _compile(learner.update_cycle, options, state, batches, key)
+        info[cname] = {"update_compile_s": compile_s, "update_box": box,
                        "cycle_gflop_per_update": _flops(cycle) / d / 1e9}
-
-        def make_update_run(update=update):
-            box = {"state": jax.tree.map(jnp.copy, state), "i": 0, "metrics": None}
-
-            def run():  # whole cycles, so both branches of the policy cond mix as in training
-                st = box["state"]
-                for _ in range(2 * d):
-                    st, box["metrics"] = update(st, batch, keys[box["i"] % len(keys)])
-                    box["i"] += 1
-                jax.block_until_ready(st)
-                box["state"] = st
-            return run, box
-
-        def make_cycle_run(cycle=cycle):
-            box = {"state": jax.tree.map(jnp.copy, state), "i": 0}
-
-            def run():
-                st = box["state"]
-                for _ in range(2):
-                    st, _ = cycle(st, batches, keys[box["i"] % len(keys)])
-                    box["i"] += 1
-                jax.block_until_ready(st)
-                box["state"] = st
-            return run, box
-
-        run, box = make_update_run()
-        run()  # warm-up
-        timers[f"update/{cname}"] = _Timer(run, 2 * d)
-        info[cname]["update_box"] = box
-        run, _ = make_cycle_run()
-        run()
+        run, _ = _looped(cycle, state, batches, keys, 2)
         timers[f"cycle/{cname}"] = _Timer(run, 2 * d)
 
-    before = counter.count
-    with jax.log_compiles(True):
-        spent = 0.0
-        while spent < args.seconds:
-            for t in list(timers.values()) + list(matmuls.values()):
-                t.block(args.block)
-            spent = min(t.total_s for t in timers.values())
-    recompiles = counter.count - before
+    recompiles = _time_interleaved(timers.values(), args.seconds, args.block, counter,
+                                   matmuls.values())
 
-    metrics = info["default"]["update_box"]["metrics"]
-    finite = bool(all(np.isfinite(float(v)) for v in metrics.values()))
+    finite = _finite(info["default"]["update_box"]["metrics"])
     same = [t for (d, _), t in matmuls.items() if d == dtype]
     mm_mean = max(t.mean for t in same)
     mm_best = max(t.best for t in same)
@@ -272,25 +324,12 @@ def k_scaling(args, hidden, counter) -> dict:
         table[k] = {}
         for algo in algos:
             learner, state, batch = _setup(algo, args, delay, hidden)
-            update = jax.jit(learner.update, donate_argnums=0)
             keys = list(jax.random.split(jax.random.key(2), 2 * learner.config.policy_delay))
-            box = {"state": update(state, batch, keys[0])[0]}
-
-            def run(box=box, update=update, batch=batch, keys=keys):
-                st = box["state"]
-                for kk in keys:
-                    st, _ = update(st, batch, kk)
-                box["state"] = jax.block_until_ready(st)
-
-            run()
-            timer = _Timer(run, len(keys))
-            before = counter.count
-            with jax.log_compiles(True):
-                while timer.total_s < args.seconds / 2:
-                    timer.block(args.block)
+            timer, _, _ = _update_timer(learner, state, batch, keys, {})
+            recompiles = _time_interleaved([timer], args.seconds / 2, args.block, counter)
             table[k][algo] = {"ms_per_update": 1e3 / timer.mean, "window": learner.window,
                               "actor_input": learner.policy_input_size,
-                              "recompiles_while_timing": counter.count - before}
+                              "recompiles_while_timing": recompiles}
     print(f"\nupdate time against the largest delay K (delay uniform over 1..K, batch "
           f"{args.batch_size}, nets {hidden}): ms per update")
     print("| K | " + " | ".join(f"{a} (window, actor input)" for a in algos)
@@ -303,6 +342,99 @@ def k_scaling(args, hidden, counter) -> dict:
             cells.append(f"{table[k][algos[0]]['ms_per_update'] / table[k][algos[1]]['ms_per_update']:.2f}x")
         print(f"| {k} | " + " | ".join(cells) + " |", flush=True)
     return {str(k): v for k, v in table.items()}
+
+
+def _ints(text) -> list:
+    return [int(x) for x in str(text).split(",") if x.strip()]
+
+
+def estimators(args) -> list:
+    """``[(label, LearnerConfig fields)]``: the exact correction, then each ``M``, each ``L``."""
+    return ([("exact", {})]
+            + [(f"M={m}", {"offset_samples": m}) for m in _ints(args.offset_samples)]
+            + [(f"L={n}", {"segment_length": n}) for n in _ints(args.segment_lengths)])
+
+
+def estimator_table(args, hidden, counter) -> dict:
+    """Updates/s and GFLOP/update of each estimator of each value-corrected algorithm at
+    each delay, and SAC's, all timed in the same blocks (see the module doc)."""
+    from dadac_jax import delays as delays_lib
+
+    algos = [a.strip() for a in args.estimator_algos.split(",") if a.strip()]
+    delays = [delays_lib.resolve(d.strip()) for d in args.estimator_delays.split(",") if d.strip()]
+    key = jax.random.key(2)
+    entries = [("sac", delays[0], "exact", {})]  # SAC's one-step target ignores the delay
+    entries += [(a, d, label, est) for d in delays for a in algos
+                for label, est in estimators(args)]
+    rows, timers = [], []
+    for algo, delay, label, est in entries:
+        learner, state, batch = _setup(algo, args, delay, hidden, **est)
+        keys = list(jax.random.split(key, 4 * learner.config.policy_delay))
+        critic, policy, flops = _update_flops(learner, state, batch, key)
+        row = {"algo": algo, "delay": delay.name, "max_delay": delay.max_delay,
+               "window": learner.window, "estimator": label,
+               "offset_samples": est.get("offset_samples"),
+               "segment_length": est.get("segment_length", 1),
+               "batch_shape": list(batch.reward.shape), "gflop_per_update": flops / 1e9,
+               "critic_gflop": critic / 1e9, "policy_gflop": policy / 1e9, "compilers": {}}
+        for cname, options in COMPILERS_FOR["float32"]:
+            timer, box, compile_s = _update_timer(learner, state, batch, keys, options)
+            timers.append((row, cname, timer, box))
+            row["compilers"][cname] = {"update_compile_s": compile_s}
+        rows.append(row)
+    recompiles = _time_interleaved([t for *_, t, _ in timers], args.seconds, args.block, counter)
+
+    for row, cname, t, box in timers:
+        row["compilers"][cname].update(updates_per_s=t.mean, best_updates_per_s=t.best,
+                                       metrics_finite=_finite(box["metrics"]))
+    for r in rows:  # each row at its faster compiler setting
+        r["compiler"] = max(r["compilers"], key=lambda c: r["compilers"][c]["updates_per_s"])
+        fastest = r["compilers"][r["compiler"]]
+        r.update(updates_per_s=fastest["updates_per_s"],
+                 ms_per_update=1e3 / fastest["updates_per_s"],
+                 best_updates_per_s=fastest["best_updates_per_s"],
+                 gflop_per_s=fastest["updates_per_s"] * r["gflop_per_update"],
+                 metrics_finite=all(c["metrics_finite"] for c in r["compilers"].values()))
+    rate = {(r["algo"], r["delay"]): r["updates_per_s"] for r in rows if r["estimator"] == "exact"}
+    sac = rows[0]["updates_per_s"]
+    for r in rows:
+        dadac = rate.get(("dadac", r["delay"]))
+        r.update(vs_sac=r["updates_per_s"] / sac,
+                 vs_exact=r["updates_per_s"] / rate[r["algo"], r["delay"]],
+                 vs_exact_dadac=r["updates_per_s"] / dadac if dadac else None)
+    targets = []
+    for label, what, value_of, bound, kind in ESTIMATOR_TARGETS:
+        for r in rows:
+            if (r["algo"], r["estimator"]) == ("dadac", label):
+                value = value_of(r)
+                targets.append({"target": f"DADAC {label}: {what}", "delay": r["delay"],
+                                "max_delay": r["max_delay"], "value": value,
+                                "bound": f"{'<=' if kind == 'max' else '>='} {bound}x",
+                                "met": bool(value <= bound if kind == "max" else value >= bound)})
+
+    names = [c for c, _ in COMPILERS_FOR["float32"]]
+    print(f"\nvalue-correction estimators: float32, update() in whole policy cycles, batch "
+          f"{args.batch_size} windows (segments: batch / L rows of L + W - 1 transitions), nets "
+          f"{hidden}; every row under each compiler setting, all timed in the same blocks; "
+          "updates/s mean over blocks [best block]; ratios at each row's faster setting")
+    print("| algo | delay (K, W) | estimator | batch | GFLOP/update | "
+          + " | ".join(f"{c} updates/s" for c in names)
+          + " | faster | ms/update | vs own exact | vs exact DADAC | vs SAC |")
+    print("|---|---|---|---|---:|" + "---:|" * len(names) + "---|---:|---:|---:|---:|")
+    for r in rows:
+        vs_dadac = "-" if r["vs_exact_dadac"] is None else f"{r['vs_exact_dadac']:.2f}x"
+        cells = " | ".join(f"{r['compilers'][c]['updates_per_s']:.1f} "
+                           f"[{r['compilers'][c]['best_updates_per_s']:.1f}]" for c in names)
+        print(f"| {r['algo']} | {r['delay']} ({r['max_delay']}, {r['window']}) | {r['estimator']} "
+              f"| {'x'.join(map(str, r['batch_shape']))} | {r['gflop_per_update']:.2f} | {cells} "
+              f"| {r['compiler']} | {r['ms_per_update']:.1f} | {r['vs_exact']:.2f}x | {vs_dadac} "
+              f"| {r['vs_sac']:.2f}x |")
+    for t in targets:
+        print(f"target: {t['target']} at {t['delay']} (K = {t['max_delay']}): {t['value']:.2f}x, "
+              f"{t['bound']}: {'met' if t['met'] else 'missed'}")
+    print(f"compiles while timing: {recompiles}", flush=True)
+    return {"rows": rows, "targets": targets, "recompiles_while_timing": recompiles,
+            "mode": "update"}
 
 
 def main(args) -> dict:
@@ -329,6 +461,7 @@ def main(args) -> dict:
     matmuls = {(d, c): _matmul_timer(args.matmul_size, o, d) for d in dtypes for c, o in COMPILERS}
     rows = [bench_variant(a, d, args, delay, hidden, counter, matmuls) for a in algos for d in dtypes]
     k_table = k_scaling(args, hidden, counter) if args.k_values.strip() else {}
+    est_table = estimator_table(args, hidden, counter) if args.estimator_delays.strip() else {}
 
     modes = [f"{k}/{c}" for k in ("update", "cycle") for c, _ in COMPILERS]
     n = args.matmul_size
@@ -369,4 +502,4 @@ def main(args) -> dict:
     return {"delay": delay.name, "batch_size": args.batch_size, "obs_size": args.obs_size,
             "action_size": args.action_size, "hidden": list(hidden), "variants": rows,
             "matmul_gflop_per_s": {f"{d}/{c}": t.mean for (d, c), t in matmuls.items()},
-            "k_scaling": k_table}
+            "k_scaling": k_table, "estimators": est_table}

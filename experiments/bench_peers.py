@@ -20,11 +20,16 @@ train    SB3 SAC on the delayed env at 1 gradient update per env step
          ``--train-steps`` env steps (and updates) after ``--learning-starts``
          random steps and ``--train-warmup`` untimed updates.
 
-Each SAC net is trained once per ``--torch-threads`` count (0 = all cores this
-process may use; ``torch.get_num_threads()`` is recorded); the fastest is the
-peer's figure. On a loaded machine all-core torch can be several times slower
-than one thread (its OpenMP workers wait on each other), hence both by
-default. The machine may be shared; only ratios measured in one run mean much.
+Each SAC net is trained ``--train-repeats`` times at every ``--torch-threads``
+count (0 = all cores this process may use; ``torch.get_num_threads()`` is
+recorded), all in this run and in alternating order (2, 1, 1, 2, ... threads),
+so every setting sees the same load. A setting's figure is its fastest run,
+and the peer's figure, which every comparison uses, is its fastest setting,
+named in the printout. The faster setting depends on the load: on a quiet
+2-core machine 2 threads are faster, on a loaded one all-core torch can be
+several times slower than one thread (its OpenMP workers wait on each
+other), hence both by default. The machine may be shared; only ratios
+measured in one run mean much.
 """
 
 from __future__ import annotations
@@ -70,6 +75,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--torch-threads", default="0,1",
                         help="comma-separated torch thread counts to train with (0 = all available "
                              "cores); comparisons use the fastest")
+    parser.add_argument("--train-repeats", type=int, default=2,
+                        help="SAC runs per net and thread count, in alternating order (the "
+                             "fastest of each setting counts)")
     parser.add_argument("--seed", type=int, default=0)
 
 
@@ -272,6 +280,24 @@ def _versions() -> dict:
     return out
 
 
+def thread_order(threads: list, repeats: int) -> list:
+    """The thread counts of ``repeats`` rounds, every other round reversed (2, 1, 1, 2,
+    ...), so a drifting load falls on every setting alike."""
+    return [t for r in range(repeats) for t in (threads if r % 2 == 0 else threads[::-1])]
+
+
+def best_setting(runs: list) -> dict:
+    """The fastest run of the fastest thread setting, with every run (``runs``) and each
+    setting's fastest env steps/s (``by_threads``)."""
+    by_threads: dict = {}
+    for r in runs:
+        by_threads[r["torch_threads"]] = max(by_threads.get(r["torch_threads"], 0.0),
+                                             r["steps_per_s"])
+    best = dict(max(runs, key=lambda r: r["steps_per_s"]))
+    best.update(runs=runs, by_threads=by_threads)
+    return best
+
+
 def main(args) -> dict:
     reason = missing_extra()
     if reason:
@@ -282,7 +308,9 @@ def main(args) -> dict:
     env_id = resolve_env_id(args.env_id)
     obs_pmf, act_pmf = delay_pmf(args.delay), delay_pmf(args.action_delay)
     cores = len(os.sched_getaffinity(0))
-    threads = [int(x) or cores for x in str(args.torch_threads).split(",") if x.strip()]
+    # one entry per distinct count: on one core "0,1" is one setting
+    threads = list(dict.fromkeys(int(x) or cores for x in str(args.torch_threads).split(",")
+                                 if x.strip()))
     parts = {p.strip() for p in args.parts.split(",") if p.strip()}
     results = {"env_id": env_id, "obs_delay": args.delay, "action_delay": args.action_delay,
                "versions": _versions(), "cores": cores, "torch_threads": threads,
@@ -299,13 +327,13 @@ def main(args) -> dict:
                 raise ValueError(f"unknown net {n!r}; choose from {list(NETS)}")
         variants = {}
         for n in nets:
-            runs = [bench_sac(args, env_id, obs_pmf, act_pmf, n, th) for th in threads]
-            best = dict(max(runs, key=lambda r: r["steps_per_s"]))
-            best["runs"] = runs
-            variants[n] = best
+            variants[n] = best_setting([bench_sac(args, env_id, obs_pmf, act_pmf, n, th)
+                                        for th in thread_order(threads, args.train_repeats)])
+            print(f"  SB3 SAC {n}: best setting {variants[n]['torch_threads']} torch thread(s), "
+                  f"{variants[n]['steps_per_s']:.1f} env steps/s", flush=True)
         results["train"] = {"batch_size": args.batch_size, "learning_starts": args.learning_starts,
                             "train_warmup": args.train_warmup, "train_steps": args.train_steps,
-                            "variants": variants}
+                            "train_repeats": args.train_repeats, "variants": variants}
 
     print()
     print(f"| peer ({env_id}, obs delay {args.delay}) | env steps/s |")
@@ -317,7 +345,8 @@ def main(args) -> dict:
         for r in ro["vector"]:
             print(f"| delayed, {r['mode']} x{r['num_envs']} | {r['steps_per_s']:,.0f} |")
     for n, best in results.get("train", {}).get("variants", {}).items():
-        for r in best["runs"]:
-            print(f"| SB3 SAC {n}, 1 update/step, batch {args.batch_size}, "
-                  f"{r['torch_threads']} torch thread(s) | {r['steps_per_s']:,.1f} |")
+        for th, v in best["by_threads"].items():
+            mark = " (its best setting)" if th == best["torch_threads"] else ""
+            print(f"| SB3 SAC {n}, 1 update/step, batch {args.batch_size}, {th} torch "
+                  f"thread(s), fastest of {args.train_repeats}{mark} | {v:,.1f} |")
     return results

@@ -15,6 +15,11 @@ host-device counts can differ), at 1 gradient update per env step:
                  (--xla_force_host_platform_device_count), envs and replay
                  sharded over them
 
+Each ``--algos`` entry is a variant ``ALGO[:KEY=VALUE]...`` with the keys of
+:data:`VARIANT_KEYS`: ``dadac:M=1`` is DADAC with ``offset_samples=1``,
+``dadac:M=1:dtype=bfloat16`` the same with bfloat16 matmuls. The seeds and
+devices tables run ``--scaling-algos``.
+
 Ratios are measured in the same run; the machine is shared, so only they mean
 much.
 """
@@ -31,6 +36,24 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+#: A variant's ``KEY=VALUE`` options: the LearnerConfig field each sets, and its type.
+VARIANT_KEYS = {"M": ("offset_samples", int), "L": ("segment_length", int),
+                "dtype": ("matmul_dtype", str)}
+
+
+def parse_variant(variant: str) -> tuple:
+    """``"dadac:M=1:dtype=bfloat16"`` -> ``("dadac", {"offset_samples": 1,
+    "matmul_dtype": "bfloat16"})``; ValueError on an option it does not know."""
+    algo, *options = variant.split(":")
+    fields = {}
+    for option in options:
+        key, sep, value = option.partition("=")
+        if not sep or key not in VARIANT_KEYS:
+            raise ValueError(f"variant {variant!r}: option {option!r} is not KEY=VALUE with KEY "
+                             f"one of {', '.join(VARIANT_KEYS)}")
+        name, kind = VARIANT_KEYS[key]
+        fields[name] = kind(value)
+    return algo, fields
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,7 +61,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--env", default="humanoid")
     p.add_argument("--delay", default="double_gaussian", help="observation delay")
-    p.add_argument("--algos", default="dadac,sac", help="comma-separated algorithms")
+    p.add_argument("--algos", default="dadac,dadac:M=1,dadac:M=1:dtype=bfloat16,sac",
+                   help="comma-separated variants for the first-update table, "
+                        "ALGO[:M=m][:L=l][:dtype=D] (see the module doc)")
+    p.add_argument("--scaling-algos", default="dadac,sac",
+                   help="comma-separated variants for the seeds and devices tables")
     p.add_argument("--seeds", default="1,2,4,8", help="seed counts for the seeds table")
     p.add_argument("--devices", default="1,2", help="host device counts for the devices table")
     p.add_argument("--num-envs", type=int, default=1, help="envs per seed (devices table: at least 2)")
@@ -52,13 +79,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="which tables: first (cold/warm first update), seeds, devices")
 
 
-def _config(args, algo: str, seeds: int, num_envs: int):
+def _config(args, variant: str, seeds: int, num_envs: int):
     from dadac_jax.learner import LearnerConfig
     from dadac_jax.train import TrainConfig
 
+    algo, fields = parse_variant(variant)
+    fields = {"matmul_dtype": args.get("matmul_dtype", "float32"), **fields}
     learner = LearnerConfig(algo=algo, hidden_sizes=tuple(int(h) for h in args["hidden"].split(",")),
-                            batch_size=args["batch_size"],
-                            matmul_dtype=args.get("matmul_dtype", "float32"))
+                            batch_size=args["batch_size"], **fields)
     return TrainConfig(env=args["env"], obs_delay=args["delay"], learner=learner, num_envs=num_envs,
                        total_steps=10**6, warmup_steps=0, replay_size=20_000 * seeds,
                        chunk_steps=args["chunk_steps"], eval_every=0, seeds=seeds)
@@ -113,14 +141,17 @@ def main(args) -> dict:
             "matmul_dtype": args.matmul_dtype,
             "chunk_steps": args.chunk_steps, "chunks": args.chunks}
     sections = set(args.sections.split(","))
-    algos = args.algos.split(",")
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    scaling_algos = [a.strip() for a in args.scaling_algos.split(",") if a.strip()]
+    for variant in algos + scaling_algos:  # a bad variant fails here, not in a worker
+        _config(base, variant, 1, args.num_envs)
     results: dict = {"env": args.env, "delay": args.delay, "matmul_dtype": args.matmul_dtype,
                      "first": {}, "seeds": {}, "devices": {}}
     warm_cache = str(compile_cache.default_dir())
 
     if "first" in sections:
         print(f"\n## time to first update ({args.env}, {args.delay}, 1 update/env step, "
-              f"{args.matmul_dtype} matmuls)\n")
+              f"{args.matmul_dtype} matmuls unless the variant names a dtype)\n")
         print("| algo | cold cache (s) | warm cache (s) | steady env steps/s |")
         print("|---|---|---|---|")
         for algo in algos:
@@ -138,7 +169,7 @@ def main(args) -> dict:
         print(f"\n## {title} ({args.matmul_dtype} matmuls)\n")
         print("| algo | " + " | ".join(f"{c} {unit}" for c in counts) + f" | {counts[-1]} vs {counts[0]} |")
         print("|---|" + "---|" * (len(counts) + 1))
-        for algo in algos:
+        for algo in scaling_algos:
             row = {c: measure(algo, c) for c in counts}
             results[name][algo] = row
             agg = [row[c]["aggregate_steps_per_s"] for c in counts]
