@@ -317,12 +317,20 @@ def test_limits_are_refused_before_compiling(args, message, capsys, tmp_path, mo
 def test_a_run_that_cannot_fit_is_refused_by_the_cli_with_the_figure(tmp_path):
     """As a user meets it: a subprocess, exit 2, the figure, and nothing allocated
     (the child's peak memory stays far below the 500 GiB it was refused)."""
-    proc = run_cli(*FLAGS, "--seeds", "8", "--num-envs", "16", "--steps", str(10**9),
-                   "--replay-size", str(10**9), "--out", str(tmp_path / "run"), check=False)
+    # The child reports its own peak (RUSAGE_CHILDREN would be the largest
+    # of every child this test process ever waited for).
+    own_peak = ("import resource, runpy, sys\n"
+                "try:\n    runpy.run_module('experiments.run', run_name='__main__')\n"
+                "finally:\n    print('PEAK_KIB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,"
+                " file=sys.stderr)\n")
+    args = [*FLAGS, "--seeds", "8", "--num-envs", "16", "--steps", str(10**9),
+            "--replay-size", str(10**9), "--out", str(tmp_path / "run")]
+    proc = subprocess.run([sys.executable, "-c", own_peak, *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert re.search(r"this run needs \d+\.\d GiB .* but this machine has \d+\.\d GiB", proc.stderr)
     assert "Traceback" not in proc.stderr and not (tmp_path / "run").exists()
-    peak_gib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20  # KiB -> GiB
+    peak_gib = int(re.search(r"PEAK_KIB (\d+)", proc.stderr).group(1)) / 2**20  # KiB -> GiB
     assert peak_gib < 4
 
 
