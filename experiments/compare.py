@@ -95,6 +95,12 @@ def parse_variants(specs: list[str], parser) -> list[tuple]:
     return list(out.items())
 
 
+def run_dir_name(algo: str, variant) -> str:
+    """The directory of one run of a comparison: ``<algo>``, or
+    ``<algo>-<variant>`` for a ``--variant``."""
+    return f"{algo}-{variant}" if variant else algo
+
+
 def choices(config) -> str:
     """The choices of ``config`` that docs/choices.md compares, in one line."""
     lr = config.learner
@@ -191,7 +197,7 @@ def main(argv=None) -> int:
                 config = run_cli.config_from_args(vargs, parser, algo=algo)
             except (ValueError, TypeError) as e:
                 parser.error(f"{label}: {run_cli.cli_message(e)}")
-            runs.append((label, algo if variant is None else f"{algo}-{variant}", algo,
+            runs.append((label, run_dir_name(algo, variant), algo,
                          variant or "", flags, config))
     first = runs[0][-1]
     if not first.eval_every:

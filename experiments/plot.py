@@ -22,6 +22,7 @@ def comparison_curves(directory: Path) -> tuple[str, dict]:
     """``(title, {label: (steps, returns [T, seeds])})`` of one comparison."""
     from dadac_jax.results import curve
     from dadac_jax.run_log import read_rows
+    from experiments.compare import run_dir_name
 
     table, md = directory / "results.csv", directory / "results.md"
     if not table.is_file() or not md.is_file():
@@ -32,7 +33,7 @@ def comparison_curves(directory: Path) -> tuple[str, dict]:
     with open(table, newline="") as f:
         for row in csv.DictReader(f):
             algo, variant = row["algo"], row.get("variant", "")  # older tables: no variants
-            run_dir = directory / (f"{algo}-{variant}" if variant else algo)
+            run_dir = directory / run_dir_name(algo, variant)
             steps, returns = curve(read_rows(run_dir))
             if len(steps) == 0:
                 raise ValueError(f"{run_dir} holds no evaluation")

@@ -25,7 +25,7 @@ from dadac_jax.learner import LearnerConfig
 from dadac_jax.replay import make_replay, segment_windows
 from dadac_jax.types import Batch, Transition
 from test_learner_by_hand import (ACT, B, GAMMA, KEY, OBS, PMF, compiled, f64, initial_state,
-                                  make_batch, ref_discounts, ref_offset_weights)
+                                  make_batch, random_windows, ref_discounts, ref_offset_weights)
 
 
 def view_of(batch):
@@ -154,15 +154,8 @@ def make_segments() -> Batch:
     """Three segments of 4 windows of W = 4 (7 positions each): segment 0 has
     no end, segment 1 terminates at position 2 and is truncated at 4,
     segment 2 reaches the newest data at position 3 (NaN from there on)."""
-    rng = np.random.default_rng(7)
-    p = LENGTH + len(PMF) - 1
-    obs = rng.normal(size=(SEGMENTS, p, OBS)).astype(np.float32)
-    action = rng.uniform(-1, 1, size=(SEGMENTS, p, ACT)).astype(np.float32)
-    reward = rng.normal(size=(SEGMENTS, p)).astype(np.float32)
-    next_obs = rng.normal(size=(SEGMENTS, p, OBS)).astype(np.float32)
-    terminated = np.zeros((SEGMENTS, p), bool)
-    truncated = np.zeros((SEGMENTS, p), bool)
-    mask = np.ones((SEGMENTS, p), bool)
+    obs, action, reward, next_obs, terminated, truncated, mask = random_windows(
+        np.random.default_rng(7), SEGMENTS, LENGTH + len(PMF) - 1)
     terminated[1, 2] = True
     truncated[1, 4] = True
     mask[2, 3:] = False

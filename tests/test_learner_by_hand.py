@@ -70,6 +70,18 @@ TARGET_SEED = 1  # perturbs the target critic away from the online one (both hea
 
 # ------------------------------------------------------------------ fixtures
 
+def random_windows(rng, rows: int, width: int):
+    """Numpy ``(obs, action, reward, next_obs, terminated, truncated, mask)``
+    of ``rows`` windows of ``width`` steps: random data, no episode end, all
+    written (fixtures then place ends and holes by hand)."""
+    obs = rng.normal(size=(rows, width, OBS)).astype(np.float32)
+    action = rng.uniform(-1, 1, size=(rows, width, ACT)).astype(np.float32)
+    reward = rng.normal(size=(rows, width)).astype(np.float32)
+    next_obs = rng.normal(size=(rows, width, OBS)).astype(np.float32)
+    return (obs, action, reward, next_obs, np.zeros((rows, width), bool),
+            np.zeros((rows, width), bool), np.ones((rows, width), bool))
+
+
 def make_batch() -> Batch:
     """Eight windows of four steps with the episode ends placed by hand.
 
@@ -86,15 +98,8 @@ def make_batch() -> Batch:
     7       none                                   0..3
     ======  =====================================  ===========================
     """
-    rng = np.random.default_rng(1234)
-    w = len(PMF)
-    obs = rng.normal(size=(B, w, OBS)).astype(np.float32)
-    action = rng.uniform(-1, 1, size=(B, w, ACT)).astype(np.float32)
-    reward = rng.normal(size=(B, w)).astype(np.float32)
-    next_obs = rng.normal(size=(B, w, OBS)).astype(np.float32)
-    terminated = np.zeros((B, w), bool)
-    truncated = np.zeros((B, w), bool)
-    mask = np.ones((B, w), bool)
+    obs, action, reward, next_obs, terminated, truncated, mask = random_windows(
+        np.random.default_rng(1234), B, len(PMF))
     terminated[1, 1] = True
     truncated[2, 2] = True
     terminated[3, 0] = True
