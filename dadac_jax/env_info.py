@@ -66,6 +66,12 @@ FIELDS = (
           doc="the simulator's observation before any auto-reset"),
     Field("next_action_history", "step", next_of="action_history", optional=True,
           doc="the action history after this step's action, before any reset"),
+    Field("obs_arrivals", "step",
+          doc="per delay d, the observation packets that reached the agent this step with "
+              "delay d [K_o + 1] (before any reset)"),
+    Field("action_arrivals", "step",
+          doc="per delay d, the action packets that reached the simulator this step with "
+              "delay d [K_a + 1] (before any reset)"),
     Field("obs_delay_sample", "step", optional=True, doc="the observation delay drawn this step"),
     Field("action_delay_sample", "step", optional=True, doc="the action delay drawn this step"),
 )

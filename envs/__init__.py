@@ -21,7 +21,8 @@ import functools
 from typing import Callable, Dict, NamedTuple, Optional
 
 from dadac_jax.validation import check_int
-from envs.delay import SIM_RESET_MODES, STEP_INFO_KEYS, DelayState, DelayWrapper, canonicalize
+from envs.delay import (SIM_RESET_MODES, STEP_INFO_KEYS, DelayState, DelayWrapper, canonicalize,
+                        resolve_switch)
 from envs.pendulum import Pendulum
 from envs.point import PointReach
 
@@ -126,7 +127,7 @@ def describe(name: str) -> EnvInfo:
 
 def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[int] = None,
          action_history: int = 0, auto_reset: bool = True, sim_reset: Optional[str] = None,
-         record_delays: bool = False, **kwargs) -> DelayWrapper:
+         record_delays: bool = False, obs_delay_switch=None, **kwargs) -> DelayWrapper:
     """A delayed env (unbatched; ``jax.vmap`` its ``reset``/``step``).
 
     Args:
@@ -142,6 +143,10 @@ def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[
       sim_reset: ``"fresh"`` or ``"cached"``; None = the env's default
         (pure-JAX envs ``"fresh"``, MJX tasks ``"cached"``).
       record_delays: put the per-step delay draws in ``info`` (for tests).
+      obs_delay_switch: None, or ``(step, delay)`` (``delay`` in any form
+        ``obs_delay`` takes): from that step of each env (counted since its
+        explicit reset, across auto-resets) the observation delay is drawn
+        from ``delay`` (:class:`envs.delay.DelayWrapper`, "Drift").
       **kwargs: passed to the env constructor.
     """
     key = _check_name(name)
@@ -154,6 +159,8 @@ def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[
     from dadac_jax import delays
 
     obs_d, act_d = delays.resolve(obs_delay), delays.resolve(action_delay)
+    switch = resolve_switch(obs_delay_switch)
     sim, default_reset = make_simulator(key, episode_length, **kwargs)
     return DelayWrapper(sim, obs_d, act_d, action_history=action_history, auto_reset=auto_reset,
-                        sim_reset=sim_reset or default_reset, record_delays=record_delays)
+                        sim_reset=sim_reset or default_reset, record_delays=record_delays,
+                        obs_delay_switch=switch)

@@ -70,6 +70,29 @@ once ``t >= k - 1`` under a fixed delay ``k``) and ``action_age`` is
   ``next_action_history`` the same before any auto-reset, only when H > 0
   ``obs_delay_sample``, ``action_delay_sample`` int32, the delays drawn for
                    this step's two packets, only with ``record_delays=True``
+  ``obs_arrivals`` int32    [K_o + 1] entry ``d``: how many observation packets
+                   reached the agent this step (arrival step ``t``) with delay
+                   ``d`` (arrival minus creation step); zeros at reset
+  ``action_arrivals`` int32 [K_a + 1] the same for the action packets that
+                   reached the simulator this step
+
+``K_o`` and ``K_a`` are the largest delays of the two ring buffers (their
+sizes minus one; ``K_o`` covers both observation distributions when the
+delay switches, see below). The arrival counts are what a real agent can
+measure of the delays: each arriving packet carries its send stamp. Every
+packet that arrives counts, also one that is dropped because it is older than
+the packet already held (or than the action already applied); the initial
+observation (created at step -1, delivered at once) is not a delayed packet
+and never counts. On a real system the agent reads the observation arrivals
+when they happen, but learns the action arrivals only one observation later,
+from the simulator's packets, which carry the send stamps of the actions it
+applied; here both are reported in the step they happen. The counts are taken
+from the step's ring buffers before any auto-reset, and packets still in
+flight when an episode ends are discarded with the queues and never counted:
+the arrivals are censored at each episode end, which slightly favours short
+delays (a long-delayed packet is more likely to be still in flight). Over a
+run with no episode end, the counts of each delay add up exactly to the
+number of packets drawn with that delay that have arrived.
 
 With auto-reset, ``obs``, ``obs_age``, ``action_age``, ``true_obs`` and
 ``action_history`` describe the state after the reset (the new episode's
@@ -77,6 +100,22 @@ first observation, ages 0, zero history); ``reward``, ``done``,
 ``env_reward``, the ``env_*`` flags, ``terminated``, ``truncated`` and the ``next_*`` keys describe
 the transition that just ended. When ``done`` is 0 the ``next_*`` keys equal
 their current counterparts.
+
+Drift (``obs_delay_switch=(S, delay)``): the observation delay of the packet
+created at a step whose ``clock`` is ``>= S`` is drawn from the second
+distribution, earlier packets from the first (``obs_delay``), with the same
+single uniform and inverse CDF. The clock counts this env's steps since its
+explicit :meth:`DelayWrapper.reset` (0 during the first step) and keeps
+counting across auto-resets; it and the switch step ``S`` are traced data in
+the queues (``clock``, ``obs_switch_at``: ``S`` is set by ``reset`` and
+carried unchanged), so the switch firing compiles nothing, and one compiled
+step serves any ``S`` written into the state. The observation ring has
+``max(K_1, K_2) + 1`` slots. Packets still in flight at the switch keep their
+old delays. Without a switch both fields are None and everything is as
+before, bitwise. ``obs_delay`` and ``total_delay`` are the distributions
+before the switch; :meth:`DelayWrapper.obs_delay_at` and
+:meth:`DelayWrapper.total_delay_at` give those in force at an env step.
+(The int32 clock wraps after 2**31 steps of one env.)
 
 Simulator resets on auto-reset (``sim_reset``): ``"fresh"`` calls the inner
 env's ``reset`` with a new key (every step, selected under ``where``, which is
@@ -104,7 +143,7 @@ from dadac_jax import env_info
 from dadac_jax.validation import check_int
 
 __all__ = ["DelayWrapper", "DelayState", "DelayQueues", "canonicalize", "SIM_RESET_MODES",
-           "PAYLOAD_FIELDS"]
+           "PAYLOAD_FIELDS", "resolve_switch"]
 
 SIM_RESET_MODES = ("fresh", "cached")
 
@@ -178,6 +217,9 @@ class DelayQueues:
     history: Optional[jax.Array]  # f32 [H, A] or None
     sim: Any                  # inner sim State without pipeline_state (dict)
     sim_init: Any             # cached initial inner sim State ("cached") or None
+    # only with an observation-delay switch (None otherwise):
+    clock: Optional[jax.Array] = None          # i32, steps since the explicit reset
+    obs_switch_at: Optional[jax.Array] = None  # i32, clock from which the second P_o holds
 
 
 @struct.dataclass
@@ -195,6 +237,37 @@ class DelayState(State):
 def _where(c, x, y):
     """``jnp.where`` over matching pytrees with a scalar condition."""
     return jax.tree.map(lambda a, b: jnp.where(c, a, b), x, y)
+
+
+def _arrivals(sent, arrive, t):
+    """Per delay ``d`` (index), how many packets of a ring buffer arrive at
+    step ``t`` with delay ``d``: a one-hot compare-and-sum over the slots
+    (each slot's delay is its arrival minus its send step, at most the ring
+    size minus one; empty slots, ``sent = -1``, never count)."""
+    n = sent.shape[0]
+    delay = jnp.where((sent >= 0) & (arrive == t), arrive - sent, jnp.int32(-1))
+    return jnp.sum(delay[:, None] == jnp.arange(n, dtype=_I32)[None, :], axis=0, dtype=_I32)
+
+
+def resolve_switch(spec):
+    """Validates an ``obs_delay_switch``: None, or a pair ``(step, delay)``
+    with ``step`` an integer >= 0 and ``delay`` anything
+    :func:`dadac_jax.delays.resolve` accepts. Returns None or
+    ``(int step, DelayDistribution)``; a ValueError naming the bad value
+    otherwise."""
+    if spec is None:
+        return None
+    if not isinstance(spec, (tuple, list)) or len(spec) != 2:
+        raise ValueError(f"obs_delay_switch must be None or a pair (step, delay), got {spec!r}")
+    step, delay = spec
+    step = check_int("obs_delay_switch step", step, minimum=0)
+    if step > np.iinfo(np.int32).max:
+        raise ValueError(f"obs_delay_switch step must fit in int32, got {step!r}")
+    try:
+        dist = delays_lib.resolve(delay)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"obs_delay_switch delay {delay!r} is not a delay: {e}") from e
+    return step, dist
 
 
 def _newest_arrived(sent, arrive, t, held_sent):
@@ -223,6 +296,10 @@ class DelayWrapper(Env):
       auto_reset: reset (Brax style) in the step where the agent's episode ends.
       sim_reset: ``"fresh"`` or ``"cached"`` (see the module docstring).
       record_delays: also put the delays drawn each step into ``info``.
+      obs_delay_switch: None, or ``(step, delay)``: observation packets
+        created from this env's ``step``-th step since its explicit reset on
+        (counted across auto-resets) draw their delay from ``delay`` instead
+        of ``obs_delay`` (the module docstring, "Drift").
 
     ``reset(rng)`` takes a raw ``uint32[2]`` key (a typed key is converted);
     ``reset``/``step`` are unbatched: ``jax.vmap`` them for many envs.
@@ -230,7 +307,8 @@ class DelayWrapper(Env):
 
     def __init__(self, env: Env, obs_delay=None, action_delay=None, *,
                  action_history: int = 0, auto_reset: bool = True,
-                 sim_reset: str = "fresh", record_delays: bool = False):
+                 sim_reset: str = "fresh", record_delays: bool = False,
+                 obs_delay_switch=None):
         action_history = check_int("action_history", action_history, minimum=0)
         if sim_reset not in SIM_RESET_MODES:
             raise ValueError(f"sim_reset must be one of {SIM_RESET_MODES}, got {sim_reset!r}")
@@ -238,6 +316,15 @@ class DelayWrapper(Env):
         self._obs_delay = delays_lib.resolve(obs_delay)
         self._action_delay = delays_lib.resolve(action_delay)
         self._total_delay = delays_lib.convolve(self._obs_delay, self._action_delay)
+        self._obs_switch = resolve_switch(obs_delay_switch)
+        if self._obs_switch is None:
+            self._total_after = self._total_delay
+            k_o = self._obs_delay.max_delay
+        else:
+            after = self._obs_switch[1]
+            self._total_after = delays_lib.convolve(after, self._action_delay)
+            k_o = max(self._obs_delay.max_delay, after.max_delay)
+        self._obs_slots = k_o + 1  # observation ring size (covers both phases)
         self._history = int(action_history)
         self.auto_reset = bool(auto_reset)
         self.sim_reset = sim_reset
@@ -253,6 +340,7 @@ class DelayWrapper(Env):
     # ------------------------------------------------------------------ API
     @property
     def obs_delay(self) -> delays_lib.DelayDistribution:
+        """The observation delay (before the switch, when there is one)."""
         return self._obs_delay
 
     @property
@@ -261,8 +349,56 @@ class DelayWrapper(Env):
 
     @property
     def total_delay(self) -> delays_lib.DelayDistribution:
-        """``convolve(obs_delay, action_delay)``: the learner's target PMF."""
+        """``convolve(obs_delay, action_delay)``: the learner's target PMF
+        (before the switch, when there is one)."""
         return self._total_delay
+
+    @property
+    def obs_delay_switch(self):
+        """None, or ``(step, DelayDistribution)``: the observation delay from
+        that env step (since the explicit reset) on."""
+        return self._obs_switch
+
+    def obs_delay_at(self, env_step: int) -> delays_lib.DelayDistribution:
+        """The observation delay drawn for the packet created at ``env_step``
+        (an env's steps since its explicit reset, counted across auto-resets)."""
+        env_step = check_int("env_step", env_step, minimum=0)
+        if self._obs_switch is not None and env_step >= self._obs_switch[0]:
+            return self._obs_switch[1]
+        return self._obs_delay
+
+    def total_delay_at(self, env_step: int) -> delays_lib.DelayDistribution:
+        """``convolve(obs_delay_at(env_step), action_delay)``."""
+        env_step = check_int("env_step", env_step, minimum=0)
+        if self._obs_switch is not None and env_step >= self._obs_switch[0]:
+            return self._total_after
+        return self._total_delay
+
+    def with_clock(self, state: DelayState, clock) -> DelayState:
+        """``state`` (one env's or a batch's) with its clock set to ``clock``
+        (may be traced): an env reset for an evaluation at env step
+        ``clock`` of training draws the delays in force then. Without a
+        switch the clock does not exist and ``state`` is returned as is."""
+        if self._obs_switch is None:
+            return state
+        q = state.delay
+        return state.replace(delay=q.replace(
+            clock=jnp.full_like(q.clock, jnp.asarray(clock, _I32))))
+
+    @property
+    def max_total_delay(self) -> int:
+        """The largest total delay (observation + action) either phase reaches."""
+        return max(self._total_delay.max_delay, self._total_after.max_delay)
+
+    @property
+    def obs_arrivals_size(self) -> int:
+        """Length of ``info['obs_arrivals']``: the observation ring's size, K_o + 1."""
+        return self._obs_slots
+
+    @property
+    def action_arrivals_size(self) -> int:
+        """Length of ``info['action_arrivals']``: K_a + 1."""
+        return self._action_delay.max_delay + 1
 
     @property
     def action_history(self) -> int:
@@ -298,10 +434,12 @@ class DelayWrapper(Env):
         return self.env.unwrapped
 
     def __repr__(self) -> str:
+        switch = ("" if self._obs_switch is None else
+                  f", obs_delay_switch=({self._obs_switch[0]}, {self._obs_switch[1].name})")
         return (f"DelayWrapper({type(self.env.unwrapped).__name__}, obs_delay={self._obs_delay.name}, "
                 f"action_delay={self._action_delay.name}, episode_length={self.episode_length}, "
                 f"action_history={self._history}, auto_reset={self.auto_reset}, "
-                f"sim_reset={self.sim_reset!r})")
+                f"sim_reset={self.sim_reset!r}{switch})")
 
     # ------------------------------------------------------------ internals
     @staticmethod
@@ -324,7 +462,7 @@ class DelayWrapper(Env):
 
     def _init_queues(self, sim: State, key, sim_init) -> DelayQueues:
         """Queues of a new episode whose simulator state is ``sim``."""
-        ka, ko = self._action_delay.max_delay + 1, self._obs_delay.max_delay + 1
+        ka, ko = self._action_delay.max_delay + 1, self._obs_slots
         obs = jnp.asarray(sim.obs, _F32)
         a = self.action_size
         empty = lambda n: jnp.full((n,), -1, _I32)
@@ -350,6 +488,9 @@ class DelayWrapper(Env):
             sim=dict(obs=sim.obs, reward=sim.reward, done=sim.done, metrics=sim.metrics,
                      info=sim.info),
             sim_init=sim_init,
+            clock=None if self._obs_switch is None else jnp.zeros((), _I32),
+            obs_switch_at=(None if self._obs_switch is None
+                           else jnp.asarray(self._obs_switch[0], _I32)),
         )
 
     @staticmethod
@@ -357,7 +498,7 @@ class DelayWrapper(Env):
         return State(pipeline_state=pipeline_state, **q.sim)
 
     def _info(self, q: DelayQueues, *, env_reward, env_flags, terminated, truncated, next_obs,
-              next_true_obs, next_history, d_o, d_a) -> dict:
+              next_true_obs, next_history, d_o, d_a, obs_arrivals, action_arrivals) -> dict:
         t_now = q.t - 1  # index of the step just taken (-1 at reset)
         info = dict(
             obs_age=(t_now - q.held_sent).astype(_I32),
@@ -371,6 +512,8 @@ class DelayWrapper(Env):
             truncated=jnp.asarray(truncated, _F32),
             next_obs=jnp.asarray(next_obs, _F32),
             next_true_obs=jnp.asarray(next_true_obs, _F32),
+            obs_arrivals=jnp.asarray(obs_arrivals, _I32),
+            action_arrivals=jnp.asarray(action_arrivals, _I32),
         )
         if self._history:
             info["action_history"] = q.history
@@ -394,7 +537,9 @@ class DelayWrapper(Env):
         info = self._info(q, env_reward=zero, env_flags=(zero, zero, zero),
                           terminated=zero, truncated=zero,
                           next_obs=q.held_obs, next_true_obs=sim.obs, next_history=q.history,
-                          d_o=no_delay, d_a=no_delay)
+                          d_o=no_delay, d_a=no_delay,
+                          obs_arrivals=jnp.zeros((self._obs_slots,), _I32),
+                          action_arrivals=jnp.zeros((self.action_arrivals_size,), _I32))
         return DelayState(pipeline_state=sim.pipeline_state, obs=q.held_obs, reward=zero,
                           done=zero, metrics=sim.metrics, info=info, delay=q)
 
@@ -411,6 +556,8 @@ class DelayWrapper(Env):
         u = jax.random.uniform(k_draw, (2,), _F32)
         d_a = self._draw(self._action_delay, u[0])
         d_o = self._draw(self._obs_delay, u[1])
+        if self._obs_switch is not None:  # drift: same uniform, the distribution of the clock
+            d_o = jnp.where(q.clock >= q.obs_switch_at, self._draw(self._obs_switch[1], u[1]), d_o)
         a = jnp.reshape(jnp.asarray(action, _F32), (self.action_size,))
 
         # 1-2. action packet in, newest arrived action applied.
@@ -432,7 +579,7 @@ class DelayWrapper(Env):
         term, trunc = self._flags(sim)
 
         # 4. observation packet out.
-        ko = self._obs_delay.max_delay + 1
+        ko = self._obs_slots
         slot_o = jnp.arange(ko, dtype=_I32) == t % ko
         obs_buf = q.obs_buf.at[t % ko].set(sim.obs)
         obs_sent = jnp.where(slot_o, t, q.obs_sent)
@@ -451,6 +598,10 @@ class DelayWrapper(Env):
         reward = jnp.sum(jnp.where(between, obs_reward, jnp.zeros((), _F32)))
         done = held_term | held_trunc
 
+        # Arrival counts per delay, from this step's metadata (before any reset).
+        obs_arrivals = _arrivals(obs_sent, obs_arrive, t)
+        action_arrivals = _arrivals(act_sent, act_arrive, t)
+
         history = q.history
         if self._history:
             history = jnp.concatenate([history[1:], a[None]], axis=0)
@@ -466,6 +617,8 @@ class DelayWrapper(Env):
             sim=dict(obs=sim.obs, reward=sim.reward, done=sim.done, metrics=sim.metrics,
                      info=sim.info),
             sim_init=q.sim_init,
+            clock=None if q.clock is None else q.clock + 1,
+            obs_switch_at=q.obs_switch_at,
         )
         pipeline_state = sim.pipeline_state
 
@@ -478,8 +631,10 @@ class DelayWrapper(Env):
             # rows of empty slots are unreachable (every read is masked by the
             # metadata) and are overwritten before they become reachable, so
             # they are not cleared: that would cost a pass over the buffers.
+            # The clock and the switch step run on across episodes.
             keep = dict(act_buf=nq.act_buf, obs_buf=nq.obs_buf, obs_reward=nq.obs_reward,
-                        obs_term=nq.obs_term, obs_trunc=nq.obs_trunc, sim_init=None)
+                        obs_term=nq.obs_term, obs_trunc=nq.obs_trunc, sim_init=None,
+                        clock=nq.clock, obs_switch_at=nq.obs_switch_at)
             nq = _where(done, rq.replace(**keep), nq.replace(**keep))
             nq = nq.replace(act_buf=act_buf, obs_buf=obs_buf, obs_reward=obs_reward,
                             obs_term=obs_term, obs_trunc=obs_trunc, sim_init=q.sim_init)
@@ -487,6 +642,7 @@ class DelayWrapper(Env):
         info = self._info(nq, env_reward=env_reward, env_flags=(term, trunc, ~frozen),
                           terminated=held_term, truncated=held_trunc,
                           next_obs=held_obs, next_true_obs=sim.obs, next_history=history,
-                          d_o=d_o, d_a=d_a)
+                          d_o=d_o, d_a=d_a, obs_arrivals=obs_arrivals,
+                          action_arrivals=action_arrivals)
         return DelayState(pipeline_state=pipeline_state, obs=nq.held_obs, reward=reward,
                           done=done.astype(_F32), metrics=sim.metrics, info=info, delay=nq)

@@ -17,7 +17,8 @@ from envs.pendulum import Pendulum
 
 BASE_INFO = {"obs_age", "action_age", "true_obs", "env_reward", "env_terminated", "env_truncated",
              "env_stepped", "terminated", "truncated",
-             "next_obs", "next_true_obs"}
+             "next_obs", "next_true_obs", "obs_arrivals", "action_arrivals"}
+INT_INFO = {"obs_age", "action_age", "obs_arrivals", "action_arrivals"}
 
 
 # Different XLA programs may round the same float maths differently in the
@@ -102,9 +103,9 @@ def test_make_api_and_info_keys():
     s2 = jax.jit(env.step)(s, jnp.zeros(1))
     assert set(s2.info) == set(s.info)
     assert s2.info["action_history"].shape == (4, 1)
-    for k in ("obs_age", "action_age"):
+    for k in INT_INFO:
         assert s2.info[k].dtype == jnp.int32
-    for k in BASE_INFO - {"obs_age", "action_age"}:
+    for k in BASE_INFO - INT_INFO:
         assert s2.info[k].dtype == jnp.float32
     assert s2.done.dtype == jnp.float32 and s2.reward.dtype == jnp.float32
     assert set(envs.make("pendulum").reset(jax.random.PRNGKey(0)).info) == BASE_INFO

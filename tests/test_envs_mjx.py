@@ -63,7 +63,7 @@ def test_hopper_shapes_info_and_compile_once(hopper):
         assert set(s.info) == {"obs_age", "action_age", "true_obs", "env_reward", "env_terminated",
                                "env_truncated", "env_stepped", "terminated",
                                "truncated", "next_obs", "next_true_obs", "action_history",
-                               "next_action_history"}
+                               "next_action_history", "obs_arrivals", "action_arrivals"}
         assert s.info["true_obs"].shape == (N, 11)
         assert s.info["action_history"].shape == (N, H, 3)
         assert np.all(np.isfinite(np.asarray(s.obs)))

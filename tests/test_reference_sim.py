@@ -72,6 +72,7 @@ class ReferenceDelayedEnv:
         self.action_packets.append((t, t + d_a, a))
         arrived = [p for p in self.action_packets if p[1] <= t]
         self.action_packets = [p for p in self.action_packets if p[1] > t]
+        action_arrivals = [p[1] - p[0] for p in arrived]  # the delays of all arrivals
         for sent, _, act in arrived:
             if sent > self.applied_sent:        # older arrivals are dropped
                 self.applied, self.applied_sent = act, sent
@@ -94,6 +95,7 @@ class ReferenceDelayedEnv:
         # 5: the agent keeps the newest arrived packet.
         arrived = [p for p in self.obs_packets if p["arrive"] <= t]
         self.obs_packets = [p for p in self.obs_packets if p["arrive"] > t]
+        obs_arrivals = [p["arrive"] - p["sent"] for p in arrived]
         reward = 0.0
         if arrived:
             newest = max(arrived, key=lambda p: p["sent"])
@@ -107,7 +109,8 @@ class ReferenceDelayedEnv:
                    env_truncated=float(self.trunc), env_stepped=float(stepped),
                    terminated=float(self.held["term"]),
                    truncated=float(self.held["trunc"]), true_obs=list(self.sim),
-                   next_obs=list(self.held["obs"]), next_true_obs=list(self.sim))
+                   next_obs=list(self.held["obs"]), next_true_obs=list(self.sim),
+                   obs_arrivals=obs_arrivals, action_arrivals=action_arrivals)
         self.t += 1
         return out
 
@@ -175,6 +178,9 @@ def test_matches_reference(label, obs_delay, action_delay, sim_reset):
         for k in ("env_reward", "env_terminated", "env_truncated", "env_stepped", "terminated",
                   "truncated"):
             assert info[k][t] == r[k], (where, k)
+        for k in ("obs_arrivals", "action_arrivals"):  # every arrival, by delay, before the reset
+            expect = np.bincount(r[k], minlength=info[k].shape[1]) if r[k] else 0
+            np.testing.assert_array_equal(info[k][t], expect, err_msg=f"{where} {k}")
         if r["done"]:
             episodes += 1
             # The returned state already holds the new episode.
@@ -191,6 +197,8 @@ def test_matches_reference(label, obs_delay, action_delay, sim_reset):
             assert info["action_age"][t] == r["action_age"], where
             np.testing.assert_array_equal(info["action_history"][t][:, 0], hist, err_msg=where)
     assert episodes >= 10, episodes
+    np.testing.assert_array_equal(s0.info["obs_arrivals"], 0)
+    np.testing.assert_array_equal(s0.info["action_arrivals"], 0)
     # Both kinds of episode end were exercised.
     assert info["terminated"].sum() > 0 and info["truncated"].sum() > 0
     if obs_delay is not None:  # frozen steps (the final packet still in flight) happened
