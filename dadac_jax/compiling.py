@@ -56,7 +56,8 @@ class Programs(NamedTuple):
 
     ``init() -> TrainState`` and ``run_chunk(state) -> (state, ChunkMetrics)``
     (its input not donated: the caller may keep it) are compiled, and so is
-    ``evaluate(learner_states, key)`` when the config evaluates
+    ``evaluate(learner_states, key)`` (``(learner_states, key, env_step)``
+    with an observation-delay switch) when the config evaluates
     (``eval_every > 0``; else it compiles at its first call). ``state_shape``
     is the state's pytree of ``jax.ShapeDtypeStruct`` with its shardings.
     ``stored`` says whether the traced programs came from the program store
@@ -127,13 +128,16 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
     evaluate = make_evaluate(config, c.env, c.learner)
     options = compiler_options(config, mesh)
     key_shape = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    # with an observation-delay switch, evaluate also takes the env step it evaluates at
+    eval_extra = (jax.ShapeDtypeStruct((), jnp.int32),) if config.obs_switch is not None else ()
 
     if store is None:
         init_fn, run_fn = init, run_chunk
         state_shape = jax.eval_shape(init)
 
         def lower_evaluate(learner_shape):  # for these (sharded) learner states and a key
-            return jax.jit(evaluate, compiler_options=options).lower(learner_shape, key_shape)
+            return jax.jit(evaluate, compiler_options=options).lower(learner_shape, key_shape,
+                                                                     *eval_extra)
     else:
         def stored_programs(rebuild=False):  # init and run_chunk, read back where they check out
             init_fn = store.function("init", init, lambda: (), rebuild=rebuild,
@@ -149,7 +153,7 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
         state_shape = init_fn.out_shape
 
         def lower_evaluate(learner_shape):  # traced, or read back where it lowers here
-            shapes = lambda: (learner_shape, key_shape)  # noqa: E731
+            shapes = lambda: (learner_shape, key_shape, *eval_extra)  # noqa: E731
             lower = lambda fn: jax.jit(fn, compiler_options=options).lower(*shapes())  # noqa: E731
             fn = store.function("evaluate", evaluate, shapes)
             try:  # a stored program that cannot run here fails to lower
@@ -199,7 +203,7 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
         eval_c = eval_future.result()
     else:  # a config that never evaluates: compiled for the caller's first evaluation
         lazy = functools.lru_cache(maxsize=None)(lambda: lower_evaluate(learner_shape).compile())
-        eval_c = lambda learner_states, key: lazy()(learner_states, key)  # noqa: E731
+        eval_c = lambda *args: lazy()(*args)  # noqa: E731
     stored = store is not None and meta is not None and init_fn.from_store and run_fn.from_store
     return Programs(c, mesh, state_shape, init_c, run_c, eval_c, stored=stored)
 

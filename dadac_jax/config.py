@@ -47,7 +47,8 @@ from dadac_jax.networks import ACTIVATIONS, MATMUL_DTYPES, dense_dot_general, ge
 from dadac_jax.validation import check_int, check_number
 
 __all__ = [
-    "LearnerConfig", "Hyperparams", "TrainConfig", "Delays", "WARMUP_ACTIONS", "INT32_MAX",
+    "LearnerConfig", "Hyperparams", "TrainConfig", "Delays", "WARMUP_ACTIONS", "DELAY_MODELS",
+    "INT32_MAX", "parse_delay_switch",
     "PRESETS", "make", "algos", "config_from_dict",
     "ADDED_FIELDS", "RESUMABLE_FIELDS", "config_differences", "CliOption", "cli_options",
 ]
@@ -57,6 +58,8 @@ __all__ = [
 INT32_MAX = 2**31 - 1
 #: ``TrainConfig.warmup_actions`` values: uniform random actions, or the initial policy.
 WARMUP_ACTIONS = ("uniform", "policy")
+#: ``LearnerConfig.delay_model`` values: the env's delay PMF, or one measured online.
+DELAY_MODELS = ("known", "estimated")
 
 
 def _option(default, help: str, *, cli_name: Optional[str] = None, choices=None, kind: str = "",
@@ -152,6 +155,13 @@ class LearnerConfig:
       per position of a segment, shared by the windows that hold it (1: one
       window per sample).
 
+    Where the target's delay PMF comes from (static): ``delay_model="known"``
+    (the total-delay distribution given to ``make_learner``, a constant of
+    the program) or ``"estimated"``: a window of ``max_delay + 1`` offsets
+    and a PMF that is traced data, ``LearnerState.pmf``, which the caller
+    replaces (the trainer, from :mod:`dadac_jax.delay_estimation`, every
+    iteration) without recompiling.
+
     Traced (copied into ``LearnerState.hparams`` by ``init``): ``critic_lr``,
     ``actor_lr``, ``alpha_lr``, ``gamma``, ``tau``, ``tau_b``,
     ``target_entropy`` (None: ``-action_size``). ``init_alpha`` sets the
@@ -201,6 +211,13 @@ class LearnerConfig:
         1, "value correction (dadac, sac_vc) on segments of L consecutive windows of one env "
         "row: the target networks run once per position (L + K rows, not L (K + 1)); the batch "
         "size must be a multiple of L")
+    delay_model: str = _option(
+        "known", "where the value correction's delay PMF comes from: the env's distribution "
+        "(known), or measured from the packets' delays while training (estimated, with a max "
+        "delay)", choices=DELAY_MODELS)
+    max_delay: Optional[int] = _option(
+        None, "with an estimated delay model: the largest total delay the window holds (K; "
+        "longer delays count as K)", none_means="the known distribution's")
 
     def __post_init__(self):
         algorithms.get(self.algo)  # a ValueError naming the valid ones
@@ -242,6 +259,35 @@ class LearnerConfig:
                              "target_policy is False")
         check_int("bpql_delay", self.bpql_delay, minimum=0, allow_none=True)
         self._check_estimators()
+        self._check_delay_model()
+
+    def _check_delay_model(self) -> None:
+        """``delay_model`` and ``max_delay``: an estimated PMF needs a window
+        size and a target that mixes offsets."""
+        if self.delay_model not in DELAY_MODELS:
+            raise ValueError(f"unknown delay_model {self.delay_model!r}; valid: "
+                             f"{', '.join(DELAY_MODELS)}")
+        check_int("max_delay", self.max_delay, minimum=0, allow_none=True)
+        if self.max_delay is not None and self.max_delay > delays_lib.MAX_DELAY:
+            raise ValueError(f"max_delay {self.max_delay} is above the largest delay supported, "
+                             f"{delays_lib.MAX_DELAY}")
+        model = option("delay_model", repr(self.delay_model), self.delay_model)
+        if self.delay_model == "estimated":
+            if self.max_delay is None:
+                raise ConfigError(f"{model} needs {option('max_delay')}: the largest total delay "
+                                  "its window holds")
+            if not self.value_correction:
+                raise ConfigError(f"{model} applies to the value-corrected target only (dadac, "
+                                  f"sac_vc); {self.algo} does not use a delay PMF")
+        elif self.max_delay is not None:
+            raise ConfigError(f"{option('max_delay', str(self.max_delay), str(self.max_delay))} "
+                              f"applies to {option('delay_model', repr('estimated'), 'estimated')}"
+                              " only (a known delay sets its own window)")
+
+    @property
+    def estimated_delay(self) -> bool:
+        """The offset PMF is measured while training (traced, in the learner state)."""
+        return self.delay_model == "estimated"
 
     def _check_estimators(self) -> None:
         """``offset_samples`` and ``segment_length``: cheaper estimates of the
@@ -323,6 +369,15 @@ class TrainConfig:
         every ``eval_every`` env steps and at the end (0 = never).
       checkpoint_every: env steps between checkpoints (0 = only at the end).
       seeds / seed: seeds ``seed .. seed + seeds - 1``, vmapped together.
+      assumed_delay: the total delay the learner is told (its target PMF,
+        a baseline's history), when not the env's (None): a misspecified
+        delay. ``delay_model="known"`` only.
+      delay_forgetting / delay_prior: the delay estimator's forgetting per env
+        step and Dirichlet prior (``learner.delay_model="estimated"`` only;
+        :mod:`dadac_jax.delay_estimation`).
+      obs_delay_switch: ``"STEP:DELAY"``: the env's observation delay becomes
+        ``DELAY`` from env step ``STEP`` (per seed) on, inside the compiled
+        program; None: no switch.
       learner: the learner's config (algorithm, nets, hyperparameters).
       env_kwargs: extra keyword arguments for ``envs.make`` as (key, value) pairs.
     """
@@ -347,6 +402,19 @@ class TrainConfig:
     checkpoint_every: int = _option(50_000, "env steps between checkpoints (0: at the end only)")
     seeds: int = _option(1, "independent seeds trained in one program (vmapped)")
     seed: int = _option(0, "first seed; the seeds are seed .. seed + seeds - 1")
+    assumed_delay: Any = _option(
+        None, "the total-delay distribution the learner is told, when it is not the env's "
+        "(a misspecified delay; the same forms as the observation delay)", kind="delay",
+        none_means="the env's true total delay")
+    delay_forgetting: float = _option(
+        1.0, "with an estimated delay model: each env step weighs the delay counts seen so far by "
+        "F (1: keep all; below 1 the estimate follows a drifting delay, memory about 1/(1-F) "
+        "env steps)")
+    delay_prior: float = _option(1.0, "with an estimated delay model: the Dirichlet prior count "
+                                 "of every delay 0..K")
+    obs_delay_switch: Optional[str] = _option(
+        None, "STEP:DELAY: the observation delay becomes DELAY at env step STEP (a drifting "
+        "delay; the learner is not told)", none_means="no switch")
     learner: LearnerConfig = _option(LearnerConfig, "the learner", cli=False, factory=True)
     env_kwargs: tuple = _option((), "extra envs.make arguments", cli=False)
 
@@ -355,7 +423,7 @@ class TrainConfig:
 
         if not isinstance(self.env, str) or self.env not in envs_lib.names():
             raise ValueError(f"unknown env {self.env!r}; valid: {', '.join(envs_lib.names())}")
-        for name in ("obs_delay", "action_delay"):
+        for name in ("obs_delay", "action_delay", "assumed_delay"):
             value = getattr(self, name)
             if isinstance(value, list):
                 object.__setattr__(self, name, tuple(value))
@@ -374,12 +442,45 @@ class TrainConfig:
             self.total_delay()
         except ValueError as e:
             raise ValueError(f"total delay (obs_delay + action_delay): {e}") from None
+        self._check_delay_estimation()
         if self.warmup_actions not in WARMUP_ACTIONS:
             raise ValueError(f"unknown warmup_actions {self.warmup_actions!r}; valid: "
                              f"{', '.join(WARMUP_ACTIONS)}")
         if self.replay_per_env < 2:
             raise ValueError(f"replay_size {self.replay_size} leaves under 2 transitions per env "
                              f"with num_envs={self.num_envs}")
+
+    def _check_delay_estimation(self) -> None:
+        """The estimator's settings, and the observation-delay switch."""
+        from dadac_jax import delay_estimation
+
+        delay_estimation.check_forgetting(self.delay_forgetting)
+        delay_estimation.check_prior(self.delay_prior)
+        if not self.learner.estimated_delay:
+            for name, default in (("delay_forgetting", 1.0), ("delay_prior", 1.0)):
+                value = getattr(self, name)
+                if value != default:
+                    raise ConfigError(f"{option(name, repr(value), str(value))} applies to "
+                                      f"{option('delay_model', repr('estimated'), 'estimated')} "
+                                      "only")
+        if self.obs_delay_switch is not None:
+            parse_delay_switch(self.obs_delay_switch)
+        if self.assumed_delay is not None and self.learner.estimated_delay:
+            raise ConfigError(f"{option('assumed_delay')} tells the learner a delay; "
+                              f"{option('delay_model', repr('estimated'), 'estimated')} measures "
+                              "it: choose one")
+
+    @property
+    def obs_switch(self):
+        """``(env step, DelayDistribution)`` of ``obs_delay_switch``, or None."""
+        return None if self.obs_delay_switch is None else parse_delay_switch(self.obs_delay_switch)
+
+    def env_delay_switch(self):
+        """``obs_delay_switch`` as each env counts it (``envs.make``'s
+        ``obs_delay_switch``): the first vector step whose env steps per seed
+        reach ``STEP``, i.e. ``ceil(STEP / num_envs)``; None without a switch."""
+        switch = self.obs_switch
+        return None if switch is None else (-(-switch[0] // self.num_envs), switch[1])
 
     def _check_counters(self) -> None:
         """Every count must fit the int32 counters the compiled program keeps
@@ -443,7 +544,9 @@ class TrainConfig:
         import envs as envs_lib
 
         kwargs = dict(self.env_kwargs)
-        kwargs.setdefault("action_history", self.learner.action_history(self.total_delay()))
+        kwargs.setdefault("action_history", self.learner.action_history(self.learner_delay()))
+        if self.obs_switch is not None:
+            kwargs.setdefault("obs_delay_switch", self.env_delay_switch())
         return envs_lib.make(self.env, obs_delay=self.obs_delay, action_delay=self.action_delay,
                              episode_length=self.episode_length, **kwargs)
 
@@ -455,17 +558,45 @@ class TrainConfig:
         return Delays(obs, action, delays_lib.convolve(obs, action))
 
     def total_delay(self) -> delays_lib.DelayDistribution:
-        """``convolve(obs delay, action delay)``: the learner's target PMF."""
+        """``convolve(obs delay, action delay)``: the env's total delay."""
         return self.delays.total
+
+    def learner_delay(self) -> delays_lib.DelayDistribution:
+        """The total delay the learner is told: ``assumed_delay``, else the env's."""
+        if self.assumed_delay is not None:
+            return delays_lib.resolve(self.assumed_delay)
+        return self.total_delay()
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["learner"] = dataclasses.asdict(self.learner)
         d["obs_delay"], d["action_delay"] = self.delays.obs.to_dict(), self.delays.action.to_dict()
+        if self.assumed_delay is not None:
+            d["assumed_delay"] = delays_lib.resolve(self.assumed_delay).to_dict()
         d["env_kwargs"] = {k: v for k, v in self.env_kwargs}
         del d["replay_capacity"]  # the derived size below says it, pinned or not
         d["replay_capacity_per_env"] = self.replay_per_env  # a resumed run must match it
         return d
+
+
+def parse_delay_switch(spec) -> tuple[int, delays_lib.DelayDistribution]:
+    """``"STEP:DELAY"`` -> ``(STEP, the delay)``: the observation delay in force
+    from env step ``STEP`` (per seed) on. A ValueError names a bad one."""
+    text = spec if isinstance(spec, str) else None
+    step, sep, delay = (text or "").partition(":")
+    if not sep or not delay.strip():
+        raise ValueError(f"obs_delay_switch must be STEP:DELAY (e.g. 20000:double_gaussian), "
+                         f"got {spec!r}")
+    try:
+        step = int(step)
+    except ValueError:
+        raise ValueError(f"obs_delay_switch {spec!r}: the step {step!r} is not an integer") from None
+    if step < 0:
+        raise ValueError(f"obs_delay_switch {spec!r}: the step must be >= 0, got {step}")
+    try:
+        return step, delays_lib.resolve(delay.strip())
+    except ValueError as e:
+        raise ValueError(f"obs_delay_switch {spec!r}: {e}") from None
 
 
 def _paper(env: str, algo: str) -> TrainConfig:
@@ -539,6 +670,7 @@ def config_from_dict(d: dict) -> TrainConfig:
         raise ValueError(f"config has unknown fields {sorted(unknown)}")
     d["obs_delay"] = _delay_spec(d.get("obs_delay"))
     d["action_delay"] = _delay_spec(d.get("action_delay"))
+    d["assumed_delay"] = _delay_spec(d.get("assumed_delay"))
     d["env_kwargs"] = tuple(sorted((d.get("env_kwargs") or {}).items()))
     return TrainConfig(learner=LearnerConfig(**learner), **d)
 
@@ -556,13 +688,15 @@ ADDED_FIELDS = {"learner.matmul_dtype": "float32", "learner.log_std_min": -20.0,
                 "learner.log_std_max": 2.0, "learner.target_policy": False,
                 "learner.target_policy_tau": None, "warmup_actions": "uniform",
                 "learner.discount_mode": "offset", "learner.offset_samples": None,
-                "learner.segment_length": 1}
+                "learner.segment_length": 1, "learner.delay_model": "known",
+                "learner.max_delay": None, "delay_forgetting": 1.0, "delay_prior": 1.0,
+                "obs_delay_switch": None, "assumed_delay": None}
 
 def _flatten(d: dict, prefix: str = "") -> dict:
     out = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
-        if isinstance(v, dict) and k not in ("obs_delay", "action_delay"):
+        if isinstance(v, dict) and k not in ("obs_delay", "action_delay", "assumed_delay"):
             out.update(_flatten(v, key + "."))
         else:
             out[key] = v

@@ -51,7 +51,9 @@ def episode_horizon(env) -> int:
     """Steps that bound one agent-side episode: the time limit, plus the
     largest total delay (the final packet may take that long to arrive),
     plus 2."""
-    return int(env.episode_length) + int(env.total_delay.max_delay) + 2
+    longest = getattr(env, "max_total_delay", None)  # over both phases of a delay switch
+    return int(env.episode_length) + int(env.total_delay.max_delay if longest is None
+                                         else longest) + 2
 
 
 def evaluation_key(seed: int, step: int) -> jax.Array:
@@ -93,7 +95,7 @@ def act_on_state(learner, params, state, key, deterministic: bool = True) -> jax
 
 
 def run_episodes(env, act: Callable, params, key: jax.Array, episodes: int,
-                 record: bool = False, horizon: Optional[int] = None):
+                 record: bool = False, horizon: Optional[int] = None, clock=None):
     """Runs ``episodes`` delayed envs side by side until each one's agent-side
     episode ends; pure (jit it).
 
@@ -103,12 +105,18 @@ def run_episodes(env, act: Callable, params, key: jax.Array, episodes: int,
     ``split(k_loop, horizon)[t]``. The return of an episode sums the agent's
     rewards up to and including its step with ``done``.
 
+    ``clock``: the envs' own step count to start from (may be traced), for an
+    env whose delays change with it (an observation-delay switch,
+    ``DelayWrapper.with_clock``); None: a fresh env's.
+
     Returns ``returns [episodes]``, and with ``record`` also the
     :class:`Trajectory` (``[horizon, episodes, ...]``).
     """
     horizon = episode_horizon(env) if horizon is None else int(horizon)
     k_reset, k_loop = jax.random.split(key)
     state = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
+    if clock is not None:
+        state = env.with_clock(state, clock)
 
     def step(carry, k):
         state, ret, alive = carry

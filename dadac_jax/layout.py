@@ -38,7 +38,9 @@ def shardings(state_shape: TrainState, mesh: jax.sharding.Mesh) -> TrainState:
     axis) are split over devices and the learner replicated: each device
     steps its envs and gathers its samples (sampling is stratified over
     rows) and XLA all-reduces the gradients. On a ``"seed"`` mesh every
-    per-seed leaf is split on its seed axis (axis 0). Counters replicated.
+    per-seed leaf is split on its seed axis (axis 0). Counters replicated,
+    and so is the delay estimate on an ``"env"`` mesh (its counts are sums
+    over every device's envs).
     """
     P = jax.sharding.PartitionSpec
     rep = jax.sharding.NamedSharding(mesh, P())
@@ -49,13 +51,14 @@ def shardings(state_shape: TrainState, mesh: jax.sharding.Mesh) -> TrainState:
         split = lambda tree: jax.tree.map(lambda x: seeds if x.size else rep, tree)  # noqa: E731
         return TrainState(learner=split(state_shape.learner), replay=split(state_shape.replay),
                           env=split(state_shape.env), key=seeds, ep_return=seeds,
-                          ep_length=seeds, step=rep, updates=rep)
+                          ep_length=seeds, step=rep, updates=rep,
+                          delay_estimate=split(state_shape.delay_estimate))
     rows = jax.sharding.NamedSharding(mesh, P(None, "env"))
     per_row = lambda tree: jax.tree.map(lambda x: rows if x.ndim >= 2 and x.size else rep, tree)  # noqa: E731
     rep_tree = lambda tree: jax.tree.map(lambda _: rep, tree)  # noqa: E731
     return TrainState(
         learner=rep_tree(state_shape.learner), replay=per_row(state_shape.replay),
         env=per_row(state_shape.env), key=rep, ep_return=rows, ep_length=rows,
-        step=rep, updates=rep)
+        step=rep, updates=rep, delay_estimate=rep_tree(state_shape.delay_estimate))
 
 

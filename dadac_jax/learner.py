@@ -60,6 +60,13 @@ switches of :class:`LearnerConfig` (docs/design.md section 4.8):
 
 None and 1 are the exact correction, the same program as before they existed.
 
+The PMF itself is a constant of the program (``delay_model="known"``) or
+traced data (``delay_model="estimated"``): ``LearnerState.pmf [K + 1]``
+with ``K = config.max_delay``, which the caller replaces between updates
+(the trainer does, from the delays it measures,
+:mod:`dadac_jax.delay_estimation`); the window and the support are then
+every offset ``0..K``, and offsets of weight 0 cost what the others do.
+
 Hyperparameters that may change without recompiling (learning rates,
 ``gamma``, ``tau``, ``tau_b``, target entropy) live in ``state.hparams`` as
 float32 scalars: replace them for a sweep, or ``vmap`` ``init`` over
@@ -176,6 +183,10 @@ class LearnerState(NamedTuple):
       target_actor: Polyak-averaged actor parameters when
         ``config.target_policy``, else None (no leaves: a state without
         a target policy has the same leaves as before the option existed).
+      pmf: float32 ``[W]``, the target's offset PMF when
+        ``config.delay_model == "estimated"`` (traced data: replace it with
+        ``state._replace(pmf=p)``, no recompilation), else None (the PMF is
+        a constant of the program; no leaves).
     """
 
     params: Params
@@ -189,6 +200,7 @@ class LearnerState(NamedTuple):
     hparams: Hyperparams
     last_policy: PolicyMetrics
     target_actor: Any = None
+    pmf: Any = None
 
 
 def default_policy_input(obs: jax.Array, info: Mapping[str, jax.Array]) -> jax.Array:
@@ -236,7 +248,8 @@ class Learner(NamedTuple):
         for sac/dsac/state_aug_mlp; the
         replay must sample windows at least this long.
       pmf: float32 numpy, the PMF used in the target (length ``window`` but
-        for the baselines, whose one-step target has length 1).
+        for the baselines, whose one-step target has length 1); with an
+        estimated delay the initial ``state.pmf`` (uniform).
       delay: the total-delay distribution given.
       obs_size, action_size, policy_input_size: ints.
       replay_fields: info fields the replay must store (default none).
@@ -414,14 +427,14 @@ def draw_offsets(key: jax.Array, weights: jax.Array,
     return k, jnp.full((m,), total / m, jnp.float32)
 
 
-def _window_weights(spec: TargetSpec, windows: Batch) -> tuple[jax.Array, jax.Array]:
-    pmf = jnp.asarray(spec.pmf)
+def _window_weights(spec: TargetSpec, windows: Batch, pmf=None) -> tuple[jax.Array, jax.Array]:
+    pmf = jnp.asarray(spec.pmf if pmf is None else pmf)
     return jax.vmap(lambda te, tr, m: targets.offset_weights(pmf, te, tr, in_buffer=m))(
         windows.terminated, windows.truncated, windows.mask)
 
 
 def prepare_batch(spec: TargetSpec, view: baselines.CriticView, key: jax.Array,
-                  action_size: int) -> PreparedBatch:
+                  action_size: int, pmf: Optional[jax.Array] = None) -> PreparedBatch:
     """Offset weights and the target networks' inputs of one batch.
 
     ``w_k = p_k v_k / sum_j p_j v_j`` with ``v_k`` = "no episode end before
@@ -436,11 +449,14 @@ def prepare_batch(spec: TargetSpec, view: baselines.CriticView, key: jax.Array,
     ``view.critic`` holds segments (:func:`dadac_jax.replay.segment_windows`
     gives their windows) and the networks' inputs are the segments'
     positions.
+
+    ``pmf``: a traced offset PMF ``[W]`` in place of ``spec.pmf`` (an
+    estimated delay; ``spec`` then has a full support).
     """
     if spec.segment_length > 1:
-        return _prepare_segments(spec, view, key, action_size)
+        return _prepare_segments(spec, view, key, action_size, pmf)
     batch = view.critic
-    weights, valid = _window_weights(spec, batch)
+    weights, valid = _window_weights(spec, batch, pmf)
     if spec.offset_samples is not None:
         return _prepare_draws(spec, view, weights, valid, key, action_size)
     used = weights > 0  # [B, W]
@@ -470,12 +486,12 @@ def _prepare_draws(spec, view, weights, valid, key, action_size) -> PreparedBatc
         terminated=at_draws(batch.terminated), offsets=offsets)
 
 
-def _prepare_segments(spec, view, key, action_size) -> PreparedBatch:
+def _prepare_segments(spec, view, key, action_size, pmf) -> PreparedBatch:
     """:func:`prepare_batch` on segments: the windows' weights and rewards,
     the networks' inputs at every written position of every segment."""
     seg = view.critic
     windows = replay_lib.segment_windows(seg, spec.window)
-    weights, valid = _window_weights(spec, windows)
+    weights, valid = _window_weights(spec, windows, pmf)
     return PreparedBatch(
         weights=weights, valid=valid, reward=_zero_where_not(weights > 0, windows.reward),
         next_obs=_zero_where_not(seg.mask, seg.next_obs),
@@ -745,6 +761,9 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
       delay: the TOTAL delay distribution (observation delay convolved with
         action delay), anything :func:`dadac_jax.delays.resolve` accepts.
         Ignored (one-hot at 0) for sac and dsac, which still record it.
+        With ``config.delay_model == "estimated"`` it is not used by the
+        target: the window is ``config.max_delay + 1`` and the PMF is
+        ``state.pmf``, uniform after ``init``.
       policy_input: hook ``(obs, info) -> actor input`` for baselines
         (default :func:`default_policy_input`).
       policy_input_size: the actor input size (default ``obs_size``).
@@ -772,8 +791,13 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
             raise ValueError(f"replay_fields: {f!r} is not a delayed-env info field; valid: "
                              f"{', '.join(env_info.BY_NAME)}")
 
-    pmf_np = (np.asarray(delay.pmf, np.float32) if config.value_correction
-              else np.ones((1,), np.float32))
+    estimated = config.estimated_delay
+    if estimated:  # traced: the spec's constant is only its shape (every offset on the support)
+        pmf_np = np.full((config.max_delay + 1,), 1.0 / (config.max_delay + 1), np.float32)
+    elif config.value_correction:
+        pmf_np = np.asarray(delay.pmf, np.float32)
+    else:
+        pmf_np = np.ones((1,), np.float32)
     tspec = make_target_spec(pmf_np, config.discount_mode, config.offset_samples,
                              config.segment_length)
     segment_length = tspec.segment_length
@@ -815,6 +839,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
             hparams=hp,
             last_policy=PolicyMetrics(*(jnp.zeros((), jnp.float32) for _ in range(3))),
             target_actor=jax.tree.map(jnp.copy, actor_params) if target_policy else None,
+            pmf=jnp.asarray(pmf_np) if estimated else None,
         )
 
     span = window + segment_length - 1  # transitions per sample (per segment)
@@ -852,7 +877,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         """Steps 1-4: one critic update (and the running b, omega); advances ``step``."""
         v = view(_check_batch(batch))
         k_next, k_z = jax.random.split(key)
-        prep = prepare_batch(tspec, v, k_next, action_size)
+        prep = prepare_batch(tspec, v, k_next, action_size, state.pmf)
         return critic_update(uspec, state, windows(v.critic), prep, _target_values(state, prep),
                              k_z)
 
@@ -899,7 +924,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
         keys = jax.random.split(key, lead)
         k_critic, k_policy = zip(*(jax.random.split(k) for k in keys))
         k_next, k_z = zip(*(jax.random.split(k) for k in k_critic))
-        preps = [prepare_batch(tspec, b, k, action_size) for b, k in zip(subs, k_next)]
+        preps = [prepare_batch(tspec, b, k, action_size, state.pmf) for b, k in zip(subs, k_next)]
         values = _target_values(state, jax.tree.map(lambda *x: jnp.stack(x), *preps))
         out = []
         for i in range(lead):

@@ -96,12 +96,16 @@ def make_env(config, learner, obs_delay=AS_TRAINED, action_delay=AS_TRAINED, **k
     other delays when given (anything ``dadac_jax.delays.resolve`` accepts;
     None = no delay). The episode length, the env options and the action
     history ``learner`` acts on stay the trained ones (a State Augmentation
-    policy keeps reading its K actions under a longer delay); ``kwargs``
+    policy keeps reading its K actions under a longer delay), and so does an
+    observation-delay switch under the trained observation delay (start the
+    env's clock at a training step with ``env.with_clock``); ``kwargs``
     override ``envs.make`` arguments."""
     import envs as envs_lib
 
     args = dict(config.env_kwargs)
     args.update(episode_length=config.episode_length, action_history=learner.action_history)
+    if obs_delay is AS_TRAINED and config.obs_switch is not None:  # the drift it trained under
+        args["obs_delay_switch"] = config.env_delay_switch()
     args.update(kwargs)
     return envs_lib.make(
         config.env,

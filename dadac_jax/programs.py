@@ -35,7 +35,7 @@ from typing import Any, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from dadac_jax import env_info, evaluation
+from dadac_jax import delay_estimation, env_info, evaluation
 from dadac_jax import learner as learner_lib
 from dadac_jax import replay as replay_lib
 from dadac_jax.config import TrainConfig
@@ -57,6 +57,9 @@ class TrainState(NamedTuple):
     ep_length: jax.Array  # running length        [S, N]
     step: jax.Array     # env steps per seed taken so far (shared), int32 scalar
     updates: jax.Array  # gradient updates per seed so far (shared), int32 scalar
+    # the measured delays (delay_estimation.ChannelEstimates [S, K + 1]) when
+    # the learner's delay is estimated, else None (no leaves)
+    delay_estimate: Any = None
 
 
 class SeedState(NamedTuple):
@@ -71,6 +74,7 @@ class SeedState(NamedTuple):
     ep_length: jax.Array
     stats: tuple          # (episodes finished, their return sum, their length sum)
     metric_sum: dict      # learner metrics summed over the chunk's learning iterations
+    delay_estimate: Any = None
 
 
 class ChunkMetrics(NamedTuple):
@@ -80,6 +84,7 @@ class ChunkMetrics(NamedTuple):
     return_sum: jax.Array    # sum of their agent returns
     length_sum: jax.Array    # sum of their lengths
     learner: dict            # learner metrics averaged over the chunk's updates
+    delay_pmf: Any = None    # the estimated total-delay PMF at the chunk's end [S, K + 1]
 
 
 class Components:
@@ -105,8 +110,8 @@ def build(config: TrainConfig, env=None, obs_size: Optional[int] = None) -> Comp
     """
     env = env if env is not None else config.make_env()
     obs_size = env.observation_size if obs_size is None else int(obs_size)
-    learner = learner_lib.make_learner(config.learner, obs_size, env.action_size,
-                                       env.total_delay)
+    told = config.learner_delay() if config.assumed_delay is not None else env.total_delay
+    learner = learner_lib.make_learner(config.learner, obs_size, env.action_size, told)
     have = getattr(env, "action_history", 0)
     if learner.action_history and have != learner.action_history:
         raise ValueError(f"{config.learner.algo} acts on the last {learner.action_history} actions "
@@ -188,6 +193,11 @@ def _make_train(c: Components):
     action_size = env.action_size
     uniform_warmup = config.warmup_actions == "uniform"
 
+    estimated = config.learner.estimated_delay
+    max_delay = config.learner.max_delay
+    # the estimator forgets once per vector step: F per env step, n env steps
+    forgetting = config.delay_forgetting ** n
+
     def init_one(key):
         k_learner, k_env, k_run = jax.random.split(key, 3)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, n))
@@ -197,7 +207,20 @@ def _make_train(c: Components):
     def init(keys=None):
         keys = _seed_keys(config) if keys is None else keys
         parts = jax.vmap(init_one)(keys)
-        return TrainState(*parts, step=jnp.int32(0), updates=jnp.int32(0))
+        estimate = None
+        if estimated:
+            estimate = jax.vmap(lambda _: delay_estimation.init_channels(
+                max_delay, config.delay_prior))(keys)
+        return TrainState(*parts, step=jnp.int32(0), updates=jnp.int32(0),
+                          delay_estimate=estimate)
+
+    def measure(estimate, arrivals):
+        """The estimator after this iteration's vector steps (``arrivals``:
+        ``(obs, action)`` counts ``[env_repeats, n, K + 1]``, summed over envs)."""
+        def one(est, arr):
+            return delay_estimation.update_channels(est, *(jnp.sum(a, axis=0) for a in arr),
+                                                    forgetting), None
+        return jax.lax.scan(one, estimate, arrivals)[0]
 
     if segment_length == 1:
         sample_group = lambda s, k: replay.sample(s, k, samples_per_group)  # noqa: E731
@@ -234,7 +257,9 @@ def _make_train(c: Components):
                  length_sum + jnp.sum(jnp.where(done, ep_length, 0)))
         ep_return = jnp.where(done, 0.0, ep_return)
         ep_length = jnp.where(done, 0, ep_length)
-        return (next_state, replay_state, ep_return, ep_length, stats)
+        arrivals = ((next_state.info["obs_arrivals"], next_state.info["action_arrivals"])
+                    if estimated else None)
+        return (next_state, replay_state, ep_return, ep_length, stats), arrivals
 
     policy_delay = config.learner.policy_delay
 
@@ -260,19 +285,24 @@ def _make_train(c: Components):
         key, k_env, k_upd = jax.random.split(seed.key, 3)
         carry = (seed.env, seed.replay, seed.ep_return, seed.ep_length, seed.stats)
         params = learner.acting_params(seed.learner)
-        carry, _ = jax.lax.scan(lambda cr, k: (env_step(cr, k, params, learning), None),
-                                carry, jax.random.split(k_env, env_repeats))
+        carry, arrivals = jax.lax.scan(lambda cr, k: env_step(cr, k, params, learning),
+                                       carry, jax.random.split(k_env, env_repeats))
         env_state, replay_state, ep_return, ep_length, stats = carry
-        metrics_shape = jax.eval_shape(do_updates, seed.learner, replay_state, k_upd, updates)[1]
+        learner_state, estimate = seed.learner, seed.delay_estimate
+        if estimated:  # the delays measured so far set the target's PMF for these updates
+            estimate = measure(estimate, arrivals)
+            learner_state = learner_state._replace(
+                pmf=delay_estimation.total_pmf(estimate.obs, estimate.action))
+        metrics_shape = jax.eval_shape(do_updates, learner_state, replay_state, k_upd, updates)[1]
         learner_state, metrics = jax.lax.cond(
             learning,
-            lambda: do_updates(seed.learner, replay_state, k_upd, updates),
-            lambda: (seed.learner, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
-                                                metrics_shape)))
+            lambda: do_updates(learner_state, replay_state, k_upd, updates),
+            lambda: (learner_state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
+                                                 metrics_shape)))
         metric_sum = jax.tree.map(lambda a, m: a + jnp.where(learning, m, 0.0), seed.metric_sum,
                                   metrics)
         return SeedState(learner_state, replay_state, env_state, key, ep_return, ep_length, stats,
-                         metric_sum)
+                         metric_sum, estimate)
 
     def run_chunk(state: TrainState):
         s = config.seeds
@@ -282,7 +312,7 @@ def _make_train(c: Components):
         mshape = jax.eval_shape(do_updates, one_ls, one_rs, jax.random.PRNGKey(0), state.updates)[1]
         msum0 = jax.tree.map(lambda m: jnp.zeros((s,) + m.shape, jnp.float32), mshape)
         per_seed = SeedState(state.learner, state.replay, state.env, state.key, state.ep_return,
-                             state.ep_length, stats0, msum0)
+                             state.ep_length, stats0, msum0, state.delay_estimate)
 
         def body(carry, _):
             per_seed, step, updates = carry
@@ -296,34 +326,43 @@ def _make_train(c: Components):
             body, (per_seed, state.step, state.updates), None, length=config.iters_per_chunk)
         n_learn = jnp.maximum(jnp.sum(learned), 1)
         episodes, return_sum, length_sum = per_seed.stats
+        estimate = per_seed.delay_estimate
         metrics = ChunkMetrics(episodes=episodes, return_sum=return_sum, length_sum=length_sum,
-                               learner=jax.tree.map(lambda m: m / n_learn, per_seed.metric_sum))
+                               learner=jax.tree.map(lambda m: m / n_learn, per_seed.metric_sum),
+                               delay_pmf=None if estimate is None else jax.vmap(
+                                   delay_estimation.total_pmf)(estimate.obs, estimate.action))
         new_state = TrainState(per_seed.learner, per_seed.replay, per_seed.env, per_seed.key,
-                               per_seed.ep_return, per_seed.ep_length, step, updates)
+                               per_seed.ep_return, per_seed.ep_length, step, updates,
+                               estimate)
         return new_state, metrics
 
     return init, run_chunk
 
 
 def make_evaluate(config: TrainConfig, env=None, learner=None):
-    """Returns ``evaluate(learner_states, key) -> returns [S, eval_episodes]``.
+    """Returns ``evaluate(learner_states, key, env_step=None) -> returns [S,
+    eval_episodes]``.
 
     Deterministic policy, ``eval_episodes`` delayed envs per seed, each run
     to its agent-side episode end (:func:`dadac_jax.evaluation.run_episodes`;
     seed ``i`` uses ``split(key, seeds)[i]``). Pure; the caller jits it.
+    ``env_step`` (env steps per seed, may be traced): with an observation-delay
+    switch, evaluate under the delay in force at that step of training
+    (None: the delay an env starts with).
     """
     if env is None or learner is None:
         c = build(config, env)
         env, learner = c.env, c.learner
     act = functools.partial(evaluation.act_on_state, learner, deterministic=True)
 
-    def one_seed(learner_state, key):
+    def one_seed(learner_state, key, clock):
         return evaluation.run_episodes(env, act, learner.acting_params(learner_state), key,
-                                       config.eval_episodes)
+                                       config.eval_episodes, clock=clock)
 
-    def evaluate(learner_states, key):
+    def evaluate(learner_states, key, env_step=None):
         keys = jax.random.split(key, config.seeds)
-        return jax.vmap(one_seed)(learner_states, keys)
+        clock = None if env_step is None else env_step // config.num_envs  # each env's own steps
+        return jax.vmap(one_seed, in_axes=(0, 0, None))(learner_states, keys, clock)
 
     return evaluate
 

@@ -179,9 +179,11 @@ def plot_curves(curves: dict, path: str | os.PathLike, title: str = "",
 
 
 def plot_panels(panels: list, path: str | os.PathLike,
-                ylabel: str = "evaluation return") -> Path:
+                ylabel: str = "evaluation return", seed_labels: bool = True) -> Path:
     """One figure, one panel per ``(title, curves)``, two to a row, each drawn
-    as :func:`plot_curves` draws one; written atomically."""
+    as :func:`plot_curves` draws one; written atomically. ``seed_labels``:
+    the legend says how many seeds each band spans (off for curves that are
+    already means)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -199,7 +201,8 @@ def plot_panels(panels: list, path: str | os.PathLike,
             std = np.nanstd(returns, axis=1)
             seeds = returns.shape[1]
             what = f"mean ± std of {seeds} seeds" if seeds > 1 else "1 seed"
-            line, = ax.plot(steps, mean, marker="o", markersize=3, label=f"{name} ({what})")
+            line, = ax.plot(steps, mean, marker="o", markersize=3,
+                            label=f"{name} ({what})" if seed_labels else name)
             if seeds > 1:
                 ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2,
                                 lw=0)

@@ -213,10 +213,15 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
             saved_step = int(completed.step)
             throughput.add_host("checkpoint", time.perf_counter() - t0)
 
+    switch = config.obs_switch
+    delay_truth = _delay_truth(c.env, config)
+
     def evaluate(step):
         t0 = time.perf_counter()
         key = evaluation.evaluation_key(config.seed, step)
-        returns = np.asarray(jax.device_get(eval_j(state.learner, key)))  # [S, E]
+        # with a drifting delay, evaluated under the delay in force at ``step``
+        at = (jnp.int32(step),) if switch is not None else ()
+        returns = np.asarray(jax.device_get(eval_j(state.learner, key, *at)))  # [S, E]
         per_seed = returns.mean(axis=1)
         emit({"kind": "eval", "step": step, "return_mean": float(per_seed.mean()),
               "return_std": float(per_seed.std()), "returns": per_seed.tolist()})
@@ -264,6 +269,8 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
                        "train_return": float(returns.mean()) if returns.size else None}
                 losses = m.learner if int(pending.updates) > 0 else {}
                 row.update({k: float(np.mean(v)) for k, v in losses.items()})
+                if m.delay_pmf is not None:
+                    row.update(_delay_row(np.asarray(m.delay_pmf), delay_truth, new_step))
                 emit(row)
                 bad = _first_nonfinite(losses, jax.device_get(finite_groups(pending.learner)))
                 if bad is not None:
@@ -298,6 +305,38 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
             if log:
                 log.close()
     return state, c, rows
+
+
+def _delay_truth(env, config: TrainConfig):
+    """``step -> the env's true total-delay PMF over 0..max_delay`` (longer
+    totals in the last offset) at env step ``step``, for the logs of an
+    estimated delay; None without an estimate or for an env that does not
+    say its delays."""
+    from dadac_jax import delay_estimation
+
+    if not config.learner.estimated_delay or not hasattr(env, "total_delay"):
+        return None
+    k = config.learner.max_delay
+    folded = lambda d: np.asarray(delay_estimation.fold(np.asarray(d.pmf, np.float64), k))  # noqa: E731
+    if getattr(env, "obs_delay_switch", None) is None:
+        truth = folded(env.total_delay)
+        return lambda step: truth
+    n = config.num_envs
+    return lambda step: folded(env.total_delay_at(step // n))
+
+
+def _delay_row(estimates: np.ndarray, truth, step: int) -> dict:
+    """What a train row logs of the estimated total delay ``[S, K + 1]``: its
+    mean (over delays, then seeds) and, when the truth is known, the total
+    variation to it (``delay_tv``, mean over seeds) and the true mean."""
+    from dadac_jax import delay_estimation
+
+    row = {"delay_mean": float(np.mean(delay_estimation.mean_delay(estimates)))}
+    if truth is not None:
+        true = truth(step)
+        row["delay_tv"] = float(np.mean(delay_estimation.total_variation(estimates, true)))
+        row["true_delay_mean"] = float(delay_estimation.mean_delay(true))
+    return row
 
 
 def _label(config: TrainConfig) -> str:

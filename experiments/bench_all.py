@@ -197,6 +197,9 @@ def comparisons(results: dict) -> list:
         "of SAC's update time)", estimator_rate(learner, "dadac", "M=1"), sac)
     add("learner_l8", "learner, float32: DADAC L=8 vs exact DADAC, updates/s",
         estimator_rate(learner, "dadac", "L=8"), exact)
+    add("learner_estimated", "learner, float32: exact DADAC with the delay estimated (traced "
+        "PMF, same window) vs known, updates/s", estimator_rate(learner, "dadac", "est. exact"),
+        exact)
     gpu_env = _get(results, "gpu", "env")
     if gpu_env and best_delayed_rollout(gpu_env):
         add("gpu_rollouts", f"GPU: delayed MJX {_get(gpu_env, 'env') or '?'} rollouts (best batch) "

@@ -39,6 +39,11 @@ for matmuls of a few hundred rows, Eigen for the exact target's thousands),
 all in the same interleaved blocks. Each row is quoted at its faster setting,
 named, with its update rate as a ratio to exact DADAC's at the same delay and
 to SAC's, and the issue's targets are checked (:data:`ESTIMATOR_TARGETS`).
+The ``est. <estimator>`` rows (``--estimated``) are the same learners with
+``delay_model="estimated"`` at the same window (``max_delay`` = the delay's
+``K``): the PMF traced in the learner state instead of a constant of the
+program, so every offset is on the support; their "vs own exact" ratio is
+against the known-delay exact row, the cost of not knowing the delay.
 """
 
 from __future__ import annotations
@@ -94,6 +99,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--segment-lengths", default="4,8,16",
                         help="estimator table: windows per segment, L (comma-separated; "
                              "LearnerConfig.segment_length)")
+    parser.add_argument("--estimated", default="exact",
+                        help="estimator table: the estimators (exact, M=m, L=l; comma-separated; "
+                             "'' for none) also timed with delay_model='estimated' (the PMF traced "
+                             "in the learner state, the same window)")
     parser.add_argument("--estimator-algos", default="dadac,sac_vc",
                         help="estimator table: value-corrected algorithms to time")
     parser.add_argument("--estimator-delays", default="double_gaussian,uniform:1:20",
@@ -188,7 +197,10 @@ def _setup(algo, args, delay, hidden, matmul_dtype="float32", **estimator):
     """The learner for ``algo`` (``estimator``: ``offset_samples`` or ``segment_length``
     for :class:`LearnerConfig`), its initial state and a synthetic batch for it: ``B``
     windows of ``W``, or with segments of ``L`` windows ``B / L`` rows of ``L + W - 1``."""
+    from dadac_jax import delays as delays_lib
     from dadac_jax.learner import LearnerConfig, make_learner
+    if estimator.get("delay_model") == "estimated":  # the same window as the known delay's
+        estimator = dict(estimator, max_delay=delays_lib.resolve(delay).max_delay)
     cfg = LearnerConfig(algo=algo, hidden_sizes=hidden, activation=args.activation,
                         batch_size=args.batch_size, matmul_dtype=matmul_dtype, **estimator)
     learner = make_learner(cfg, args.obs_size, args.action_size, delay)
@@ -349,10 +361,18 @@ def _ints(text) -> list:
 
 
 def estimators(args) -> list:
-    """``[(label, LearnerConfig fields)]``: the exact correction, then each ``M``, each ``L``."""
-    return ([("exact", {})]
-            + [(f"M={m}", {"offset_samples": m}) for m in _ints(args.offset_samples)]
-            + [(f"L={n}", {"segment_length": n}) for n in _ints(args.segment_lengths)])
+    """``[(label, LearnerConfig fields)]``: the exact correction, then each ``M``, each
+    ``L``, then those of ``--estimated`` with the estimated delay model (``est. <label>``)."""
+    known = ([("exact", {})]
+             + [(f"M={m}", {"offset_samples": m}) for m in _ints(args.offset_samples)]
+             + [(f"L={n}", {"segment_length": n}) for n in _ints(args.segment_lengths)])
+    wanted = [w.strip() for w in str(getattr(args, "estimated", "")).split(",") if w.strip()]
+    by_label = dict(known)
+    unknown = [w for w in wanted if w not in by_label]
+    if unknown:
+        raise ValueError(f"--estimated {','.join(unknown)}: not among the estimators timed "
+                         f"({', '.join(by_label)})")
+    return known + [(f"est. {w}", dict(by_label[w], delay_model="estimated")) for w in wanted]
 
 
 def estimator_table(args, hidden, counter) -> dict:
@@ -375,6 +395,7 @@ def estimator_table(args, hidden, counter) -> dict:
                "window": learner.window, "estimator": label,
                "offset_samples": est.get("offset_samples"),
                "segment_length": est.get("segment_length", 1),
+               "delay_model": est.get("delay_model", "known"),
                "batch_shape": list(batch.reward.shape), "gflop_per_update": flops / 1e9,
                "critic_gflop": critic / 1e9, "policy_gflop": policy / 1e9, "compilers": {}}
         for cname, options in COMPILERS_FOR["float32"]:

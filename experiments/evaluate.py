@@ -239,7 +239,15 @@ def main(argv=None) -> int:
     trained = (config.delays.obs.name, config.delays.action.name)
     under = (delays.resolve(obs_spec).name, delays.resolve(action_spec).name)
 
-    env = policy.make_env(config, run.learner, obs_delay=obs_spec, action_delay=action_spec)
+    # as trained, a drifting delay is the one in force at the checkpoint's step
+    as_trained = args.obs_delay is None and config.obs_switch is not None
+    if as_trained:
+        at = config.obs_switch[1] if run.step >= config.obs_switch[0] else config.delays.obs
+        under = (f"{at.name} (the delay at step {run.step} of {config.obs_delay_switch!r})",
+                 under[1])
+    env = policy.make_env(config, run.learner, obs_delay=policy.AS_TRAINED if as_trained
+                          else obs_spec, action_delay=action_spec)
+    clock = run.step // config.num_envs if as_trained else None
     print(f"{config.learner.algo} on {config.env} trained under obs delay {trained[0]}, action "
           f"delay {trained[1]}; checkpoint step {run.step}; {episodes} deterministic episode(s) "
           f"per seed under obs delay {under[0]}, action delay {under[1]}", file=sys.stderr)
@@ -252,7 +260,8 @@ def main(argv=None) -> int:
     record = args.render is not None  # one program: the recorded pass gives the returns too
     t0 = time.perf_counter()
     evaluate = jax.jit(jax.vmap(
-        lambda p, k: evaluation.run_episodes(env, act, p, k, episodes, record=record)))
+        lambda p, k: evaluation.run_episodes(env, act, p, k, episodes, record=record,
+                                             clock=clock)))
     out = jax.device_get(evaluate(params, keys))
     returns, trajectory = (out if record else (out, None))
     returns = np.asarray(returns)  # [seeds, episodes]
@@ -265,7 +274,8 @@ def main(argv=None) -> int:
     if len(seeds) > 1:
         print(f"over {len(seeds)} seeds: {_mean_std(seed_means)} (mean and std of the seed means)")
     logged = None
-    if under == trained and episodes == config.eval_episodes:
+    if (under == trained or (as_trained and under[1] == trained[1])) and \
+            episodes == config.eval_episodes:
         row = next((r for r in reversed(run_log.read_rows(args.run_dir))
                     if r["kind"] == "eval" and r["step"] == run.step), None)
         if row is not None and len(row.get("returns", [])) == config.seeds:

@@ -6,8 +6,11 @@
 Each DIR is a directory ``experiments.compare`` wrote (its ``results.csv``
 names the runs, ``results.md`` the title); every run's evaluation curve is
 read back from its own run directory, drawn as ``compare`` draws it
-(mean over seeds, a band of one standard deviation). Exit code 2: a
-directory that is not a comparison.
+(mean over seeds, a band of one standard deviation). ``--metric NAME``
+draws a metric of the train rows instead (e.g. ``delay_tv``, the estimated
+delay's total-variation distance to the truth, logged as the mean over
+seeds), for the runs that log it. Exit code 2: a directory that is not a
+comparison, or one where no run logs the metric.
 """
 
 from __future__ import annotations
@@ -18,8 +21,21 @@ import sys
 from pathlib import Path
 
 
-def comparison_curves(directory: Path) -> tuple[str, dict]:
-    """``(title, {label: (steps, returns [T, seeds])})`` of one comparison."""
+def metric_curve(rows, metric: str):
+    """``(steps, values [T, 1])`` of a train-row metric (None where no row has it)."""
+    import numpy as np
+
+    pts = [(r["step"], r[metric]) for r in rows
+           if r.get("kind") == "train" and r.get(metric) is not None]
+    if not pts:
+        return None
+    steps, values = zip(*pts)
+    return np.asarray(steps), np.asarray(values, float)[:, None]
+
+
+def comparison_curves(directory: Path, metric: str = "") -> tuple[str, dict]:
+    """``(title, {label: (steps, returns [T, seeds])})`` of one comparison (with
+    ``metric``: ``{label: (steps, values [T, 1])}`` of the runs that log it)."""
     from dadac_jax.results import curve
     from dadac_jax.run_log import read_rows
     from experiments.compare import run_dir_name
@@ -34,10 +50,19 @@ def comparison_curves(directory: Path) -> tuple[str, dict]:
         for row in csv.DictReader(f):
             algo, variant = row["algo"], row.get("variant", "")  # older tables: no variants
             run_dir = directory / run_dir_name(algo, variant)
+            label = f"{algo} {variant}".strip()
+            if metric:
+                got = metric_curve(read_rows(run_dir), metric)
+                if got is not None:
+                    seeds = row.get("seeds", "")
+                    curves[f"{label} (mean of {seeds} seeds)" if seeds else label] = got
+                continue
             steps, returns = curve(read_rows(run_dir))
             if len(steps) == 0:
                 raise ValueError(f"{run_dir} holds no evaluation")
-            curves[f"{algo} {variant}".strip()] = (steps, returns)
+            curves[label] = (steps, returns)
+    if metric and not curves:
+        raise ValueError(f"no run in {directory} logs {metric!r}")
     return title, curves
 
 
@@ -46,15 +71,20 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("dirs", nargs="+", metavar="DIR", help="comparison directories")
     parser.add_argument("--out", required=True, help="the figure (.png)")
+    parser.add_argument("--metric", default="",
+                        help="a train-row metric to draw (e.g. delay_tv) [the evaluation return]")
     args = parser.parse_args(argv)
     from dadac_jax.run_log import plot_panels
 
     try:
-        panels = [comparison_curves(Path(d)) for d in args.dirs]
+        panels = [comparison_curves(Path(d), args.metric) for d in args.dirs]
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(plot_panels(panels, args.out))
+    if args.metric:
+        print(plot_panels(panels, args.out, ylabel=args.metric, seed_labels=False))
+    else:
+        print(plot_panels(panels, args.out))
     return 0
 
 

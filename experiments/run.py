@@ -286,7 +286,7 @@ def config_from_args(args, parser, algo=None):
         if "obs_delay" in given:
             parser.error("give --delay or --obs-delay, not both (--delay is the observation delay)")
         given["obs_delay"] = args.delay
-    for name in ("obs_delay", "action_delay"):
+    for name in ("obs_delay", "action_delay", "assumed_delay"):
         if isinstance(given.get(name), str) and given[name].strip().lower() == "none":
             given[name] = None
     if args.lr is not None:
@@ -322,6 +322,8 @@ def default_out(config) -> str:
     tag = config.delays.obs.name.replace(":", "")
     if config.action_delay is not None:
         tag += "-act" + config.delays.action.name.replace(":", "")
+    if config.learner.estimated_delay:
+        tag += f"-estimated{config.learner.max_delay}"
     return os.path.join("runs", f"{config.env}-{config.learner.algo}-{tag}")
 
 

@@ -12,7 +12,8 @@ def test_learner_bench_runs_and_renders():
                          "--hidden", "16,16", "--batch-size", "16", "--seconds", "0.2",
                          "--block", "0.05", "--matmul-size", "128", "--k-values", "2",
                          "--k-algos", "dadac", "--offset-samples", "1", "--segment-lengths", "2",
-                         "--estimator-algos", "dadac", "--estimator-delays", "fixed:2"])
+                         "--estimator-algos", "dadac", "--estimator-delays", "fixed:2",
+                         "--estimated", "exact"])
     res = bench_learner.main(args)
     rows = {(r["algo"], r["matmul_dtype"]): r for r in res["variants"]}
     assert set(rows) == {(a, d) for a in ("sac", "dadac") for d in ("float32", "bfloat16")}
@@ -24,7 +25,11 @@ def test_learner_bench_runs_and_renders():
     assert rows["dadac", "float32"]["gflop_per_update"] > rows["sac", "float32"]["gflop_per_update"]
     assert set(res["k_scaling"]) == {"2"} and res["k_scaling"]["2"]["dadac"]["window"] == 3
     est = {(r["algo"], r["estimator"]): r for r in res["estimators"]["rows"]}
-    assert set(est) == {("sac", "exact"), ("dadac", "exact"), ("dadac", "M=1"), ("dadac", "L=2")}
+    assert set(est) == {("sac", "exact"), ("dadac", "exact"), ("dadac", "M=1"), ("dadac", "L=2"),
+                        ("dadac", "est. exact")}
+    # the estimated delay model at the known one's window: the same batch, a traced PMF
+    assert est["dadac", "est. exact"]["delay_model"] == "estimated"
+    assert est["dadac", "est. exact"]["batch_shape"] == est["dadac", "exact"]["batch_shape"]
     assert est["dadac", "L=2"]["batch_shape"] == [8, 4]  # 16 / 2 segments of 2 + 3 - 1
     for r in est.values():
         assert r["metrics_finite"] and set(r["compilers"]) == {"default", "no_ynn"}

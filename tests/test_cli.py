@@ -207,6 +207,15 @@ def _sample_value(option, paper):
     return 0.25 if paper is None else paper * 0.5
 
 
+#: The flags a field's flag is valid only with (they set their own fields too).
+NEEDS = {"target_policy_tau": ["--target-policy"],
+         "delay_model": ["--max-delay", "12"], "max_delay": ["--delay-model", "estimated"],
+         "delay_forgetting": ["--delay-model", "estimated", "--max-delay", "12"],
+         "delay_prior": ["--delay-model", "estimated", "--max-delay", "12"]}
+#: Sample values of string fields with a format of their own.
+SAMPLES = {"obs_delay_switch": "500:fixed:2"}
+
+
 def test_every_config_field_has_a_flag_that_sets_it():
     """The flags are generated from the config's fields: each one that a
     flag may set appears in --help and sets its field, alone."""
@@ -227,8 +236,8 @@ def test_every_config_field_has_a_flag_that_sets_it():
         assert f"--{option.name}" in help_text, f"--{option.name}"
         part, _, name = option.path.rpartition(".")
         holder = paper.learner if part else paper
-        value = _sample_value(option, getattr(holder, name))
-        argv = ["--target-policy"] if name == "target_policy_tau" else []
+        value = SAMPLES.get(name) or _sample_value(option, getattr(holder, name))
+        argv = list(NEEDS.get(name, ()))
         if isinstance(value, bool):
             argv.append(f"--{option.name}" if value else "--no-" + option.name)
         else:
@@ -239,4 +248,4 @@ def test_every_config_field_has_a_flag_that_sets_it():
         others = {f: v for f, v in dataclasses.asdict(config.learner).items() if f != name}
         if part:  # the flag changed its field and no other
             assert others == {f: v for f, v in dataclasses.asdict(paper.learner).items() if f != name} \
-                or name == "target_policy_tau", f"--{option.name}"
+                or name in NEEDS, f"--{option.name}"
