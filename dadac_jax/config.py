@@ -463,22 +463,28 @@ class TrainConfig:
                     raise ConfigError(f"{option(name, repr(value), str(value))} applies to "
                                       f"{option('delay_model', repr('estimated'), 'estimated')} "
                                       "only")
-        if self.obs_delay_switch is not None:
-            parse_delay_switch(self.obs_delay_switch)
+        self.obs_switch  # parses (and checks) obs_delay_switch
         if self.assumed_delay is not None and self.learner.estimated_delay:
             raise ConfigError(f"{option('assumed_delay')} tells the learner a delay; "
                               f"{option('delay_model', repr('estimated'), 'estimated')} measures "
                               "it: choose one")
 
-    @property
+    @functools.cached_property
     def obs_switch(self):
-        """``(env step, DelayDistribution)`` of ``obs_delay_switch``, or None."""
+        """``(env step, DelayDistribution)`` of ``obs_delay_switch``, or None
+        (parsed once)."""
         return None if self.obs_delay_switch is None else parse_delay_switch(self.obs_delay_switch)
+
+    def env_clock(self, step):
+        """Each env's own step count (its clock, ``DelayWrapper``) after
+        ``step`` env steps per seed: ``step // num_envs`` (``step`` may be
+        traced)."""
+        return step // self.num_envs
 
     def env_delay_switch(self):
         """``obs_delay_switch`` as each env counts it (``envs.make``'s
-        ``obs_delay_switch``): the first vector step whose env steps per seed
-        reach ``STEP``, i.e. ``ceil(STEP / num_envs)``; None without a switch."""
+        ``obs_delay_switch``): the first clock whose env steps per seed reach
+        ``STEP``, i.e. ``ceil(STEP / num_envs)``; None without a switch."""
         switch = self.obs_switch
         return None if switch is None else (-(-switch[0] // self.num_envs), switch[1])
 

@@ -361,7 +361,7 @@ def make_evaluate(config: TrainConfig, env=None, learner=None):
 
     def evaluate(learner_states, key, env_step=None):
         keys = jax.random.split(key, config.seeds)
-        clock = None if env_step is None else env_step // config.num_envs  # each env's own steps
+        clock = None if env_step is None else config.env_clock(env_step)
         return jax.vmap(one_seed, in_axes=(0, 0, None))(learner_states, keys, clock)
 
     return evaluate

@@ -321,8 +321,7 @@ def _delay_truth(env, config: TrainConfig):
     if getattr(env, "obs_delay_switch", None) is None:
         truth = folded(env.total_delay)
         return lambda step: truth
-    n = config.num_envs
-    return lambda step: folded(env.total_delay_at(step // n))
+    return lambda step: folded(env.total_delay_at(config.env_clock(step)))
 
 
 def _delay_row(estimates: np.ndarray, truth, step: int) -> dict:

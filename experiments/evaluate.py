@@ -241,13 +241,12 @@ def main(argv=None) -> int:
 
     # as trained, a drifting delay is the one in force at the checkpoint's step
     as_trained = args.obs_delay is None and config.obs_switch is not None
-    if as_trained:
-        at = config.obs_switch[1] if run.step >= config.obs_switch[0] else config.delays.obs
-        under = (f"{at.name} (the delay at step {run.step} of {config.obs_delay_switch!r})",
-                 under[1])
     env = policy.make_env(config, run.learner, obs_delay=policy.AS_TRAINED if as_trained
                           else obs_spec, action_delay=action_spec)
-    clock = run.step // config.num_envs if as_trained else None
+    clock = config.env_clock(run.step) if as_trained else None
+    if as_trained:
+        under = (f"{env.obs_delay_at(clock).name} (the delay at step {run.step} of "
+                 f"{config.obs_delay_switch!r})", under[1])
     print(f"{config.learner.algo} on {config.env} trained under obs delay {trained[0]}, action "
           f"delay {trained[1]}; checkpoint step {run.step}; {episodes} deterministic episode(s) "
           f"per seed under obs delay {under[0]}, action delay {under[1]}", file=sys.stderr)

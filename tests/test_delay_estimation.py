@@ -16,7 +16,8 @@ from dadac_jax import learner as learner_lib
 from dadac_jax.config import LearnerConfig
 from dadac_jax.errors import ConfigError
 from tests.test_learner_by_hand import ACT, DELAY, OBS, PMF, make_batch
-from tests.test_train import TINY_FLAGS, assert_trees_equal, load_state, run_cli, train_rows
+from tests.test_train import (TINY_FLAGS, assert_trees_equal, cli_refusal, load_state, run_cli,
+                              train_rows)
 
 N_ENVS = 8
 
@@ -274,10 +275,7 @@ def test_cli_logs_the_estimate_and_resumes_it_exactly(tmp_path):
 ])
 def test_cli_bad_delay_estimation_values_exit_2(args, message, capsys):
     from experiments import run
-    with pytest.raises(SystemExit) as exit_info:
-        run.main(["--env", "pendulum", *args, "--no-progress"])
-    assert exit_info.value.code == 2
-    assert message in capsys.readouterr().err
+    assert message in cli_refusal(run.main, ["--env", "pendulum", *args, "--no-progress"], capsys)
 
 
 def test_cli_bad_value_exits_2_in_a_subprocess():

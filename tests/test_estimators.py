@@ -26,6 +26,7 @@ from dadac_jax.replay import make_replay, segment_windows
 from dadac_jax.types import Batch, Transition
 from test_learner_by_hand import (ACT, B, GAMMA, KEY, OBS, PMF, compiled, f64, initial_state,
                                   make_batch, random_windows, ref_discounts, ref_offset_weights)
+from test_train import cli_refusal
 
 
 def view_of(batch):
@@ -318,10 +319,7 @@ FAST = ["--env", "pendulum", "--delay", "gamma", "--preset", "fast", "--steps", 
 def test_cli_refuses_estimator_flags_with_exit_2(module, argv, message, tmp_path, capsys):
     import importlib
     main = importlib.import_module(f"experiments.{module}").main
-    with pytest.raises(SystemExit) as e:
-        main(FAST + argv + ["--out", str(tmp_path / "run")])
-    assert e.value.code == 2
-    assert message in capsys.readouterr().err
+    assert message in cli_refusal(main, FAST + argv + ["--out", str(tmp_path / "run")], capsys)
     assert not (tmp_path / "run").exists()
 
 

@@ -40,6 +40,15 @@ def run_cli(*args, env=None, check=True):
     return proc
 
 
+def cli_refusal(main, argv, capsys) -> str:
+    """Runs a command line's ``main(argv)`` in-process, checks it exits 2
+    (argparse's error exit), and returns what it printed on stderr."""
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    return capsys.readouterr().err
+
+
 def train_rows(out: Path):
     rows = [json.loads(line) for line in open(out / "metrics.jsonl")]
     drop = {"steps_per_s", "updates_per_s", "seconds"}
@@ -125,11 +134,7 @@ def test_resume_refuses_other_config(tmp_path):
 ])
 def test_cli_bad_values_exit_2_with_message(args, message, capsys):
     from experiments import run
-    with pytest.raises(SystemExit) as exit_info:
-        run.main(["--env", "pendulum", *args, "--no-progress"])
-    assert exit_info.value.code == 2
-    err = capsys.readouterr().err
-    assert message in err
+    assert message in cli_refusal(run.main, ["--env", "pendulum", *args, "--no-progress"], capsys)
 
 
 def test_cli_bad_value_in_subprocess_has_no_traceback():
