@@ -52,6 +52,7 @@ __all__ = [
     "newest_intact",
     "DamagedCheckpoint",
     "check_compatible",
+    "check_processes",
     "config_differences",
     "IncompatibleCheckpoint",
     "RESUMABLE_FIELDS",
@@ -133,23 +134,48 @@ def save(directory: str | os.PathLike, step: int, state: Any, meta: dict, keep: 
     newest ``keep - 1`` older ones; checkpoints of later steps (left by a run
     that was resumed from an earlier, intact one) and unfinished temporary
     folders are removed.
+
+    Under ``jax.distributed`` every process calls it (the directory shared
+    by all): each writes its own shards (orbax's multi-process save), and
+    process 0, once every process has finished writing, checksums all of
+    them into the record. So a checkpoint is complete only when every
+    process's shards are, whichever process dies during the save.
     """
+    from dadac_jax import distributed
+
     d = Path(directory).absolute()
-    d.mkdir(parents=True, exist_ok=True)
     step = int(step)
     target = d / f"step_{step}"
     record = d / f"step_{step}.json"
-    record.unlink(missing_ok=True)  # from here until the new record lands, step_N is not complete
-    if target.exists():
-        shutil.rmtree(target)
+    if distributed.is_primary():
+        d.mkdir(parents=True, exist_ok=True)
+        record.unlink(missing_ok=True)  # from here until the new record lands, step_N is not complete
+        if target.exists():
+            shutil.rmtree(target)
+    distributed.barrier(f"checkpoint {step}: cleared")
     checkpointer = ocp.StandardCheckpointer()
     checkpointer.save(target, _nonempty_leaves(state))
     checkpointer.wait_until_finished()
     checkpointer.close()
-    _write_json_atomic(record, dict(meta, step=step, files=_files_record(target)))
-    _prune(d, step, keep)
+    distributed.barrier(f"checkpoint {step}: every shard written")
+    if distributed.is_primary():
+        _write_json_atomic(record, dict(meta, step=step, files=_files_record(target)))
+        _prune(d, step, keep)
+    distributed.barrier(f"checkpoint {step}: recorded")
     return target
 
+
+def check_processes(record: dict, processes: int, path: str = "") -> None:
+    """Refuses (:class:`IncompatibleCheckpoint`) a resume by another number
+    of processes than wrote the checkpoint (a record without the count was
+    written by one)."""
+    saved = record.get("processes", 1)
+    if saved != processes:
+        how = "as one process" if saved == 1 else f"as {saved} processes"
+        raise IncompatibleCheckpoint(
+            f"checkpoint {path} was written by {saved} process{'es' if saved != 1 else ''} and this "
+            f"run has {processes}: a run resumes on as many processes as wrote its checkpoints; "
+            f"resume it {how}")
 
 def _prune(d: Path, step: int, keep: int) -> None:
     steps = list_steps(d)
@@ -221,11 +247,14 @@ def newest_intact(directory: str | os.PathLike) -> tuple[int, dict]:
 
 def restore(directory: str | os.PathLike, step: int, like: Any) -> Any:
     """Reads the state saved at ``step`` into the structure, shapes, dtypes and
-    shardings of ``like`` (a pytree of arrays or ``jax.ShapeDtypeStruct``)."""
+    shardings of ``like`` (a pytree of arrays or ``jax.ShapeDtypeStruct``);
+    a leaf without a sharding goes to ``jax.devices()[0]`` (whatever devices
+    and processes wrote it)."""
     target = Path(directory).absolute() / f"step_{int(step)}"
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
 
     def abstract(x):
-        sharding = getattr(x, "sharding", None)
+        sharding = getattr(x, "sharding", None) or device
         return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
 
     leaves, treedef = jax.tree.flatten(like)

@@ -167,7 +167,7 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
 
         if meta is None:
             store.save_meta({"obs_size": c.learner.obs_size})
-    check_memory(c, state_shape)  # shapes only: nothing allocated or compiled yet
+    check_memory(c, state_shape, mesh=mesh)  # shapes only: nothing allocated or compiled yet
 
     def with_shardings(state_shape):  # -> its shardings, and its shapes carrying them
         sh = shardings(state_shape, mesh)

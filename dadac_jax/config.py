@@ -47,7 +47,7 @@ from dadac_jax.networks import ACTIVATIONS, MATMUL_DTYPES, dense_dot_general, ge
 from dadac_jax.validation import check_int, check_number
 
 __all__ = [
-    "LearnerConfig", "Hyperparams", "TrainConfig", "Delays", "WARMUP_ACTIONS", "DELAY_MODELS",
+    "LearnerConfig", "Hyperparams", "TrainConfig", "Delays", "WARMUP_ACTIONS", "DELAY_MODELS", "LAYOUTS",
     "INT32_MAX", "parse_delay_switch",
     "PRESETS", "make", "algos", "config_from_dict",
     "ADDED_FIELDS", "RESUMABLE_FIELDS", "config_differences", "CliOption", "cli_options",
@@ -60,6 +60,8 @@ INT32_MAX = 2**31 - 1
 WARMUP_ACTIONS = ("uniform", "policy")
 #: ``LearnerConfig.delay_model`` values: the env's delay PMF, or one measured online.
 DELAY_MODELS = ("known", "estimated")
+#: ``TrainConfig.layout`` values: how a run splits over devices (:mod:`dadac_jax.layout`).
+LAYOUTS = ("auto", "env", "seed")
 
 
 def _option(default, help: str, *, cli_name: Optional[str] = None, choices=None, kind: str = "",
@@ -378,6 +380,13 @@ class TrainConfig:
       obs_delay_switch: ``"STEP:DELAY"``: the env's observation delay becomes
         ``DELAY`` from env step ``STEP`` (per seed) on, inside the compiled
         program; None: no switch.
+      layout: how the run splits over devices (all of every process's under
+        ``jax.distributed``): ``"env"`` splits env and replay rows over them
+        (``num_envs`` a multiple of the device count; the learner replicated,
+        its gradients all-reduced), ``"seed"`` whole seeds per device
+        (``seeds`` a multiple; no gradient traffic), ``"auto"`` env where
+        ``num_envs`` divides over the devices, else seed, else (one process
+        only) the largest device count that divides (:mod:`dadac_jax.layout`).
       learner: the learner's config (algorithm, nets, hyperparameters).
       env_kwargs: extra keyword arguments for ``envs.make`` as (key, value) pairs.
     """
@@ -415,6 +424,10 @@ class TrainConfig:
     obs_delay_switch: Optional[str] = _option(
         None, "STEP:DELAY: the observation delay becomes DELAY at env step STEP (a drifting "
         "delay; the learner is not told)", none_means="no switch")
+    layout: str = _option(
+        "auto", "how the run splits over devices: env (env and replay rows over every device, "
+        "learner replicated, gradients all-reduced), seed (whole seeds per device, no gradient "
+        "traffic), auto (env if num_envs divides over the devices, else seed)", choices=LAYOUTS)
     learner: LearnerConfig = _option(LearnerConfig, "the learner", cli=False, factory=True)
     env_kwargs: tuple = _option((), "extra envs.make arguments", cli=False)
 
@@ -443,6 +456,8 @@ class TrainConfig:
         except ValueError as e:
             raise ValueError(f"total delay (obs_delay + action_delay): {e}") from None
         self._check_delay_estimation()
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"unknown layout {self.layout!r}; valid: {', '.join(LAYOUTS)}")
         if self.warmup_actions not in WARMUP_ACTIONS:
             raise ValueError(f"unknown warmup_actions {self.warmup_actions!r}; valid: "
                              f"{', '.join(WARMUP_ACTIONS)}")
@@ -696,7 +711,7 @@ ADDED_FIELDS = {"learner.matmul_dtype": "float32", "learner.log_std_min": -20.0,
                 "learner.discount_mode": "offset", "learner.offset_samples": None,
                 "learner.segment_length": 1, "learner.delay_model": "known",
                 "learner.max_delay": None, "delay_forgetting": 1.0, "delay_prior": 1.0,
-                "obs_delay_switch": None, "assumed_delay": None}
+                "obs_delay_switch": None, "assumed_delay": None, "layout": "auto"}
 
 def _flatten(d: dict, prefix: str = "") -> dict:
     out = {}

@@ -11,24 +11,54 @@ import jax
 import numpy as np
 
 from dadac_jax.config import TrainConfig
+from dadac_jax.errors import ConfigError, option
 from dadac_jax.programs import TrainState
 
-__all__ = ["make_mesh", "shardings"]
+__all__ = ["make_mesh", "shardings", "replicated"]
 
 
 def make_mesh(config: TrainConfig, devices=None) -> jax.sharding.Mesh:
-    """A 1-D mesh over the devices for data parallelism.
+    """A 1-D mesh over the devices for data parallelism, as ``config.layout`` says.
 
-    The axis is ``"env"`` (env and replay rows split over devices) when
-    ``num_envs`` divides over them, else ``"seed"`` (whole seeds per device)
-    when ``seeds`` does; it uses the largest device count that divides.
-    Default devices: ``jax.devices()`` (all hosts' under ``jax.distributed``).
+    The axis is ``"env"`` (env and replay rows split over devices) or
+    ``"seed"`` (whole seeds per device). ``layout="env"`` / ``"seed"`` use
+    every device and need ``num_envs`` / ``seeds`` to be a multiple of their
+    count; ``"auto"`` takes env where ``num_envs`` divides over the devices,
+    else seed where ``seeds`` does, else (one process) the largest device
+    count that divides. Under ``jax.distributed`` every process's devices
+    are in the mesh (a process left out could not take part), so there the
+    mesh always spans them all. Default devices: ``jax.devices()`` (every
+    process's under ``jax.distributed``). Raises ConfigError, with the
+    figures, for a layout that does not divide.
     """
     devices = list(devices if devices is not None else jax.devices())
-    for d in range(len(devices), 0, -1):
-        for axis, count in (("env", config.num_envs), ("seed", config.seeds)):
-            if count % d == 0:
+    n = len(devices)
+    counts = {"env": config.num_envs, "seed": config.seeds}
+    processes = len({d.process_index for d in devices})
+    where = f"{n} devices" + (f" of {processes} processes" if processes > 1 else "")
+    if config.layout != "auto":
+        axis = config.layout
+        if counts[axis] % n:
+            name = "num_envs" if axis == "env" else "seeds"
+            raise ConfigError(f"{option('layout', repr(axis), axis)} splits {name} over {where}: "
+                              f"{option(name, str(counts[axis]), str(counts[axis]))} is not a "
+                              f"multiple of {n}")
+        return jax.sharding.Mesh(np.array(devices), (axis,))
+    for d in (range(n, 0, -1) if processes == 1 else (n,)):
+        for axis in ("env", "seed"):
+            if counts[axis] % d == 0:
                 return jax.sharding.Mesh(np.array(devices[:d]), (axis,))
+    raise ConfigError(f"this run spans {where}, and neither "
+                      f"{option('num_envs', str(config.num_envs), str(config.num_envs))} nor "
+                      f"{option('seeds', str(config.seeds), str(config.seeds))} is a multiple of "
+                      f"{n}: give one that is (the env or the seed layout)")
+
+
+def replicated(mesh: jax.sharding.Mesh, tree):
+    """A replicated sharding on ``mesh`` for every leaf of ``tree``: what every
+    process reads on the host (metrics, evaluation returns)."""
+    rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    return jax.tree.map(lambda _: rep, tree)
 
 
 def shardings(state_shape: TrainState, mesh: jax.sharding.Mesh) -> TrainState:

@@ -61,24 +61,44 @@ def total_memory_bytes() -> int:
         return 0
 
 
-def check_memory(c: Components, state_shape: TrainState, fraction: float = 0.7) -> None:
+def _process_share(state_shape: TrainState, mesh) -> float:
+    """The fraction of the training state's bytes that this process holds on
+    ``mesh`` (its devices' shards, a replicated leaf once per device)."""
+    from dadac_jax.layout import shardings
+
+    mine = [d for d in mesh.devices.flat if d.process_index == jax.process_index()]
+    held = sum(math.prod(sh.shard_shape(x.shape)) * np.dtype(x.dtype).itemsize * len(mine)
+               for x, sh in zip(jax.tree.leaves(state_shape),
+                                jax.tree.leaves(shardings(state_shape, mesh))))
+    return held / max(1, _nbytes(state_shape))
+
+
+def check_memory(c: Components, state_shape: TrainState, fraction: float = 0.7, mesh=None) -> None:
     """Refuses, with the figures, a run whose arrays cannot fit in memory.
 
     The budget is ``fraction`` of physical memory (the rest is for XLA's
-    temporaries, the program and a checkpoint's host copy). Raises
-    :class:`~dadac_jax.errors.MemoryLimitError`.
+    temporaries, the program and a checkpoint's host copy). Under
+    ``jax.distributed`` (a ``mesh`` over several processes) each process
+    needs its share of the state, and the processes on one machine share its
+    memory. Raises :class:`~dadac_jax.errors.MemoryLimitError`.
     """
     parts = memory_estimate(c, state_shape)
+    where = ""
+    if mesh is not None and len({d.process_index for d in mesh.devices.flat}) > 1:
+        from dadac_jax import distributed
+
+        here = distributed.processes_on_this_host()
+        share = _process_share(state_shape, mesh) * here
+        parts = {k: int(v * share) for k, v in parts.items()}
+        where = f" ({here} of the run's processes on this machine, their share of the state)"
     need, have = sum(parts.values()), total_memory_bytes()
     if have and need > fraction * have:
         config = c.config
         detail = ", ".join(f"{k} {v / 2**30:.2f} GiB" for k, v in parts.items())
         raise MemoryLimitError(
-            f"this run needs {need / 2**30:.1f} GiB ({detail}; replay "
+            f"this run needs {need / 2**30:.1f} GiB{where} ({detail}; replay "
             f"{_bytes_per_transition(config, state_shape)} B/transition "
             f"x {config.replay_per_env} x {config.num_envs} envs x {config.seeds} seeds) but this "
             f"machine has {have / 2**30:.1f} GiB ({fraction:.0%} usable): lower "
             f"{option('replay_size')}, {option('seeds')}, {option('num_envs')} or "
             f"{option('total_steps')}")
-
-

@@ -20,13 +20,14 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+import warnings
 from typing import Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dadac_jax import evaluation
+from dadac_jax import distributed, evaluation
 from dadac_jax.compiling import Programs, compile_programs
 from dadac_jax.config import INT32_MAX, WARMUP_ACTIONS, TrainConfig
 from dadac_jax.errors import (CheckpointError, ConfigError, NonFiniteError, TrainingInterrupted,
@@ -63,10 +64,17 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
       resume: continue from the newest intact checkpoint in ``out``.
       overwrite: delete the run in ``out`` first and start again.
       progress: show a progress bar (env steps, steps/s, last eval, ETA).
-      devices: devices to shard envs and replay over (default: all local).
+      devices: devices to shard envs and replay over (default: all of them;
+        under ``jax.distributed`` every process's, see :mod:`dadac_jax.distributed`).
       handle_signals: SIGINT and SIGTERM stop the run after saving the last
         completed chunk (from the main thread only; see
         :mod:`dadac_jax.stop_signals`).
+
+    Under ``jax.distributed`` every process calls ``train`` with the same
+    arguments: each steps its own envs and holds its own replay rows (or its
+    own seeds), process 0 alone holds the run directory and writes the logs
+    and progress, every process writes its shards of each checkpoint, and a
+    signal to any process stops all of them after the same chunk.
 
     Checkpoints are written every ``config.checkpoint_every`` env steps, at
     the end and on SIGINT / SIGTERM. The state of the chunk in flight is never
@@ -102,7 +110,11 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
         env_obj = env
     if resume and not out:
         raise ConfigError("resume needs a run directory (out)")
-    run = run_dir_lib.open_run_dir(out, resume=resume, overwrite=overwrite) if out else None
+    held = []  # process 0 alone holds the run directory; a refusal there is raised everywhere
+    if out:
+        distributed.from_primary(lambda: held.append(
+            run_dir_lib.open_run_dir(out, resume=resume, overwrite=overwrite)))
+    run = held[0] if held else None
     try:
         state, c, rows = _train_loop(config, env_obj, out, resume, progress, devices, log_fn,
                                      handle_signals)
@@ -149,13 +161,13 @@ def _first_nonfinite(losses: dict, finite_params: dict) -> Optional[tuple[int, s
     return None
 
 
-def _wait_ready(tree, stop: StopSignals) -> bool:
+def _wait_ready(tree, stop: Optional[StopSignals]) -> bool:
     """Waits for every array of ``tree``; False (without waiting further) as
-    soon as a stop signal has arrived."""
+    soon as a stop signal has arrived (never with ``stop`` None)."""
     leaves = jax.tree.leaves(tree)
     pause = 0.001
     while not all(x.is_ready() for x in leaves):
-        if stop.signum is not None:
+        if stop is not None and stop.signum is not None:
             return False
         time.sleep(pause)
         pause = min(2 * pause, 0.05)
@@ -166,19 +178,27 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
                 handle_signals):
     """The host side of :func:`train` once its run directory is held."""
     from dadac_jax import checkpoint as ckpt_lib
+    from dadac_jax import run_log
     from dadac_jax.progress import Progress, Throughput
-    from dadac_jax.run_log import RunLog
 
     config_dict = config.to_dict()
     ckpt_dir = os.path.join(out, "checkpoints") if out else None
+    processes = distributed.process_count()
+    primary = distributed.is_primary()
     start_step = None
-    if resume:  # checked before anything compiles: a wrong directory fails at once
-        start_step, record = ckpt_lib.newest_intact(ckpt_dir)
-        if config.total_steps < start_step:
-            raise ConfigError(f"the run in {out} is already at step {start_step}: "
+
+    def resume_step():  # checked before anything compiles: a wrong directory fails at once
+        step, record = ckpt_lib.newest_intact(ckpt_dir)
+        if config.total_steps < step:
+            raise ConfigError(f"the run in {out} is already at step {step}: "
                               f"{option('total_steps', str(config.total_steps), str(config.total_steps))} "
                               "is below it (give more steps to train longer)")
-        ckpt_lib.check_compatible(record["config"], config_dict, path=f"{ckpt_dir}/step_{start_step}")
+        ckpt_lib.check_compatible(record["config"], config_dict, path=f"{ckpt_dir}/step_{step}")
+        ckpt_lib.check_processes(record, processes, path=f"{ckpt_dir}/step_{step}")
+        return step
+
+    if resume:  # verified by process 0, the answer shared
+        start_step = distributed.from_primary(resume_step)
 
     progs = compile_programs(config, env_obj, devices)
     c, run_j, eval_j = progs.components, progs.run_chunk, progs.evaluate
@@ -191,9 +211,13 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
     else:
         state = progs.init()
 
-    log = RunLog(out, config_dict, resume_step=start_step, title=config.env,
-                 label=_label(config)) if out else None
+    log = run_log.RunLog(out, config_dict, resume_step=start_step, title=config.env,
+                         label=_label(config)) if out and primary else None
     rows: list[dict] = list(log.rows) if log else []
+    if resume and not primary:  # the same rows as process 0's log (which warns of a cut line)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rows = run_log.read_rows(out, up_to_step=start_step)
     saved_step = start_step
 
     def emit(row):
@@ -209,7 +233,8 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
         nonlocal saved_step
         if ckpt_dir:
             t0 = time.perf_counter()
-            ckpt_lib.save(ckpt_dir, int(completed.step), completed, {"config": config_dict})
+            ckpt_lib.save(ckpt_dir, int(completed.step), completed,
+                          {"config": config_dict, "processes": processes})
             saved_step = int(completed.step)
             throughput.add_host("checkpoint", time.perf_counter() - t0)
 
@@ -221,7 +246,7 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
         key = evaluation.evaluation_key(config.seed, step)
         # with a drifting delay, evaluated under the delay in force at ``step``
         at = (jnp.int32(step),) if switch is not None else ()
-        returns = np.asarray(jax.device_get(eval_j(state.learner, key, *at)))  # [S, E]
+        returns = distributed.fetch(eval_j(state.learner, key, *at))  # [S, E]
         per_seed = returns.mean(axis=1)
         emit({"kind": "eval", "step": step, "return_mean": float(per_seed.mean()),
               "return_std": float(per_seed.std()), "returns": per_seed.tolist()})
@@ -242,19 +267,28 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
     step = int(state.step)
     last_eval = next((r["return_mean"] for r in reversed(rows) if r["kind"] == "eval"), None)
     seeds_note = f" ({config.seeds} seeds)" if config.seeds > 1 else ""
-    bar = Progress(config.total_steps, initial=step, enabled=progress,
+    bar = Progress(config.total_steps, initial=step, enabled=progress and primary,
                    desc=f"{config.learner.algo} {config.env}{seeds_note}")
     with StopSignals(handle_signals) as stop:
+        agreed = None  # the stop signal every process agreed on (one process: its own)
+
+        def stop_requested():  # every process asks at the same point of the loop
+            nonlocal agreed
+            agreed = distributed.first_signal(stop.signum)
+            return agreed is not None
+
         try:
             if config.eval_every and step == 0 and not any(
                     r["kind"] == "eval" and r["step"] == 0 for r in rows):
                 last_eval = evaluate(0)  # the untrained policy: where the curve starts
-            while step < config.total_steps and stop.signum is None:
+            while step < config.total_steps and not stop_requested():
                 t0 = time.perf_counter()
                 pending, m = run_j(state)  # ``state``, the last completed chunk, stays valid
-                if not _wait_ready((pending.step, m), stop):
+                # One process stops waiting at a signal; several finish the chunk together
+                # (its collectives need them all) and stop after it, at the next agreement.
+                if not _wait_ready((pending.step, m), stop if processes == 1 else None):
                     break
-                m = jax.device_get(m)
+                m = distributed.fetch(m)
                 dt = time.perf_counter() - t0
                 new_step = int(pending.step)
                 which = throughput.add_chunk(step, new_step, dt)
@@ -272,7 +306,7 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
                 if m.delay_pmf is not None:
                     row.update(_delay_row(np.asarray(m.delay_pmf), delay_truth, new_step))
                 emit(row)
-                bad = _first_nonfinite(losses, jax.device_get(finite_groups(pending.learner)))
+                bad = _first_nonfinite(losses, distributed.fetch(finite_groups(pending.learner)))
                 if bad is not None:
                     seed, quantity = bad
                     kept = (f"the newest checkpoint, step {saved_step} in {ckpt_dir}, holds finite "
@@ -291,14 +325,15 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
                 bar.update(step, which=now if config.warmup_steps else "",
                            steps_per_s=throughput.rate(now) or (config.steps_per_chunk / dt),
                            last_eval=last_eval, eta=throughput.eta(step, host_remaining(step)))
-            if stop.signum is not None and step < config.total_steps:
+            signum = stop.signum if processes == 1 else agreed
+            if signum is not None and step < config.total_steps:
                 bar.close()
                 if ckpt_dir and saved_step != step:
                     save(state)
                 message = (f"interrupted: checkpoint saved at step {step} in {out}; continue with "
                            f"{option('resume', 'True', out)}" if ckpt_dir else
                            f"interrupted at step {step}: no run directory, nothing saved")
-                raise TrainingInterrupted(message, signum=stop.signum,
+                raise TrainingInterrupted(message, signum=signum,
                                           step=step if ckpt_dir else None, run_dir=out)
         finally:
             bar.close()

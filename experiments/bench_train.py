@@ -14,6 +14,16 @@ host-device counts can differ), at 1 gradient update per env step:
   devices        the same config on 1 and 2 host devices
                  (--xla_force_host_platform_device_count), envs and replay
                  sharded over them
+  processes      (``--processes 1,2``) the same global run as 1 process and as
+                 N processes of JAX's multi-process runtime (``experiments.launch``,
+                 one device each; gloo on CPU), in both layouts: aggregate env
+                 steps/s, and the time of one all-reduce of the learner's
+                 gradients across the run's devices (what the env layout does
+                 every update). 1 process is also timed on as many host devices
+                 as the largest process count (its best setting on this
+                 machine). On one CPU machine several processes share its
+                 cores, so this measures the overhead of the runtime and its
+                 collectives, not a speed-up.
 
 Each ``--algos`` entry is a variant ``ALGO[:KEY=VALUE]...`` with the keys of
 :data:`VARIANT_KEYS`: ``dadac:M=1`` is DADAC with ``offset_samples=1``,
@@ -27,6 +37,7 @@ much.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -75,8 +86,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--matmul-dtype", default="float32", choices=MATMUL_DTYPES,
                    help="the learner's dense-layer matmul operands (LearnerConfig.matmul_dtype)")
-    p.add_argument("--sections", default="first,seeds,devices",
-                   help="which tables: first (cold/warm first update), seeds, devices")
+    p.add_argument("--sections", default=None,
+                   help="which tables: first (cold/warm first update), seeds, devices, processes "
+                        "[first,seeds,devices; processes alone when --processes is given]")
+    p.add_argument("--processes", default=None, metavar="COUNTS",
+                   help="process counts for the processes table, e.g. 1,2")
 
 
 def _config(args, variant: str, seeds: int, num_envs: int):
@@ -101,6 +115,8 @@ def worker(spec: dict) -> dict:
 
     compile_cache.enable(spec["cache_dir"])
     config = _config(spec, spec["algo"], spec["seeds"], spec["num_envs"])
+    if spec.get("processes"):  # the processes table's one-process rows
+        return processes_worker(spec)
     progs = train.compile_programs(config)  # what train() does before its first chunk
     t_compiled = time.time() - t_start
     state = progs.init()
@@ -140,13 +156,14 @@ def main(args) -> dict:
     base = {"env": args.env, "delay": args.delay, "hidden": args.hidden, "batch_size": args.batch_size,
             "matmul_dtype": args.matmul_dtype,
             "chunk_steps": args.chunk_steps, "chunks": args.chunks}
-    sections = set(args.sections.split(","))
+    sections = set((args.sections or ("processes" if args.processes else
+                                      "first,seeds,devices")).split(","))
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
     scaling_algos = [a.strip() for a in args.scaling_algos.split(",") if a.strip()]
     for variant in algos + scaling_algos:  # a bad variant fails here, not in a worker
         _config(base, variant, 1, args.num_envs)
     results: dict = {"env": args.env, "delay": args.delay, "matmul_dtype": args.matmul_dtype,
-                     "first": {}, "seeds": {}, "devices": {}}
+                     "first": {}, "seeds": {}, "devices": {}, "processes": {}}
     warm_cache = str(compile_cache.default_dir())
 
     if "first" in sections:
@@ -188,4 +205,127 @@ def main(args) -> dict:
                       counts, "device(s)",
                       lambda algo, d: _run(dict(base, algo=algo, seeds=1, num_envs=n,
                                                 cache_dir=warm_cache), devices=d))
+    if "processes" in sections:
+        processes_table(args, base, scaling_algos, warm_cache, results)
     return results
+
+
+def processes_table(args, base: dict, algos: list, cache_dir: str, results: dict) -> None:
+    """The processes section (see the module doc): one row per algo, layout and
+    processes x devices, the same global config in each row of a layout."""
+    counts = sorted({int(c) for c in (args.processes or "1,2").split(",")})
+    n = max(counts)
+    print(f"\n## processes ({args.env}, {args.delay}, {args.matmul_dtype} matmuls; the same "
+          f"global run in each row of a layout)\n")
+    print("| algo | layout | processes x devices | aggregate env steps/s | vs 1 x 1 | "
+          "all-reduce of the gradients per update (ms) | its share of the update time |")
+    print("|---|---|---|---|---|---|---|")
+    for algo in algos:
+        for layout, seeds, num_envs in (("env", 1, max(args.num_envs, n)), ("seed", n, 1)):
+            spec = dict(base, algo=algo, seeds=seeds, num_envs=num_envs, layout=layout,
+                        cache_dir=cache_dir, t_start=0.0)
+            rows = [(1, 1)] + [(1, n)] * (n > 1) + [(p, 1) for p in counts if p > 1]
+            first = None
+            for p, d in rows:
+                r = _run_processes(spec, p) if p > 1 else _run(dict(spec, processes=True), d)
+                first = first or r["aggregate_steps_per_s"]
+                results["processes"].setdefault(algo, {}).setdefault(layout, {})[f"{p}x{d}"] = r
+                if layout == "env" and p * d > 1:  # what each update adds to reduce gradients
+                    share = r["allreduce_ms"] / 1e3 * r["updates_per_s"]
+                    cost = f"{r['allreduce_ms']:.3f} | {share:.1%}"
+                else:  # one device, or whole seeds per device: no gradient traffic
+                    cost = "none | -"
+                print(f"| {algo} | {layout} | {p} x {d} | {r['aggregate_steps_per_s']:.1f} | "
+                      f"{r['aggregate_steps_per_s'] / first:.2f}x | {cost} |", flush=True)
+
+
+def allreduce_ms(config, repeats: int = 50) -> float:
+    """Milliseconds of one all-reduce (sum) of the learner's gradient size
+    (critic and actor params, float32) over the run's devices, every device
+    holding its own copy: what the env layout adds to each update."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from dadac_jax import train
+
+    c = train.build(config)
+    shapes = jax.eval_shape(c.learner.init, jax.random.PRNGKey(0))
+    size = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(
+        (shapes.params.critic, shapes.params.actor)))
+    mesh = train.make_mesh(dataclasses.replace(config, layout="env", num_envs=len(jax.devices())))
+    rows = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("env"))
+    grads = jax.make_array_from_callback((mesh.size, size), rows,
+                                         lambda index: np.ones((1, size), np.float32))
+    total = jax.jit(lambda g: jnp.sum(g, axis=0),
+                    out_shardings=jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    jax.block_until_ready(total(grads))
+    t0 = time.perf_counter()
+    for _ in range(repeats):  # one at a time, as an update waits for its gradients (and queued
+        jax.block_until_ready(total(grads))  # collectives on host devices can starve each other)
+    return (time.perf_counter() - t0) / repeats * 1e3
+
+
+def processes_worker(spec: dict) -> dict:
+    """In each process (under ``jax.distributed`` when started by the launcher):
+    the chunk program's steady env steps/s and :func:`allreduce_ms`."""
+    import jax
+
+    from dadac_jax import compile_cache, distributed, train
+
+    compile_cache.enable(spec["cache_dir"])
+    config = dataclasses.replace(_config(spec, spec["algo"], spec["seeds"], spec["num_envs"]),
+                                 layout=spec["layout"])
+    progs = train.compile_programs(config)
+    state = jax.block_until_ready(progs.init())
+    state, _ = progs.run_chunk(state)  # compiled and warm
+    distributed.fetch(state.step)
+    times = []
+    for _ in range(spec["chunks"]):
+        t0 = time.perf_counter()
+        state, m = progs.run_chunk(state)
+        distributed.fetch((state.step, m.episodes))
+        times.append(time.perf_counter() - t0)
+    dt = sum(times) / len(times)
+    updates = config.steps_per_chunk * config.utd
+    return {"aggregate_steps_per_s": config.steps_per_chunk * config.seeds / dt,
+            "updates_per_s": updates / dt, "allreduce_ms": allreduce_ms(config),
+            "processes": jax.process_count(), "devices": len(jax.devices())}
+
+
+def _run_processes(spec: dict, processes: int) -> dict:
+    """:func:`processes_worker` in ``processes`` processes (``experiments.launch``);
+    process 0's result."""
+    proc = subprocess.run([sys.executable, "-m", "experiments.launch", "--processes",
+                           str(processes), "--module", "experiments.bench_train", "--",
+                           "--worker-spec", json.dumps(spec)], cwd=ROOT, capture_output=True,
+                          text=True)
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[len("RESULT "):])
+    raise RuntimeError(f"benchmark processes failed ({spec}):\n{proc.stderr[-3000:]}")
+
+
+def _worker_main(argv=None) -> int:
+    """``python -m experiments.bench_train --worker-spec JSON [--distributed ...]``:
+    one process of :func:`_run_processes`."""
+    from experiments.run import add_distributed_arguments, start_distributed
+
+    p = argparse.ArgumentParser(prog="python -m experiments.bench_train")
+    p.add_argument("--worker-spec", required=True)
+    add_distributed_arguments(p)
+    args = p.parse_args(argv)
+    start_distributed(args, p)
+    import jax
+
+    from dadac_jax import distributed
+
+    result = processes_worker(json.loads(args.worker_spec))
+    if jax.process_index() == 0:
+        print("RESULT " + json.dumps(result), flush=True)
+    distributed.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_worker_main())

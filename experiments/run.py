@@ -130,11 +130,81 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="start again in a run directory that holds a run, deleting that run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_distributed_arguments(p)
     p.add_argument("--list", action="store_true",
                    help="print the environments (observation and action sizes, default episode "
                         "length), the delay distributions (support, mean) and the algorithms, "
                         "then exit")
     return p
+
+
+def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
+    """``--distributed`` and its options: this process is one of several that
+    train together under JAX's multi-process runtime."""
+    from dadac_jax import distributed
+
+    g = p.add_argument_group(
+        "several processes (JAX's multi-process runtime; experiments.launch starts them on one "
+        "machine)")
+    g.add_argument("--distributed", action="store_true",
+                   help="run as one process of a training over several (every process runs the "
+                        "same command); without --coordinator, JAX reads the processes from the "
+                        "cluster (Slurm, Open MPI)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="address of process 0, which coordinates (with --num-processes and "
+                        "--process-id)")
+    g.add_argument("--num-processes", type=int, default=None, metavar="N",
+                   help="how many processes train together")
+    g.add_argument("--process-id", type=int, default=None, metavar="I",
+                   help="this process's number, 0..N-1 (0 writes the run's files)")
+    g.add_argument("--local-device-ids", type=_parse_sizes, default=None, metavar="IDS",
+                   help="comma-separated local devices this process uses (e.g. one GPU each)")
+    g.add_argument("--heartbeat-timeout", type=int, default=distributed.HEARTBEAT_TIMEOUT,
+                   metavar="S",
+                   help="seconds of silence after which a process counts as lost and the others "
+                        "stop")
+
+
+def start_distributed(args, parser) -> None:
+    """Starts the multi-process runtime for ``--distributed`` (before anything
+    runs on a device); a distributed option without it is an error."""
+    from dadac_jax import distributed
+    from dadac_jax.errors import ConfigError
+
+    given = [f"--{name.replace('_', '-')}" for name in ("coordinator", "num_processes",
+                                                        "process_id", "local_device_ids")
+             if getattr(args, name) is not None]
+    if not args.distributed:
+        if given:
+            parser.error(f"{', '.join(given)} apply to --distributed runs only")
+        return
+    try:
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id,
+                               local_device_ids=args.local_device_ids,
+                               heartbeat_timeout=args.heartbeat_timeout)
+    except ConfigError as e:
+        parser.error(cli_message(e))
+
+
+def fit_to_devices(config, args):
+    """A distributed run's config with the env layout's default: when
+    ``--num-envs`` is not given and neither it nor the seeds divide over the
+    global devices, the preset's env count rounded up to a multiple of them
+    (said on stderr). An explicit ``--num-envs`` is kept (a layout that does
+    not divide is refused by name when the run starts)."""
+    import jax
+
+    devices = jax.device_count()
+    n = config.num_envs
+    if args.resume or args.num_envs is not None or config.layout == "seed" or n % devices == 0 \
+            or (config.layout == "auto" and config.seeds % devices == 0):
+        return config
+    rounded = -(-n // devices) * devices
+    if jax.process_index() == 0:
+        print(f"note: --num-envs {rounded} (the preset's {n}, rounded up to a multiple of the "
+              f"{devices} devices of {jax.process_count()} processes: the env layout splits the "
+              "envs over them)", file=sys.stderr)
+    return dataclasses.replace(config, num_envs=rounded)
 
 
 def list_lines():
@@ -312,7 +382,9 @@ def _note_replay_capacity(saved: dict, config) -> None:
     if not isinstance(requested, int) or requested < 1:
         return
     fresh = max(1, min(requested, config.total_steps) // config.num_envs)
-    if fresh != config.replay_per_env:
+    import jax
+
+    if fresh != config.replay_per_env and jax.process_index() == 0:
         print(f"note: the replay keeps the first run's capacity of {config.replay_per_env} "
               f"transitions per env (sized from its budget); a fresh run of {config.total_steps} "
               f"steps would hold {fresh}", file=sys.stderr)
@@ -368,20 +440,31 @@ def main(argv=None) -> int:
 
     if args.algo not in presets.algos():
         parser.error(f"unknown --algo {args.algo!r}; valid: {', '.join(presets.algos())}")
+    start_distributed(args, parser)
     try:
         config = config_from_args(args, parser)
+        if args.distributed:
+            config = fit_to_devices(config, args)
     except (ValueError, TypeError) as e:
         parser.error(cli_message(e))
     out = args.resume or args.out or default_out(config)
     compile_cache.enable()
+    from dadac_jax import distributed
 
-    print(f"training {config.learner.algo} on {config.env}: {config.total_steps} steps x "
-          f"{config.seeds} seed(s), {config.num_envs} env(s), utd {config.utd:g}; run directory {out}",
-          file=sys.stderr)
+    primary = distributed.is_primary()
+    if primary:
+        processes = (f", {distributed.process_count()} processes"
+                     if distributed.process_count() > 1 else "")
+        print(f"training {config.learner.algo} on {config.env}: {config.total_steps} steps x "
+              f"{config.seeds} seed(s), {config.num_envs} env(s), utd {config.utd:g}{processes}; "
+              f"run directory {out}", file=sys.stderr)
     t0 = time.time()
-    rows, code = train_or_exit_code(config, out=out, resume=bool(args.resume),
-                                    overwrite=args.overwrite, progress=not args.no_progress)
-    if code:
+    try:
+        rows, code = train_or_exit_code(config, out=out, resume=bool(args.resume),
+                                        overwrite=args.overwrite, progress=not args.no_progress)
+    finally:
+        distributed.shutdown()  # process 0 hosts the coordination: no one leaves first
+    if code or not primary:
         return code
     table = summary_table(config, rows, time.time() - t0)
     with open(os.path.join(out, "summary.md"), "w") as f:
@@ -419,17 +502,24 @@ def train_or_exit_code(config, what: str = "", after_interrupt: str = "", **trai
     :class:`~dadac_jax.errors.NonFiniteError`, 130 / 143 for an interrupt.
     ``what`` prefixes error messages; ``after_interrupt`` follows the
     interrupt message."""
+    from dadac_jax import distributed
     from dadac_jax import train as train_lib
     from dadac_jax.errors import ConfigError, NonFiniteError, TrainingInterrupted
 
+    # Under jax.distributed every process meets the same errors: process 0 reports
+    # them, another process only what is its own (with its number).
+    primary = distributed.is_primary()
+    own = "" if primary else f"process {distributed.process_index()}: "
     try:
         _, _, rows = train_lib.train(config.env, config, **train_kwargs)
         return rows, 0
     except (ConfigError, NonFiniteError) as e:
-        print(f"error: {what}{cli_message(e)}", file=sys.stderr)
+        if primary or not (getattr(e, "from_primary", False) or isinstance(e, NonFiniteError)):
+            print(f"error: {own}{what}{cli_message(e)}", file=sys.stderr)
         return None, 2 if isinstance(e, ConfigError) else 3
     except TrainingInterrupted as e:
-        print(f"\n{cli_message(e)}{after_interrupt}", file=sys.stderr)
+        if primary:
+            print(f"\n{cli_message(e)}{after_interrupt}", file=sys.stderr)
         return None, e.exit_code
     except KeyboardInterrupt:
         print(f"\ninterrupted before training started: nothing to save{after_interrupt}",

@@ -1,0 +1,257 @@
+"""Training as several processes (JAX's multi-process runtime), the way a user
+starts it: ``experiments.launch`` in a subprocess, two processes of one CPU
+device each, gloo between them.
+
+Two processes of one device run the same global program as one process of
+two host devices, so their logs and states are bitwise equal, for both
+layouts. A killed process stops the launch within a bound; the run resumes
+from its last complete checkpoint, and an interrupt to the launcher saves
+one; the resumed run equals the uninterrupted one. A resume by another
+process count is refused.
+"""
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from dadac_jax import checkpoint, presets
+from tests.test_faults import train_row_count
+from tests.test_train import ROOT, TINY_FLAGS, assert_trees_equal, load_state, run_cli, train_rows
+
+STEPS = 600
+TWO_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+
+
+def launch_command(*args, launcher=()) -> list[str]:
+    return [sys.executable, "-m", "experiments.launch", "--processes", "2", *launcher, "--",
+            *map(str, args)]
+
+
+def launch(*args, check=True) -> subprocess.CompletedProcess:
+    proc = subprocess.run(launch_command(*args), cwd=ROOT, capture_output=True, text=True,
+                          timeout=600)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"launch exit {proc.returncode}\nstderr:\n{proc.stderr[-4000:]}")
+    return proc
+
+
+def start_launch(*args) -> tuple[subprocess.Popen, list[int]]:
+    """The launcher, started, and the pids of its processes (from its first line)."""
+    proc = subprocess.Popen(launch_command(*args), cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    first = proc.stderr.readline()
+    m = re.match(r"launch: 2 processes \(pids (\d+), (\d+)\)", first)
+    assert m, first
+    return proc, [int(m.group(1)), int(m.group(2))]
+
+
+def wait_for_step(out: Path, step: int, proc: subprocess.Popen, timeout: float = 300) -> None:
+    """Until the run in ``out`` has logged a train row at ``step`` or later."""
+    t0 = time.time()
+    while not any(r["kind"] == "train" and r["step"] >= step for r in _rows(out)):
+        assert proc.poll() is None, f"launch ended (exit {proc.returncode}) before step {step}"
+        assert time.time() - t0 < timeout, "the run made no progress"
+        time.sleep(0.05)
+
+
+def wait_for_checkpoint(out: Path, after: int, proc: subprocess.Popen, timeout: float = 300):
+    """Until the run in ``out`` has a checkpoint of a step after ``after``."""
+    t0 = time.time()
+    while checkpoint.latest(out / "checkpoints") <= after:
+        assert proc.poll() is None, f"launch ended (exit {proc.returncode}) before a checkpoint"
+        assert time.time() - t0 < timeout, "the run made no progress"
+        time.sleep(0.05)
+
+
+def _rows(out: Path) -> list[dict]:
+    try:
+        return [json.loads(line) for line in open(out / "metrics.jsonl") if line.strip()]
+    except (OSError, ValueError):
+        return []
+
+
+def final_state(out: Path):
+    config = presets.config_from_dict(json.load(open(out / "config.json")))
+    return load_state(out, config)
+
+
+ENV_FLAGS = [*TINY_FLAGS, "--steps", str(STEPS)]  # 2 envs: one per device (the env layout)
+SEED_FLAGS = [*TINY_FLAGS, "--steps", "300", "--num-envs", "1", "--seeds", "2", "--layout", "seed"]
+
+
+@pytest.fixture(scope="module")
+def env_runs(tmp_path_factory) -> dict:
+    """The env layout, uninterrupted: 2 processes x 1 device, and 1 process x 2 host devices."""
+    root = tmp_path_factory.mktemp("distributed")
+    launch(*ENV_FLAGS, "--out", root / "two_processes")
+    run_cli(*ENV_FLAGS, "--out", str(root / "one_process"), env=TWO_DEVICES)
+    return {"two_processes": root / "two_processes", "one_process": root / "one_process"}
+
+
+def assert_same_run(a: Path, b: Path) -> None:
+    rows_a, rows_b = train_rows(a), train_rows(b)
+    assert any(r["kind"] == "train" and r.get("critic_loss") is not None for r in rows_a)
+    assert rows_a == rows_b
+    (step_a, state_a), (step_b, state_b) = final_state(a), final_state(b)
+    assert step_a == step_b and int(state_a.updates) > 0
+    assert_trees_equal(state_a, state_b, exact=True)
+
+
+def test_env_layout_two_processes_equal_one_process_of_two_devices(env_runs):
+    two = env_runs["two_processes"]
+    assert_same_run(two, env_runs["one_process"])
+    record = json.loads((two / "checkpoints" / f"step_{STEPS}.json").read_text())
+    assert record["processes"] == 2
+    # every process's shards are in the checkpoint, and its record checks them all
+    assert {"ocdbt.process_0", "ocdbt.process_1"} <= {p.name for p in (two / "checkpoints" /
+                                                                        f"step_{STEPS}").iterdir()}
+    assert any(name.startswith("ocdbt.process_1/") for name in record["files"])
+    # process 0 alone wrote the logs: each row once
+    steps = [r["step"] for r in _rows(two) if r["kind"] == "train"]
+    assert steps == sorted(set(steps)) and steps[-1] == STEPS
+    for name in ("config.json", "train.csv", "eval.csv", "curve.png", "summary.md"):
+        assert (two / name).is_file(), name
+
+
+def test_seed_layout_two_processes_equal_one_process_of_two_devices(tmp_path):
+    launch(*SEED_FLAGS, "--out", tmp_path / "two_processes")
+    run_cli(*SEED_FLAGS, "--out", str(tmp_path / "one_process"), env=TWO_DEVICES)
+    assert_same_run(tmp_path / "two_processes", tmp_path / "one_process")
+    evals = [r for r in train_rows(tmp_path / "two_processes") if r["kind"] == "eval"]
+    assert len(evals[-1]["returns"]) == 2  # both seeds' returns, each held by one process
+
+
+def test_a_killed_process_ends_the_launch_and_the_run_resumes_equal(env_runs, tmp_path):
+    out = tmp_path / "run"
+    proc, pids = start_launch(*ENV_FLAGS, "--out", out)
+    wait_for_step(out, 250, proc)  # past the checkpoint at 200
+    # the run directory is held while the run lives: a second run on it is refused
+    other = run_cli(*ENV_FLAGS, "--out", str(out), "--resume", str(out), check=False)
+    assert other.returncode == 2 and f"in use by process {pids[0]}" in other.stderr
+    os.kill(pids[1], signal.SIGKILL)
+    t0 = time.time()
+    _, err = proc.communicate(timeout=120)
+    waited = time.time() - t0
+    assert proc.returncode != 0 and waited < 60, (proc.returncode, waited, err[-3000:])
+    assert f"process 1 (pid {pids[1]}) was killed by SIGKILL" in err
+    kept = checkpoint.list_steps(out / "checkpoints")
+    assert kept and kept[-1] < STEPS
+
+    # resumed as 2 processes; a SIGINT to process 1 alone stops both after the same chunk,
+    # with one checkpoint (process 0's record over both processes' shards); resumed again
+    proc, pids = start_launch("--resume", out, "--no-progress")
+    wait_for_checkpoint(out, kept[-1], proc)  # (the old log has rows past it already)
+    os.kill(pids[1], signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-3000:]
+    assert f"process 1 (pid {pids[1]}) was interrupted (exit 130" in err
+    assert f"process 0 (pid {pids[0]}) was interrupted (exit 130" in err
+    saved = checkpoint.list_steps(out / "checkpoints")[-1]
+    assert kept[-1] < saved < STEPS and f"checkpoint saved at step {saved}" in err
+    launch("--resume", out, "--no-progress")
+    assert_same_run(out, env_runs["two_processes"])
+
+
+def test_a_resume_by_another_process_count_is_refused(env_runs, tmp_path, capsys):
+    from experiments import run
+
+    assert run.main(["--resume", str(env_runs["two_processes"]), "--steps", "800",
+                     "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "written by 2 processes and this run has 1" in err
+    assert "resume it as 2 processes" in err
+    one = tmp_path / "one"
+    shutil.copytree(env_runs["one_process"], one)
+    proc = launch("--resume", one, "--steps", "800", "--no-progress", check=False)
+    assert proc.returncode == 2
+    assert "written by 1 process and this run has 2" in proc.stderr
+    assert proc.stderr.count("written by 1 process") == 1  # said once, by process 0
+    for i in (0, 1):  # and every process refused it, at once
+        assert re.search(rf"launch: process {i} \(pid \d+\) exited with code 2", proc.stderr)
+    assert checkpoint.list_steps(one / "checkpoints")[-1] == STEPS  # nothing changed
+
+
+def run_launcher(*child_args, grace=30.0, after=None) -> subprocess.CompletedProcess:
+    """The launcher over ``tests/launch_child.py`` (no JAX); ``after(proc)`` runs
+    once both stand-ins are ready."""
+    proc = subprocess.Popen(launch_command(*child_args, launcher=(
+        "--module", "tests.launch_child", "--grace", str(grace))), cwd=ROOT,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if after is not None:
+        ready = [proc.stdout.readline() for _ in range(2)]
+        assert sorted(ready) == ["process 0 ready\n", "process 1 ready\n"], ready
+        after(proc)
+    out, err = proc.communicate(timeout=60)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def test_the_launcher_forwards_a_signal_once_to_every_process():
+    done = run_launcher(after=lambda proc: proc.send_signal(signal.SIGTERM))
+    assert done.returncode == 143
+    for i in (0, 1):
+        assert done.stdout.count(f"process {i} got SIGTERM") == 1, done.stdout
+
+
+def test_the_launcher_returns_the_first_failure_and_ends_the_others():
+    t0 = time.time()
+    done = run_launcher("fail=1:7", grace=1)
+    assert done.returncode == 7 and time.time() - t0 < 30
+    assert re.search(r"launch: process 1 \(pid \d+\) exited with code 7; the other processes stop",
+                     done.stderr), done.stderr
+    assert re.search(r"launch: process 0 \(pid \d+\) still running 1 s after process 1 stopped; "
+                     "killing it", done.stderr), done.stderr
+
+
+def test_the_launcher_refuses_what_it_sets_itself(capsys):
+    from experiments import launch
+
+    with pytest.raises(SystemExit) as e:
+        launch.main(["--processes", "2", "--", "--env", "pendulum", "--process-id", "1"])
+    assert e.value.code == 2
+    assert "--process-id: the launcher sets these" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--distributed", "--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"],
+     "coordinator 'nohost' is not HOST:PORT"),
+    (["--distributed", "--coordinator", "127.0.0.1:70000", "--num-processes", "2",
+      "--process-id", "0"], "coordinator '127.0.0.1:70000' is not HOST:PORT"),
+    (["--distributed", "--coordinator", "127.0.0.1:1234", "--num-processes", "2",
+      "--process-id", "2"], "process_id must be in 0..1 (num_processes 2), got 2"),
+    (["--distributed", "--coordinator", "127.0.0.1:1234", "--process-id", "0"],
+     "missing num_processes"),
+    (["--coordinator", "127.0.0.1:1234"], "--coordinator apply to --distributed runs only"),
+    (["--distributed", "--heartbeat-timeout", "0"], "heartbeat_timeout must be an integer >= 1"),
+])
+def test_bad_distributed_options_are_refused_by_name(argv, says, capsys):
+    from experiments import run
+    from tests.test_train import cli_refusal
+
+    assert says in cli_refusal(run.main, ["--env", "pendulum", *argv], capsys)
+
+
+def test_a_layout_that_does_not_divide_is_refused_with_the_figures():
+    import jax
+
+    from dadac_jax import layout
+    from dadac_jax.errors import ConfigError
+    from tests.test_train import tiny_config
+
+    two = [jax.devices()[0]] * 2  # only the layout is inspected
+    with pytest.raises(ConfigError, match=r"layout='env' splits num_envs over 2 devices: "
+                                          r"num_envs=3 is not a multiple of 2"):
+        layout.make_mesh(tiny_config(num_envs=3, layout="env"), two)
+    with pytest.raises(ConfigError, match=r"seeds=1 is not a multiple of 2"):
+        layout.make_mesh(tiny_config(layout="seed"), two)
+    assert layout.make_mesh(tiny_config(num_envs=1, seeds=2, layout="seed"), two).axis_names == \
+        ("seed",)
+    # auto on one process: the largest device count that divides (here 1)
+    assert layout.make_mesh(tiny_config(num_envs=3), two).devices.size == 1
