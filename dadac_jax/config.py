@@ -47,8 +47,8 @@ from dadac_jax.networks import ACTIVATIONS, MATMUL_DTYPES, dense_dot_general, ge
 from dadac_jax.validation import check_int, check_number
 
 __all__ = [
-    "LearnerConfig", "Hyperparams", "TrainConfig", "Delays", "WARMUP_ACTIONS", "DELAY_MODELS", "LAYOUTS",
-    "INT32_MAX", "parse_delay_switch",
+    "LearnerConfig", "Hyperparams", "TrainConfig", "Delays", "WARMUP_ACTIONS", "DELAY_MODELS",
+    "LAYOUTS", "INT32_MAX", "parse_delay_switch",
     "PRESETS", "make", "algos", "config_from_dict",
     "ADDED_FIELDS", "RESUMABLE_FIELDS", "config_differences", "CliOption", "cli_options",
 ]

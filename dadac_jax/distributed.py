@@ -37,7 +37,7 @@ import numpy as np
 
 from dadac_jax.errors import ConfigError
 
-__all__ = ["initialize", "shutdown", "process_count", "process_index", "is_primary", "from_primary",
+__all__ = ["initialize", "shutdown", "PrimaryError", "process_count", "process_index", "is_primary", "from_primary",
            "first_signal", "barrier", "fetch", "processes_on_this_host", "HEARTBEAT_TIMEOUT", "SHUTDOWN_TIMEOUT",
            "check_coordinator"]
 

@@ -14,7 +14,7 @@ from dadac_jax.config import TrainConfig
 from dadac_jax.errors import ConfigError, option
 from dadac_jax.programs import TrainState
 
-__all__ = ["make_mesh", "shardings", "replicated"]
+__all__ = ["make_mesh", "shardings"]
 
 
 def make_mesh(config: TrainConfig, devices=None) -> jax.sharding.Mesh:
@@ -52,13 +52,6 @@ def make_mesh(config: TrainConfig, devices=None) -> jax.sharding.Mesh:
                       f"{option('num_envs', str(config.num_envs), str(config.num_envs))} nor "
                       f"{option('seeds', str(config.seeds), str(config.seeds))} is a multiple of "
                       f"{n}: give one that is (the env or the seed layout)")
-
-
-def replicated(mesh: jax.sharding.Mesh, tree):
-    """A replicated sharding on ``mesh`` for every leaf of ``tree``: what every
-    process reads on the host (metrics, evaluation returns)."""
-    rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    return jax.tree.map(lambda _: rep, tree)
 
 
 def shardings(state_shape: TrainState, mesh: jax.sharding.Mesh) -> TrainState:

@@ -25,13 +25,21 @@ After training, ``python -m experiments.evaluate RUN_DIR`` evaluates the
 policy (under its own delays or others) and ``--render`` shows it moving;
 ``dadac_jax.load_policy(RUN_DIR)`` loads it in Python.
 
+``--distributed`` makes this process one of several that train together
+under JAX's multi-process runtime (every process runs the same command;
+``python -m experiments.launch --processes N -- <flags>`` starts them on one
+machine, ``experiments/slurm.sbatch`` on a Slurm cluster); ``--layout``
+chooses whether envs or whole seeds are split over the devices.
+
 ``--list`` prints the environments (observation and action sizes, episode
 length), the delay distributions (support, mean) and the algorithms.
 
 Exit codes: 0 done; 2 a bad flag, value or run directory (nothing was
 compiled or changed); 3 training stopped because a loss or parameter became
 NaN or infinite (the newest checkpoint, from before, is kept); 130 / 143
-interrupted by SIGINT / SIGTERM after saving a checkpoint.
+interrupted by SIGINT / SIGTERM after saving a checkpoint. Under
+``--distributed``, a process whose peer was lost is ended by JAX's runtime
+(SIGABRT, 134).
 """
 
 from __future__ import annotations

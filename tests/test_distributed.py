@@ -23,10 +23,9 @@ from pathlib import Path
 import pytest
 
 from dadac_jax import checkpoint, presets
-from tests.test_faults import train_row_count
 from tests.test_train import ROOT, TINY_FLAGS, assert_trees_equal, load_state, run_cli, train_rows
 
-STEPS = 600
+STEPS = 400
 TWO_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
 
 
@@ -83,7 +82,8 @@ def final_state(out: Path):
     return load_state(out, config)
 
 
-ENV_FLAGS = [*TINY_FLAGS, "--steps", str(STEPS)]  # 2 envs: one per device (the env layout)
+# 2 envs: one per device (the env layout); a checkpoint every 2 chunks
+ENV_FLAGS = [*TINY_FLAGS, "--steps", str(STEPS), "--checkpoint-every", "100"]
 SEED_FLAGS = [*TINY_FLAGS, "--steps", "300", "--num-envs", "1", "--seeds", "2", "--layout", "seed"]
 
 
@@ -129,13 +129,15 @@ def test_seed_layout_two_processes_equal_one_process_of_two_devices(tmp_path):
     assert len(evals[-1]["returns"]) == 2  # both seeds' returns, each held by one process
 
 
-def test_a_killed_process_ends_the_launch_and_the_run_resumes_equal(env_runs, tmp_path):
+def test_a_killed_process_ends_the_launch_and_the_run_resumes_equal(env_runs, tmp_path, capsys):
+    from experiments import run
+
     out = tmp_path / "run"
     proc, pids = start_launch(*ENV_FLAGS, "--out", out)
-    wait_for_step(out, 250, proc)  # past the checkpoint at 200
-    # the run directory is held while the run lives: a second run on it is refused
-    other = run_cli(*ENV_FLAGS, "--out", str(out), "--resume", str(out), check=False)
-    assert other.returncode == 2 and f"in use by process {pids[0]}" in other.stderr
+    wait_for_step(out, 150, proc)  # past the checkpoint at 100
+    # the run directory is held while the run lives: another process's run on it is refused
+    assert run.main(["--resume", str(out), "--no-progress"]) == 2
+    assert f"in use by process {pids[0]}" in capsys.readouterr().err
     os.kill(pids[1], signal.SIGKILL)
     t0 = time.time()
     _, err = proc.communicate(timeout=120)
@@ -163,14 +165,14 @@ def test_a_killed_process_ends_the_launch_and_the_run_resumes_equal(env_runs, tm
 def test_a_resume_by_another_process_count_is_refused(env_runs, tmp_path, capsys):
     from experiments import run
 
-    assert run.main(["--resume", str(env_runs["two_processes"]), "--steps", "800",
+    assert run.main(["--resume", str(env_runs["two_processes"]), "--steps", "600",
                      "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "written by 2 processes and this run has 1" in err
     assert "resume it as 2 processes" in err
     one = tmp_path / "one"
     shutil.copytree(env_runs["one_process"], one)
-    proc = launch("--resume", one, "--steps", "800", "--no-progress", check=False)
+    proc = launch("--resume", one, "--steps", "600", "--no-progress", check=False)
     assert proc.returncode == 2
     assert "written by 1 process and this run has 2" in proc.stderr
     assert proc.stderr.count("written by 1 process") == 1  # said once, by process 0
