@@ -149,7 +149,7 @@ def save(directory: str | os.PathLike, step: int, state: Any, meta: dict, keep: 
     record = d / f"step_{step}.json"
     if distributed.is_primary():
         d.mkdir(parents=True, exist_ok=True)
-        record.unlink(missing_ok=True)  # from here until the new record lands, step_N is not complete
+        record.unlink(missing_ok=True)  # from here until the new record lands, step_N is incomplete
         if target.exists():
             shutil.rmtree(target)
     distributed.barrier(f"checkpoint {step}: cleared")
@@ -173,9 +173,10 @@ def check_processes(record: dict, processes: int, path: str = "") -> None:
     if saved != processes:
         how = "as one process" if saved == 1 else f"as {saved} processes"
         raise IncompatibleCheckpoint(
-            f"checkpoint {path} was written by {saved} process{'es' if saved != 1 else ''} and this "
-            f"run has {processes}: a run resumes on as many processes as wrote its checkpoints; "
-            f"resume it {how}")
+            f"checkpoint {path} was written by {saved} process{'es' if saved != 1 else ''} and "
+            f"this run has {processes}: a run resumes on as many processes as wrote its "
+            f"checkpoints; resume it {how}")
+
 
 def _prune(d: Path, step: int, keep: int) -> None:
     steps = list_steps(d)

@@ -37,9 +37,9 @@ import numpy as np
 
 from dadac_jax.errors import ConfigError
 
-__all__ = ["initialize", "shutdown", "PrimaryError", "process_count", "process_index", "is_primary", "from_primary",
-           "first_signal", "barrier", "fetch", "processes_on_this_host", "HEARTBEAT_TIMEOUT", "SHUTDOWN_TIMEOUT",
-           "check_coordinator"]
+__all__ = ["initialize", "shutdown", "PrimaryError", "process_count", "process_index",
+           "is_primary", "from_primary", "first_signal", "barrier", "fetch",
+           "processes_on_this_host", "HEARTBEAT_TIMEOUT", "SHUTDOWN_TIMEOUT", "check_coordinator"]
 
 #: Seconds without a heartbeat after which JAX declares a process lost (JAX's own default: 100).
 HEARTBEAT_TIMEOUT = 20
@@ -159,7 +159,8 @@ def from_primary(step: Callable[[], Any]) -> Any:
             payload = json.dumps({"ok": step()})
         except BaseException as e:  # every process learns of it, then it is raised here
             error = e
-            raw = e.args[0] if e.args and isinstance(e.args[0], str) else str(e)  # placeholders kept
+            # the raw message, its option placeholders kept for the command line to render
+            raw = e.args[0] if e.args and isinstance(e.args[0], str) else str(e)
             payload = json.dumps({"error": type(e).__name__, "message": raw})
     answer = json.loads(_broadcast_text(payload))
     if error is not None:
