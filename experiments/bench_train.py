@@ -93,7 +93,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="process counts for the processes table, e.g. 1,2")
 
 
-def _config(args, variant: str, seeds: int, num_envs: int):
+def _config(args, variant: str, seeds: int, num_envs: int, layout: str = "auto"):
     from dadac_jax.learner import LearnerConfig
     from dadac_jax.train import TrainConfig
 
@@ -103,20 +103,21 @@ def _config(args, variant: str, seeds: int, num_envs: int):
                             batch_size=args["batch_size"], **fields)
     return TrainConfig(env=args["env"], obs_delay=args["delay"], learner=learner, num_envs=num_envs,
                        total_steps=10**6, warmup_steps=0, replay_size=20_000 * seeds,
-                       chunk_steps=args["chunk_steps"], eval_every=0, seeds=seeds)
+                       chunk_steps=args["chunk_steps"], eval_every=0, seeds=seeds, layout=layout)
 
 
 def worker(spec: dict) -> dict:
-    """Runs in the subprocess: builds, compiles, times. Prints one JSON line."""
+    """Runs in the subprocess (in each process of :func:`_run_processes`):
+    builds, compiles, times; with ``spec["allreduce"]`` also the updates/s
+    and :func:`allreduce_ms` of the processes table."""
     t_start = spec["t_start"]
     import jax
 
     from dadac_jax import compile_cache, train
 
     compile_cache.enable(spec["cache_dir"])
-    config = _config(spec, spec["algo"], spec["seeds"], spec["num_envs"])
-    if spec.get("processes"):  # the processes table's one-process rows
-        return processes_worker(spec)
+    config = _config(spec, spec["algo"], spec["seeds"], spec["num_envs"],
+                     spec.get("layout", "auto"))
     progs = train.compile_programs(config)  # what train() does before its first chunk
     t_compiled = time.time() - t_start
     state = progs.init()
@@ -131,6 +132,10 @@ def worker(spec: dict) -> dict:
         jax.block_until_ready(state)
         times.append(time.perf_counter() - t0)
     per_seed = config.steps_per_chunk / (sum(times) / len(times))
+    if spec.get("allreduce"):
+        return {"aggregate_steps_per_s": per_seed * config.seeds,
+                "updates_per_s": per_seed * config.utd, "allreduce_ms": allreduce_ms(config),
+                "processes": jax.process_count(), "devices": len(jax.devices())}
     return {"first_update_s": first_update, "compiled_s": t_compiled,
             "programs_from_store": progs.stored, "steps_per_s_per_seed": per_seed,
             "aggregate_steps_per_s": per_seed * config.seeds, "devices": len(jax.devices()),
@@ -223,11 +228,11 @@ def processes_table(args, base: dict, algos: list, cache_dir: str, results: dict
     for algo in algos:
         for layout, seeds, num_envs in (("env", 1, max(args.num_envs, n)), ("seed", n, 1)):
             spec = dict(base, algo=algo, seeds=seeds, num_envs=num_envs, layout=layout,
-                        cache_dir=cache_dir, t_start=0.0)
+                        cache_dir=cache_dir, allreduce=True)
             rows = [(1, 1)] + [(1, n)] * (n > 1) + [(p, 1) for p in counts if p > 1]
             first = None
             for p, d in rows:
-                r = _run_processes(spec, p) if p > 1 else _run(dict(spec, processes=True), d)
+                r = _run_processes(spec, p) if p > 1 else _run(spec, d)
                 first = first or r["aggregate_steps_per_s"]
                 results["processes"].setdefault(algo, {}).setdefault(layout, {})[f"{p}x{d}"] = r
                 if layout == "env" and p * d > 1:  # what each update adds to reduce gradients
@@ -266,35 +271,8 @@ def allreduce_ms(config, repeats: int = 50) -> float:
     return (time.perf_counter() - t0) / repeats * 1e3
 
 
-def processes_worker(spec: dict) -> dict:
-    """In each process (under ``jax.distributed`` when started by the launcher):
-    the chunk program's steady env steps/s and :func:`allreduce_ms`."""
-    import jax
-
-    from dadac_jax import compile_cache, distributed, train
-
-    compile_cache.enable(spec["cache_dir"])
-    config = dataclasses.replace(_config(spec, spec["algo"], spec["seeds"], spec["num_envs"]),
-                                 layout=spec["layout"])
-    progs = train.compile_programs(config)
-    state = jax.block_until_ready(progs.init())
-    state, _ = progs.run_chunk(state)  # compiled and warm
-    distributed.fetch(state.step)
-    times = []
-    for _ in range(spec["chunks"]):
-        t0 = time.perf_counter()
-        state, m = progs.run_chunk(state)
-        distributed.fetch((state.step, m.episodes))
-        times.append(time.perf_counter() - t0)
-    dt = sum(times) / len(times)
-    updates = config.steps_per_chunk * config.utd
-    return {"aggregate_steps_per_s": config.steps_per_chunk * config.seeds / dt,
-            "updates_per_s": updates / dt, "allreduce_ms": allreduce_ms(config),
-            "processes": jax.process_count(), "devices": len(jax.devices())}
-
-
 def _run_processes(spec: dict, processes: int) -> dict:
-    """:func:`processes_worker` in ``processes`` processes (``experiments.launch``);
+    """:func:`worker` in ``processes`` processes (``experiments.launch``);
     process 0's result."""
     proc = subprocess.run([sys.executable, "-m", "experiments.launch", "--processes",
                            str(processes), "--module", "experiments.bench_train", "--",
@@ -320,7 +298,7 @@ def _worker_main(argv=None) -> int:
 
     from dadac_jax import distributed
 
-    result = processes_worker(json.loads(args.worker_spec))
+    result = worker(dict(json.loads(args.worker_spec), t_start=time.time()))
     if jax.process_index() == 0:
         print("RESULT " + json.dumps(result), flush=True)
     distributed.shutdown()

@@ -202,13 +202,15 @@ def fit_to_devices(config, args):
     not divide is refused by name when the run starts)."""
     import jax
 
+    from dadac_jax import distributed
+
     devices = jax.device_count()
     n = config.num_envs
     if args.resume or args.num_envs is not None or config.layout == "seed" or n % devices == 0 \
             or (config.layout == "auto" and config.seeds % devices == 0):
         return config
     rounded = -(-n // devices) * devices
-    if jax.process_index() == 0:
+    if distributed.is_primary():
         print(f"note: --num-envs {rounded} (the preset's {n}, rounded up to a multiple of the "
               f"{devices} devices of {jax.process_count()} processes: the env layout splits the "
               "envs over them)", file=sys.stderr)
@@ -390,9 +392,9 @@ def _note_replay_capacity(saved: dict, config) -> None:
     if not isinstance(requested, int) or requested < 1:
         return
     fresh = max(1, min(requested, config.total_steps) // config.num_envs)
-    import jax
+    from dadac_jax import distributed
 
-    if fresh != config.replay_per_env and jax.process_index() == 0:
+    if fresh != config.replay_per_env and distributed.is_primary():
         print(f"note: the replay keeps the first run's capacity of {config.replay_per_env} "
               f"transitions per env (sized from its budget); a fresh run of {config.total_steps} "
               f"steps would hold {fresh}", file=sys.stderr)
