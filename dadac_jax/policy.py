@@ -23,10 +23,10 @@ from typing import Any, NamedTuple, Optional
 
 import jax
 
-from dadac_jax import checkpoint as ckpt_lib
-from dadac_jax import evaluation
+from dadac_jax.runfiles import checkpoint as ckpt_lib
+from dadac_jax.training import evaluation
 from dadac_jax.config import Delays
-from dadac_jax.errors import CheckpointError, ConfigError
+from dadac_jax.core.errors import CheckpointError, ConfigError
 
 __all__ = ["Policy", "TrainedDelays", "LoadedRun", "AS_TRAINED", "load_policy", "load_run", "make_env"]
 
@@ -41,8 +41,8 @@ TrainedDelays = Delays
 class LoadedRun(NamedTuple):
     """A checkpoint's learner state with what it takes to use it.
 
-    ``config`` is the run's :class:`~dadac_jax.train.TrainConfig` (the one
-    the checkpoint records), ``learner`` its :class:`~dadac_jax.learner.Learner`,
+    ``config`` is the run's :class:`~dadac_jax.training.trainer.TrainConfig` (the one
+    the checkpoint records), ``learner`` its :class:`~dadac_jax.agent.learner.Learner`,
     ``learner_states`` every seed's learner state (leading axis = seed) and
     ``step`` the env step the checkpoint was written at.
     """
@@ -93,14 +93,14 @@ class Policy:
 
 def make_env(config, learner, obs_delay=AS_TRAINED, action_delay=AS_TRAINED, **kwargs):
     """The delayed env (``envs.make``) a run of ``config`` trained on, under
-    other delays when given (anything ``dadac_jax.delays.resolve`` accepts;
+    other delays when given (anything ``dadac_jax.core.delays.resolve`` accepts;
     None = no delay). The episode length, the env options and the action
     history ``learner`` acts on stay the trained ones (a State Augmentation
     policy keeps reading its K actions under a longer delay), and so does an
     observation-delay switch under the trained observation delay (start the
     env's clock at a training step with ``env.with_clock``); ``kwargs``
     override ``envs.make`` arguments."""
-    import envs as envs_lib
+    import dadac_envs as envs_lib
 
     args = dict(config.env_kwargs)
     args.update(episode_length=config.episode_length, action_history=learner.action_history)
@@ -131,11 +131,11 @@ def load_run(run_dir: str | os.PathLike, step: Optional[int] = None) -> LoadedRu
     """Every seed's learner state from the newest intact checkpoint of
     ``run_dir`` (or the one of ``step``), with the run's config and learner.
 
-    Raises :class:`~dadac_jax.errors.CheckpointError` when ``run_dir`` holds
+    Raises :class:`~dadac_jax.core.errors.CheckpointError` when ``run_dir`` holds
     no run or no intact checkpoint (of ``step``), naming what it found.
     """
-    from dadac_jax import presets
-    from dadac_jax import programs
+    from dadac_jax.config import serialization
+    from dadac_jax.training import programs
 
     run = Path(run_dir)
     if not run.is_dir():
@@ -147,7 +147,7 @@ def load_run(run_dir: str | os.PathLike, step: Optional[int] = None) -> LoadedRu
             " (the run has not written one yet)" if has_config else " (not a run directory)"))
     step, record = _checkpoint(ckpt_dir, step)
     try:
-        config = presets.config_from_dict(record["config"])
+        config = serialization.config_from_dict(record["config"])
     except (ValueError, TypeError, KeyError, AttributeError) as e:
         raise CheckpointError(f"checkpoint {ckpt_dir}/step_{step} records a config this "
                               f"version cannot read: {e}") from None

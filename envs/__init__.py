@@ -20,11 +20,10 @@ from __future__ import annotations
 import functools
 from typing import Callable, Dict, NamedTuple, Optional
 
-from dadac_jax.validation import check_int
-from envs.delay import (SIM_RESET_MODES, STEP_INFO_KEYS, DelayState, DelayWrapper, canonicalize,
-                        resolve_switch)
-from envs.pendulum import Pendulum
-from envs.point import PointReach
+from dadac_jax.core.validation import check_int
+from .delay import SIM_RESET_MODES, STEP_INFO_KEYS, DelayState, DelayWrapper, canonicalize, resolve_switch
+from .pendulum import Pendulum
+from .point import PointReach
 
 __all__ = ["make", "make_simulator", "names", "describe", "EnvInfo", "DelayWrapper", "DelayState",
            "Pendulum", "PointReach", "canonicalize", "STEP_INFO_KEYS", "BRAX_ENVS", "DEFAULT_EPISODE_LENGTH"]
@@ -156,7 +155,7 @@ def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[
     if sim_reset is not None and sim_reset not in SIM_RESET_MODES:
         raise ValueError(f"sim_reset must be one of {SIM_RESET_MODES} or None, got {sim_reset!r}")
     # Resolve delays before building the (slow) simulator so bad specs fail fast.
-    from dadac_jax import delays
+    from dadac_jax.core import delays
 
     obs_d, act_d = delays.resolve(obs_delay), delays.resolve(action_delay)
     switch = resolve_switch(obs_delay_switch)

@@ -138,9 +138,9 @@ from brax.envs.base import Env, State
 from flax import struct
 from jax import lax
 
-from dadac_jax import delays as delays_lib
-from dadac_jax import env_info
-from dadac_jax.validation import check_int
+from dadac_jax.core import delays as delays_lib
+from dadac_jax.core import env_info
+from dadac_jax.core.validation import check_int
 
 __all__ = ["DelayWrapper", "DelayState", "DelayQueues", "canonicalize", "SIM_RESET_MODES",
            "PAYLOAD_FIELDS", "resolve_switch"]
@@ -187,7 +187,7 @@ def canonicalize(tree):
 #: ``info`` keys describing the step just taken (not the state after it): a
 #: transition reads these, and every ``next_*`` key, from the state *after*
 #: the step, and the other keys from the state it acted in.
-#: The ``info`` keys that describe the step just taken (:mod:`dadac_jax.env_info`).
+#: The ``info`` keys that describe the step just taken (:mod:`dadac_jax.core.env_info`).
 STEP_INFO_KEYS = env_info.STEP_FIELDS
 
 
@@ -252,7 +252,7 @@ def _arrivals(sent, arrive, t):
 def resolve_switch(spec):
     """Validates an ``obs_delay_switch``: None, or a pair ``(step, delay)``
     with ``step`` an integer >= 0 and ``delay`` anything
-    :func:`dadac_jax.delays.resolve` accepts. Returns None or
+    :func:`dadac_jax.core.delays.resolve` accepts. Returns None or
     ``(int step, DelayDistribution)``; a ValueError naming the bad value
     otherwise."""
     if spec is None:
@@ -289,7 +289,7 @@ class DelayWrapper(Env):
       env: the simulator, an unbatched Brax ``Env`` whose ``done`` is its
         termination or time limit and whose ``info['truncation']`` (if present,
         as with Brax's ``EpisodeWrapper``) marks the time limit.
-      obs_delay, action_delay: anything :func:`dadac_jax.delays.resolve`
+      obs_delay, action_delay: anything :func:`dadac_jax.core.delays.resolve`
         accepts (None = no delay, a name, a PMF vector, a distribution).
       action_history: H >= 0; with H > 0 ``info['action_history']`` holds the
         last H actions sent.

@@ -42,7 +42,7 @@ import time
 import traceback
 from pathlib import Path
 
-from dadac_jax.machine import machine_info
+from experiments.machine import machine_info
 
 SECTIONS = ("env", "learner", "train", "peers", "gpu")
 

@@ -23,8 +23,9 @@ import time
 import jax
 import jax.numpy as jnp
 
-from dadac_jax import compile_cache, delays
-from envs.delay import canonicalize
+from dadac_jax.training import compile_cache
+from dadac_jax.core import delays
+from dadac_envs.delay import canonicalize
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -92,7 +93,7 @@ def _summary(m, num_envs, steps) -> dict:
 
 def main(args) -> dict:
     compile_cache.enable()
-    import envs
+    import dadac_envs as envs
     from brax.envs.wrappers import training as brax_training
 
     sizes = [int(x) for x in str(args.num_envs).split(",") if x.strip()]

@@ -10,7 +10,7 @@ default CPU options, and with YNNPACK fusions off
 (``xla_cpu_experimental_ynn_fusion_type=""``, dots then go to Eigen), which
 is faster for the exact value correction's large target matmuls on the 2-core
 CPU this project targets (the trainer compiles those so,
-:func:`dadac_jax.compiling.compiler_options`; a caller opts in with
+:func:`dadac_jax.training.compiling.compiler_options`; a caller opts in with
 ``jax.jit(..., compiler_options=NO_YNN)``). bfloat16 programs use
 the default options only (YNNPACK is what runs bfloat16 dots on the AMX
 units; without it they are slower than float32).
@@ -56,8 +56,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dadac_jax.algorithms import ALGOS  # every row of the algorithm table
-from dadac_jax.compiling import NO_YNN  # the trainer's setting for exact float32 DADAC
+from dadac_jax.agent.algorithms import ALGOS  # every row of the algorithm table
+from dadac_jax.training.compiling import NO_YNN  # the trainer's setting for exact float32 DADAC
 
 _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 COMPILERS = (("default", {}), ("no_ynn", NO_YNN))
@@ -129,7 +129,7 @@ def _flops(compiled) -> float:
 
 def _synthetic_batch(key, batch_size, window, obs_size, action_size, learner=None):
     """Random humanoid-sized windows, with the extras ``learner.replay_fields`` names."""
-    from dadac_jax.types import Batch
+    from dadac_jax.core.types import Batch
     ks = jax.random.split(key, 6)
     done = jax.random.uniform(ks[4], (batch_size, window)) < 0.01
     extras = {}
@@ -197,8 +197,8 @@ def _setup(algo, args, delay, hidden, matmul_dtype="float32", **estimator):
     """The learner for ``algo`` (``estimator``: ``offset_samples`` or ``segment_length``
     for :class:`LearnerConfig`), its initial state and a synthetic batch for it: ``B``
     windows of ``W``, or with segments of ``L`` windows ``B / L`` rows of ``L + W - 1``."""
-    from dadac_jax import delays as delays_lib
-    from dadac_jax.learner import LearnerConfig, make_learner
+    from dadac_jax.core import delays as delays_lib
+    from dadac_jax.agent.learner import LearnerConfig, make_learner
     if estimator.get("delay_model") == "estimated":  # the same window as the known delay's
         estimator = dict(estimator, max_delay=delays_lib.resolve(delay).max_delay)
     cfg = LearnerConfig(algo=algo, hidden_sizes=hidden, activation=args.activation,
@@ -326,7 +326,7 @@ def bench_variant(algo, dtype, args, delay, hidden, counter, matmuls) -> dict:
 
 def k_scaling(args, hidden, counter) -> dict:
     """ms per update (default compiler, update() in whole policy cycles) against K."""
-    from dadac_jax import delays
+    from dadac_jax.core import delays
 
     ks = [int(k) for k in args.k_values.split(",") if k.strip()]
     algos = [a.strip() for a in args.k_algos.split(",") if a.strip()]
@@ -378,7 +378,7 @@ def estimators(args) -> list:
 def estimator_table(args, hidden, counter) -> dict:
     """Updates/s and GFLOP/update of each estimator of each value-corrected algorithm at
     each delay, and SAC's, all timed in the same blocks (see the module doc)."""
-    from dadac_jax import delays as delays_lib
+    from dadac_jax.core import delays as delays_lib
 
     algos = [a.strip() for a in args.estimator_algos.split(",") if a.strip()]
     delays = [delays_lib.resolve(d.strip()) for d in args.estimator_delays.split(",") if d.strip()]
@@ -459,7 +459,7 @@ def estimator_table(args, hidden, counter) -> dict:
 
 
 def main(args) -> dict:
-    from dadac_jax import delays
+    from dadac_jax.core import delays
     delay = delays.resolve(args.delay)
     hidden = tuple(int(h) for h in args.hidden.split(","))
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]

@@ -52,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--env-id", default="auto",
                         help="Gymnasium env id; auto = Humanoid-v5, else Humanoid-v4")
     parser.add_argument("--delay", default="double_gaussian",
-                        help="observation delay (a dadac_jax.delays name, fixed:K, uniform:LO:HI, none)")
+                        help="observation delay (a dadac_jax.core.delays name, fixed:K, uniform:LO:HI, none)")
     parser.add_argument("--action-delay", default=None, help="action delay (same forms)")
     parser.add_argument("--parts", default="rollout,train", help="which parts: rollout, train")
     parser.add_argument("--rollout-steps", type=int, default=3000,
@@ -109,10 +109,10 @@ def resolve_env_id(env_id: str) -> str:
 
 
 def delay_pmf(spec) -> Optional[list]:
-    """A delay spec (None/'none' or anything dadac_jax.delays.resolve takes) as a PMF list."""
+    """A delay spec (None/'none' or anything dadac_jax.core.delays.resolve takes) as a PMF list."""
     if spec is None or str(spec).lower() in ("", "none"):
         return None
-    from dadac_jax import delays
+    from dadac_jax.core import delays
     return [float(p) for p in delays.resolve(spec).pmf]
 
 

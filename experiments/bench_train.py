@@ -68,7 +68,7 @@ def parse_variant(variant: str) -> tuple:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from dadac_jax.networks import MATMUL_DTYPES
+    from dadac_jax.agent.networks import MATMUL_DTYPES
 
     p.add_argument("--env", default="humanoid")
     p.add_argument("--delay", default="double_gaussian", help="observation delay")
@@ -94,8 +94,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _config(args, variant: str, seeds: int, num_envs: int, layout: str = "auto"):
-    from dadac_jax.learner import LearnerConfig
-    from dadac_jax.train import TrainConfig
+    from dadac_jax.agent.learner import LearnerConfig
+    from dadac_jax.training.trainer import TrainConfig
 
     algo, fields = parse_variant(variant)
     fields = {"matmul_dtype": args.get("matmul_dtype", "float32"), **fields}
@@ -113,7 +113,7 @@ def worker(spec: dict) -> dict:
     t_start = spec["t_start"]
     import jax
 
-    from dadac_jax import compile_cache, train
+    from dadac_jax.training import compile_cache, trainer as train
 
     compile_cache.enable(spec["cache_dir"])
     config = _config(spec, spec["algo"], spec["seeds"], spec["num_envs"],
@@ -156,7 +156,7 @@ def _run(spec: dict, devices: int = 1) -> dict:
 
 
 def main(args) -> dict:
-    from dadac_jax import compile_cache
+    from dadac_jax.training import compile_cache
 
     base = {"env": args.env, "delay": args.delay, "hidden": args.hidden, "batch_size": args.batch_size,
             "matmul_dtype": args.matmul_dtype,
@@ -252,7 +252,7 @@ def allreduce_ms(config, repeats: int = 50) -> float:
     import jax.numpy as jnp
     import numpy as np
 
-    from dadac_jax import train
+    from dadac_jax.training import trainer as train
 
     c = train.build(config)
     shapes = jax.eval_shape(c.learner.init, jax.random.PRNGKey(0))
@@ -296,7 +296,7 @@ def _worker_main(argv=None) -> int:
     start_distributed(args, p)
     import jax
 
-    from dadac_jax import distributed
+    from dadac_jax.training import distributed
 
     result = worker(dict(json.loads(args.worker_spec), t_start=time.time()))
     if jax.process_index() == 0:

@@ -50,12 +50,12 @@ import shlex
 import sys
 from pathlib import Path
 
-from dadac_jax.results import curve, summarize
+from experiments.summaries import curve, summarize
 from experiments import run as run_cli
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from dadac_jax import presets
+    from dadac_jax.config import presets
 
     p = argparse.ArgumentParser(prog="python -m experiments.compare", description=__doc__,
                                 formatter_class=run_cli._Formatter)
@@ -116,7 +116,7 @@ def _saved_run_mismatch(run_dir: Path, config) -> str | None:
     one continued or started again in place, so it must be the configuration
     the command asks for (a changed default would otherwise be reported
     under, or overwritten by, a command that no longer made it)."""
-    from dadac_jax import checkpoint
+    from dadac_jax.runfiles import checkpoint
 
     path = run_dir / "config.json"
     if not path.is_file():
@@ -133,9 +133,9 @@ def _saved_run_mismatch(run_dir: Path, config) -> str | None:
 
 
 def write_results(out: Path, results: list[dict], curves: dict, title: str, command: str) -> None:
-    from dadac_jax import machine
-    from dadac_jax.results import format_mean_std
-    from dadac_jax.run_log import plot_curves
+    from experiments import machine
+    from experiments.summaries import format_mean_std
+    from dadac_jax.runfiles.run_log import plot_curves
 
     fields = ["algo", "variant", "flags", "final_mean", "final_std", "auc_mean", "auc_std", "seeds", "steps",
               "wall_s"]
@@ -177,7 +177,8 @@ def main(argv=None) -> int:
     run_cli.quiet_dependencies()  # before anything imports Brax
     parser = build_parser()
     args = parser.parse_args(argv)
-    from dadac_jax import compile_cache, presets
+    from dadac_jax.training import compile_cache
+    from dadac_jax.config import presets
 
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
     bad = [a for a in algos if a not in presets.algos()]
@@ -209,8 +210,8 @@ def main(argv=None) -> int:
         argv if argv is not None else sys.argv[1:]))
     compile_cache.enable()
 
-    from dadac_jax import checkpoint
-    from dadac_jax.run_log import read_rows
+    from dadac_jax.runfiles import checkpoint
+    from dadac_jax.runfiles.run_log import read_rows
 
     title = f"{first.env}, obs delay {first.delays.obs.name}"
     if first.action_delay is not None:

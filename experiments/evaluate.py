@@ -40,7 +40,7 @@ import time
 
 import numpy as np
 
-from dadac_jax.run_log import write_atomic
+from dadac_jax.runfiles.run_log import write_atomic
 from experiments import _startup
 
 
@@ -80,7 +80,7 @@ def _parse_seeds(text: str, seeds: int, parser) -> list[int]:
 
 def _delay_arg(text, flag: str, parser):
     """The delay a flag names (None: no delay); a bad name exits 2."""
-    from dadac_jax import delays
+    from dadac_jax.core import delays
 
     spec = None if text.strip().lower() == "none" else text
     try:
@@ -91,7 +91,7 @@ def _delay_arg(text, flag: str, parser):
 
 
 def _mean_std(x) -> str:
-    from dadac_jax.results import format_mean_std
+    from experiments.summaries import format_mean_std
 
     x = np.asarray(x, float)
     return format_mean_std(x.mean(), x.std(), x.size)
@@ -99,7 +99,7 @@ def _mean_std(x) -> str:
 
 def render_kind(env_name: str) -> str:
     """``"html"`` for the MJX tasks (3-D viewer), ``"png"`` for the others."""
-    import envs
+    import dadac_envs as envs
 
     return "html" if env_name in envs.BRAX_ENVS else "png"
 
@@ -212,8 +212,11 @@ def main(argv=None) -> int:
 
     import jax
 
-    from dadac_jax import compile_cache, delays, evaluation, policy, run_log
-    from dadac_jax.errors import ConfigError
+    from dadac_jax.training import compile_cache, evaluation
+    from dadac_jax.core import delays
+    from dadac_jax import policy
+    from dadac_jax.runfiles import run_log
+    from dadac_jax.core.errors import ConfigError
 
     compile_cache.enable()
     try:

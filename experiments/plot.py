@@ -36,8 +36,8 @@ def metric_curve(rows, metric: str):
 def comparison_curves(directory: Path, metric: str = "") -> tuple[str, dict]:
     """``(title, {label: (steps, returns [T, seeds])})`` of one comparison (with
     ``metric``: ``{label: (steps, values [T, 1])}`` of the runs that log it)."""
-    from dadac_jax.results import curve
-    from dadac_jax.run_log import read_rows
+    from experiments.summaries import curve
+    from dadac_jax.runfiles.run_log import read_rows
     from experiments.compare import run_dir_name
 
     table, md = directory / "results.csv", directory / "results.md"
@@ -74,7 +74,7 @@ def main(argv=None) -> int:
     parser.add_argument("--metric", default="",
                         help="a train-row metric to draw (e.g. delay_tv) [the evaluation return]")
     args = parser.parse_args(argv)
-    from dadac_jax.run_log import plot_panels
+    from dadac_jax.runfiles.run_log import plot_panels
 
     try:
         panels = [comparison_curves(Path(d), args.metric) for d in args.dirs]

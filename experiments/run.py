@@ -100,7 +100,7 @@ def _short(value) -> str:
 def _preset_dict(preset: str) -> dict:
     """``presets.make(preset).to_dict()``, made once per process (the help
     text reads it for every flag)."""
-    from dadac_jax import presets
+    from dadac_jax.config import presets
 
     return presets.make(preset).to_dict()
 
@@ -108,7 +108,7 @@ def _preset_dict(preset: str) -> dict:
 def preset_changes(preset: str, base: str = "paper") -> str:
     """What ``preset`` changes from ``base``, in one line, from the configs
     themselves (``hidden_sizes 64,64, batch_size 64, lr 1e-3, ...``)."""
-    from dadac_jax import checkpoint
+    from dadac_jax.runfiles import checkpoint
 
     a, b = _preset_dict(base), _preset_dict(preset)
     diffs = {key: new for key, _, new in checkpoint.config_differences(a, b)}
@@ -124,7 +124,7 @@ def preset_changes(preset: str, base: str = "paper") -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from dadac_jax import presets
+    from dadac_jax.config import presets
 
     p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
                                 formatter_class=_Formatter)
@@ -149,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
 def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
     """``--distributed`` and its options: this process is one of several that
     train together under JAX's multi-process runtime."""
-    from dadac_jax import distributed
+    from dadac_jax.training import distributed
 
     g = p.add_argument_group(
         "several processes (JAX's multi-process runtime; experiments.launch starts them on one "
@@ -176,8 +176,8 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
 def start_distributed(args, parser) -> None:
     """Starts the multi-process runtime for ``--distributed`` (before anything
     runs on a device); a distributed option without it is an error."""
-    from dadac_jax import distributed
-    from dadac_jax.errors import ConfigError
+    from dadac_jax.training import distributed
+    from dadac_jax.core.errors import ConfigError
 
     given = [f"--{name.replace('_', '-')}" for name in ("coordinator", "num_processes",
                                                         "process_id", "local_device_ids")
@@ -202,7 +202,7 @@ def fit_to_devices(config, args):
     not divide is refused by name when the run starts)."""
     import jax
 
-    from dadac_jax import distributed
+    from dadac_jax.training import distributed
 
     devices = jax.device_count()
     n = config.num_envs
@@ -219,9 +219,9 @@ def fit_to_devices(config, args):
 
 def list_lines():
     """The lines of ``--list``: envs, delays, algorithms (one line each)."""
-    import envs
-    from dadac_jax import delays
-    from dadac_jax.learner import ALGO_DESCRIPTIONS, ALGOS
+    import dadac_envs as envs
+    from dadac_jax.core import delays
+    from dadac_jax.agent.learner import ALGO_DESCRIPTIONS, ALGOS
 
     yield "environments (--env): observation size, action size, default episode length, simulator"
     for name in envs.names():
@@ -279,7 +279,7 @@ def preset_defaults(path: str, none_means=None) -> str:
     """``[paper: X; official: Y]``: the value of config field ``path`` in each
     preset, the paper's first and the others where they differ (``[X]`` when
     all agree)."""
-    from dadac_jax import presets
+    from dadac_jax.config import presets
 
     def value(preset):
         d = _preset_dict(preset)
@@ -302,9 +302,10 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     presets' values as its default), plus ``--env``, ``--delay`` (the
     observation delay's short form), ``--preset`` and ``--lr`` (both
     learning rates)."""
-    import envs
+    import dadac_envs as envs
     from dadac_jax import config as config_lib
-    from dadac_jax import delays, presets
+    from dadac_jax.core import delays
+    from dadac_jax.config import presets
 
     p.add_argument("--env", default="humanoid", choices=envs.names(), type=_lower,
                    help="environment (experiments.run --list gives their sizes)")
@@ -342,7 +343,7 @@ def config_from_args(args, parser, algo=None):
     ``algo`` overrides ``--algo`` (``experiments.compare`` runs each of its
     ``--algos``). A parser without ``--resume`` makes fresh configs."""
     from dadac_jax import config as config_lib
-    from dadac_jax import presets
+    from dadac_jax.config import presets
 
     algo = args.algo if algo is None else algo
     resume = getattr(args, "resume", None)
@@ -353,7 +354,7 @@ def config_from_args(args, parser, algo=None):
         try:
             with open(path) as f:
                 saved = json.load(f)
-            base = presets.config_from_dict(saved)
+            base = config_lib.config_from_dict(saved)
         except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
             parser.error(f"{path} is not a readable run config: {e}")
     else:
@@ -392,7 +393,7 @@ def _note_replay_capacity(saved: dict, config) -> None:
     if not isinstance(requested, int) or requested < 1:
         return
     fresh = max(1, min(requested, config.total_steps) // config.num_envs)
-    from dadac_jax import distributed
+    from dadac_jax.training import distributed
 
     if fresh != config.replay_per_env and distributed.is_primary():
         print(f"note: the replay keeps the first run's capacity of {config.replay_per_env} "
@@ -410,7 +411,7 @@ def default_out(config) -> str:
 
 
 def summary_table(config, rows, wall: float) -> str:
-    from dadac_jax.results import format_mean_std, phase_rates
+    from experiments.summaries import format_mean_std, phase_rates
 
     evals = [r for r in rows if r["kind"] == "eval"]
     final = evals[-1] if evals else None
@@ -446,7 +447,8 @@ def main(argv=None) -> int:
             print(line, flush=True)
         return 0
     warnings.formatwarning = _one_line_warning  # for a terminal, not a traceback-like trail
-    from dadac_jax import compile_cache, presets
+    from dadac_jax.training import compile_cache
+    from dadac_jax.config import presets
 
     if args.algo not in presets.algos():
         parser.error(f"unknown --algo {args.algo!r}; valid: {', '.join(presets.algos())}")
@@ -459,7 +461,7 @@ def main(argv=None) -> int:
         parser.error(cli_message(e))
     out = args.resume or args.out or default_out(config)
     compile_cache.enable()
-    from dadac_jax import distributed
+    from dadac_jax.training import distributed
 
     primary = distributed.is_primary()
     if primary:
@@ -492,14 +494,14 @@ OPTION_FLAGS = {"total_steps": "--steps", "warmup_steps": "--warmup", "learner.b
 
 def flag_name(name: str, api_value: str = "", cli_value: str = "") -> str:
     """How the command line names an option of a library message (``--steps``,
-    ``--resume DIR``): see :func:`dadac_jax.errors.option`."""
+    ``--resume DIR``): see :func:`dadac_jax.core.errors.option`."""
     flag = OPTION_FLAGS.get(name, "--" + name.rpartition(".")[2].replace("_", "-"))
     return f"{flag} {cli_value}" if cli_value else flag
 
 
 def cli_message(error: BaseException) -> str:
     """The message of a library error, with its options named as flags."""
-    from dadac_jax.errors import render
+    from dadac_jax.core.errors import render
 
     if not error.args or not isinstance(error.args[0], str):
         return str(error)
@@ -508,13 +510,13 @@ def cli_message(error: BaseException) -> str:
 
 def train_or_exit_code(config, what: str = "", after_interrupt: str = "", **train_kwargs):
     """Runs ``train()``; ``(rows, 0)``, or ``(None, exit code)`` with the error
-    printed: 2 for a :class:`~dadac_jax.errors.ConfigError`, 3 for a
-    :class:`~dadac_jax.errors.NonFiniteError`, 130 / 143 for an interrupt.
+    printed: 2 for a :class:`~dadac_jax.core.errors.ConfigError`, 3 for a
+    :class:`~dadac_jax.core.errors.NonFiniteError`, 130 / 143 for an interrupt.
     ``what`` prefixes error messages; ``after_interrupt`` follows the
     interrupt message."""
-    from dadac_jax import distributed
-    from dadac_jax import train as train_lib
-    from dadac_jax.errors import ConfigError, NonFiniteError, TrainingInterrupted
+    from dadac_jax.training import distributed
+    from dadac_jax.training import trainer as train_lib
+    from dadac_jax.core.errors import ConfigError, NonFiniteError, TrainingInterrupted
 
     # Under jax.distributed every process meets the same errors: process 0 reports
     # them, another process only what is its own (with its number).

@@ -6,6 +6,6 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
 
-from dadac_jax import compile_cache  # noqa: E402
+from dadac_jax.training import compile_cache  # noqa: E402
 
 compile_cache.enable()

@@ -11,11 +11,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dadac_jax import checkpoint, delays, presets
-from dadac_jax.learner import LearnerConfig, make_learner
-from dadac_jax.networks import get_activation
-from dadac_jax.train import TrainConfig, make_train
-from dadac_jax.types import Batch
+from dadac_jax.runfiles import checkpoint
+from dadac_jax.core import delays
+from dadac_jax.config import presets
+from dadac_jax.config import serialization
+from dadac_jax.agent.learner import LearnerConfig, make_learner
+from dadac_jax.agent.networks import get_activation
+from dadac_jax.training.trainer import TrainConfig, make_train
+from dadac_jax.core.types import Batch
 
 OBS, ACT, B = 3, 2, 16
 SMALL = dict(hidden_sizes=(16, 16), batch_size=B)
@@ -170,7 +173,7 @@ def test_warmup_actions_come_from_the_initial_policy_or_uniform(warmup_actions):
     n = int(count[0])
     obs, action = np.asarray(data.obs)[0, :, :n], np.asarray(data.action)[0, :, :n]
     actor = jax.tree.map(lambda x: x[0], state.learner.params.actor)
-    from dadac_jax.networks import TanhGaussianActor
+    from dadac_jax.agent.networks import TanhGaussianActor
     mean, _ = TanhGaussianActor(1, (8,), log_std_min=-20.0, log_std_max=-15.0).apply(
         actor, jnp.asarray(obs))
     greedy = np.tanh(np.asarray(mean))
@@ -240,12 +243,12 @@ def test_config_saved_before_the_options_keeps_the_old_choices():
     for k in ("log_std_min", "log_std_max", "target_policy", "target_policy_tau", "discount_mode"):
         del d["learner"][k]
     del d["warmup_actions"]
-    c = presets.config_from_dict(d)
+    c = serialization.config_from_dict(d)
     assert (c.learner.log_std_max, c.learner.target_policy, c.learner.discount_mode,
             c.warmup_actions) == (2.0, False, "offset", "uniform")
     assert presets.make("paper", "pendulum", "dadac").learner.discount_mode == "one"
     official = presets.make("official", "pendulum", "dadac")
-    back = presets.config_from_dict(official.to_dict())
+    back = serialization.config_from_dict(official.to_dict())
     assert back.learner == official.learner and back.warmup_actions == "policy"
 
 
@@ -268,7 +271,7 @@ def test_a_run_saved_before_the_options_existed_resumes_with_its_old_behaviour(t
     fields (simulated by deleting them) resumes, with the old choices."""
     import json
 
-    from dadac_jax.train import train
+    from dadac_jax.training.trainer import train
     from experiments import run as run_cli
 
     config = TrainConfig(env="point", obs_delay="fixed:1", total_steps=200, warmup_steps=50,

@@ -10,11 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import envs
-from dadac_jax import baselines, delays
-from dadac_jax.learner import LearnerConfig, make_learner
-from dadac_jax.train import TrainConfig, build, make_evaluate, train, transition_from_step
-from dadac_jax.types import Batch
+import dadac_envs as envs
+from dadac_jax.agent import baselines
+from dadac_jax.core import delays
+from dadac_jax.agent.learner import LearnerConfig, make_learner
+from dadac_jax.training.trainer import TrainConfig, build, make_evaluate, train, transition_from_step
+from dadac_jax.core.types import Batch
 
 SMALL = dict(hidden_sizes=(32, 32), batch_size=16)
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dadac_jax import checkpoint
+from dadac_jax.runfiles import checkpoint
 
 
 def tree():

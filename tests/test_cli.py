@@ -68,9 +68,10 @@ def test_bench_help_states_one_default_per_flag():
 
 
 def test_help_names_every_env_algo_preset_and_delay_and_what_fast_sets():
-    import envs
-    from dadac_jax import delays, presets
-    from dadac_jax.learner import ALGOS
+    import dadac_envs as envs
+    from dadac_jax.core import delays
+    from dadac_jax.config import presets
+    from dadac_jax.agent.learner import ALGOS
 
     text = " ".join(_parsers()["run"].format_help().split())
     for name in [*envs.names(), *ALGOS, *presets.PRESETS, *delays.names()]:
@@ -101,9 +102,9 @@ def test_env_names_are_choices_and_case_insensitive():
 
 
 def test_list_prints_every_env_delay_and_algo_with_their_sizes(capsys):
-    import envs
-    from dadac_jax import delays
-    from dadac_jax.learner import ALGO_DESCRIPTIONS, ALGOS
+    import dadac_envs as envs
+    from dadac_jax.core import delays
+    from dadac_jax.agent.learner import ALGO_DESCRIPTIONS, ALGOS
     from experiments import run
 
     assert run.main(["--list"]) == 0
@@ -221,7 +222,8 @@ def test_every_config_field_has_a_flag_that_sets_it():
     flag may set appears in --help and sets its field, alone."""
     import dataclasses
 
-    from dadac_jax import config as config_lib, presets
+    from dadac_jax import config as config_lib
+    from dadac_jax.config import presets
     from experiments import run
 
     parser = run.build_parser()

@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import envs
-from dadac_jax import delays, env_info
-from envs.delay import DelayWrapper
+import dadac_envs as envs
+from dadac_jax.core import delays, env_info
+from dadac_envs.delay import DelayWrapper
 
 
 def _run(env, n, T, seed=0, state=None, fn=None):

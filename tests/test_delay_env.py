@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper
 
-import envs
-from dadac_jax import delays
-from envs.delay import PAYLOAD_FIELDS, DelayQueues, DelayWrapper, canonicalize
-from envs.pendulum import Pendulum
+import dadac_envs as envs
+from dadac_jax.core import delays
+from dadac_envs.delay import PAYLOAD_FIELDS, DelayQueues, DelayWrapper, canonicalize
+from dadac_envs.pendulum import Pendulum
 
 BASE_INFO = {"obs_age", "action_age", "true_obs", "env_reward", "env_terminated", "env_truncated",
              "env_stepped", "terminated", "truncated",

@@ -1,4 +1,4 @@
-"""The online delay estimator (dadac_jax.delay_estimation) and the learner
+"""The online delay estimator (dadac_jax.agent.delay_estimation) and the learner
 and trainer with an estimated delay (delay_model="estimated")."""
 
 import dataclasses
@@ -9,12 +9,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import envs
-from dadac_jax import delay_estimation as est
-from dadac_jax import delays, presets, train
-from dadac_jax import learner as learner_lib
+import dadac_envs as envs
+from dadac_jax.agent import delay_estimation as est
+from dadac_jax.core import delays
+from dadac_jax.config import presets
+from dadac_jax.config import serialization
+from dadac_jax.training import trainer as train
+from dadac_jax.agent import learner as learner_lib
 from dadac_jax.config import LearnerConfig
-from dadac_jax.errors import ConfigError
+from dadac_jax.core.errors import ConfigError
 from tests.test_learner_by_hand import ACT, DELAY, OBS, PMF, make_batch
 from tests.test_train import (TINY_FLAGS, assert_trees_equal, cli_refusal, load_state, run_cli,
                               train_rows)
@@ -237,7 +240,7 @@ def test_cli_logs_the_estimate_and_resumes_it_exactly(tmp_path):
     run_cli(*flags, "--steps", "400", "--out", str(straight))
     run_cli(*flags, "--steps", "200", "--out", str(split))
     run_cli("--resume", str(split), "--steps", "400", "--no-progress")
-    config = presets.config_from_dict(json.load(open(straight / "config.json")))
+    config = serialization.config_from_dict(json.load(open(straight / "config.json")))
     assert config.learner.delay_model == "estimated" and config.delay_forgetting == 0.999
     s1, a = load_state(straight, config)
     s2, b = load_state(split, config)
@@ -326,7 +329,7 @@ def test_trainer_forgets_per_env_step():
 
 
 def test_evaluation_runs_under_the_delay_in_force_at_its_step():
-    from dadac_jax import evaluation
+    from dadac_jax.training import evaluation
 
     env = envs.make("point", obs_delay="fixed:1", obs_delay_switch=(100, "fixed:4"))
     act = lambda params, state, key: jnp.zeros((state.obs.shape[0], 1))  # noqa: E731
@@ -353,6 +356,6 @@ def test_a_drifting_run_evaluates_as_the_trainer_logged(tmp_path, capsys):
     assert "fixed:9 (the delay at step 400" in err.err
     assert "the trainer logged" in err.out + err.err
     assert f"{logged[400]:.1f}" in err.out
-    config = presets.config_from_dict(json.load(open(out / "config.json")))
+    config = serialization.config_from_dict(json.load(open(out / "config.json")))
     env = config.make_env()  # 2 envs: env step 200 per seed is each env's 100th
     assert env.obs_delay_switch[0] == 100 and env.obs_delay_at(100).name == "fixed:9"

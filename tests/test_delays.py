@@ -1,4 +1,4 @@
-"""dadac_jax.delays: the paper's presets, fixed/uniform/convolve, sampling, validation."""
+"""dadac_jax.core.delays: the paper's presets, fixed/uniform/convolve, sampling, validation."""
 
 import math
 
@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dadac_jax import delays
+from dadac_jax.core import delays
 
 # docs/design.md section 2, probabilities for delay 1, 2, ... (delay 0 has mass 0).
 GAMMA = [.40438, .29753, .16418, .08053, .03703, .01635]

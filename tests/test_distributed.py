@@ -22,7 +22,9 @@ from pathlib import Path
 
 import pytest
 
-from dadac_jax import checkpoint, presets
+from dadac_jax.runfiles import checkpoint
+from dadac_jax.config import presets
+from dadac_jax.config import serialization
 from tests.test_train import ROOT, TINY_FLAGS, assert_trees_equal, load_state, run_cli, train_rows
 
 STEPS = 400
@@ -78,7 +80,7 @@ def _rows(out: Path) -> list[dict]:
 
 
 def final_state(out: Path):
-    config = presets.config_from_dict(json.load(open(out / "config.json")))
+    config = serialization.config_from_dict(json.load(open(out / "config.json")))
     return load_state(out, config)
 
 
@@ -243,8 +245,8 @@ def test_bad_distributed_options_are_refused_by_name(argv, says, capsys):
 def test_a_layout_that_does_not_divide_is_refused_with_the_figures():
     import jax
 
-    from dadac_jax import layout
-    from dadac_jax.errors import ConfigError
+    from dadac_jax.training import layout
+    from dadac_jax.core.errors import ConfigError
     from tests.test_train import tiny_config
 
     two = [jax.devices()[0]] * 2  # only the layout is inspected

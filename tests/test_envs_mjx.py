@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import envs
+import dadac_envs as envs
 
 pytestmark = pytest.mark.slow
 

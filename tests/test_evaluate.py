@@ -12,11 +12,14 @@ import numpy as np
 import pytest
 
 import dadac_jax
-from dadac_jax import checkpoint, delays, evaluation, policy, train
-from dadac_jax.errors import CheckpointError, ConfigError
-from dadac_jax.learner import LearnerConfig
-from dadac_jax.progress import Throughput
-from dadac_jax.run_log import read_rows
+from dadac_jax.runfiles import checkpoint
+from dadac_jax.core import delays
+from dadac_jax.training import evaluation, trainer as train
+from dadac_jax import policy
+from dadac_jax.core.errors import CheckpointError, ConfigError
+from dadac_jax.agent.learner import LearnerConfig
+from dadac_jax.runfiles.progress import Throughput
+from dadac_jax.runfiles.run_log import read_rows
 from experiments import evaluate as evaluate_cli
 
 

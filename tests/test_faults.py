@@ -19,7 +19,10 @@ import jax
 import numpy as np
 import pytest
 
-from dadac_jax import checkpoint, presets, train
+from dadac_jax.runfiles import checkpoint
+from dadac_jax.config import presets
+from dadac_jax.config import serialization
+from dadac_jax.training import trainer as train
 from tests.test_train import ROOT, TINY_FLAGS, assert_trees_equal, load_state, run_cli, train_rows
 
 STEPS = 2000
@@ -53,7 +56,7 @@ def wait_for_rows(out: Path, n: int, proc: subprocess.Popen, timeout: float = 30
 
 
 def final_state(out: Path):
-    config = presets.config_from_dict(json.load(open(out / "config.json")))
+    config = serialization.config_from_dict(json.load(open(out / "config.json")))
     return load_state(out, config)
 
 
@@ -222,7 +225,7 @@ def test_damaged_newest_checkpoint_falls_back_to_the_older_intact_one(damage, fi
     # resumed from STEPS - 100: the damaged step was re-run and saved again, exactly
     assert checkpoint.list_steps(out / "checkpoints") == [STEPS, STEPS + 100]
     checkpoint.verify(out / "checkpoints", STEPS)
-    config = presets.config_from_dict(json.load(open(finished / "config.json")))
+    config = serialization.config_from_dict(json.load(open(finished / "config.json")))
     init, _ = train.make_train(config)
     like = jax.eval_shape(init)
     assert_trees_equal(checkpoint.restore(out / "checkpoints", STEPS, like),
@@ -277,7 +280,7 @@ def test_nan_losses_stop_the_run_with_exit_3_keeping_the_finite_checkpoint(tmp_p
     saved = checkpoint.latest(out / "checkpoints")
     assert saved is not None and saved < 1000
     assert f"step {saved}" in err
-    _, state = load_state(out, presets.config_from_dict(json.load(open(out / "config.json"))))
+    _, state = load_state(out, serialization.config_from_dict(json.load(open(out / "config.json"))))
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state.learner)
                if np.issubdtype(np.asarray(x).dtype, np.floating))
     assert not (out / "summary.md").exists()
@@ -302,7 +305,7 @@ def test_help_says_what_exit_3_means():
     (["--steps", "10"], "sample window"),
 ])
 def test_limits_are_refused_before_compiling(args, message, capsys, tmp_path, monkeypatch):
-    from dadac_jax import compiling
+    from dadac_jax.training import compiling
 
     def no_tracing(*a, **k):
         raise AssertionError("reached the trainer's tracing")
@@ -316,11 +319,14 @@ def test_limits_are_refused_before_compiling(args, message, capsys, tmp_path, mo
 def test_a_run_that_cannot_fit_is_refused_by_the_cli_with_the_figure(tmp_path):
     """As a user meets it: a subprocess, exit 2, the figure, and nothing allocated
     (the child's peak memory stays far below the 500 GiB it was refused)."""
-    # The child reports its own peak (RUSAGE_CHILDREN would be the largest
-    # of every child this test process ever waited for).
-    own_peak = ("import resource, runpy, sys\n"
+    # The child reports its own peak: the kernel's high-water mark of its own
+    # address space (VmHWM). Neither ru_maxrss works here: RUSAGE_CHILDREN is the
+    # largest child this test process ever waited for, and a child's RUSAGE_SELF
+    # starts from the parent's mark, carried across fork and exec.
+    own_peak = ("import re, runpy, sys\n"
                 "try:\n    runpy.run_module('experiments.run', run_name='__main__')\n"
-                "finally:\n    print('PEAK_KIB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,"
+                "finally:\n    status = open('/proc/self/status').read()\n"
+                "    print('PEAK_KIB', re.search(r'VmHWM:\\s*(\\d+) kB', status).group(1),"
                 " file=sys.stderr)\n")
     args = [*FLAGS, "--seeds", "8", "--num-envs", "16", "--steps", str(10**9),
             "--replay-size", str(10**9), "--out", str(tmp_path / "run")]
@@ -330,7 +336,7 @@ def test_a_run_that_cannot_fit_is_refused_by_the_cli_with_the_figure(tmp_path):
     assert re.search(r"this run needs \d+\.\d GiB .* but this machine has \d+\.\d GiB", proc.stderr)
     assert "Traceback" not in proc.stderr and not (tmp_path / "run").exists()
     peak_gib = int(re.search(r"PEAK_KIB (\d+)", proc.stderr).group(1)) / 2**20  # KiB -> GiB
-    assert peak_gib < 4
+    assert peak_gib < 1
 
 
 def test_out_that_is_a_file_or_too_long_is_refused(tmp_path, capsys):

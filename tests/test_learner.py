@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dadac_jax import delays
-from dadac_jax.learner import ALGOS, LearnerConfig, LearnerState, make_learner
-from dadac_jax.types import Batch
+from dadac_jax.core import delays
+from dadac_jax.agent.learner import ALGOS, LearnerConfig, LearnerState, make_learner
+from dadac_jax.core.types import Batch
 
 OBS, ACT, B = 5, 2, 16
 SMALL = dict(hidden_sizes=(32, 32), batch_size=B)

@@ -36,9 +36,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dadac_jax import delays
-from dadac_jax.learner import LearnerConfig, make_learner
-from dadac_jax.types import Batch
+from dadac_jax.core import delays
+from dadac_jax.agent.learner import LearnerConfig, make_learner
+from dadac_jax.core.types import Batch
 
 OBS, ACT, B = 3, 2, 8
 PMF = (0.0, 0.5, 0.3, 0.2)  # total delay 1..3: offsets k = 0..3, p_0 = 0

@@ -10,8 +10,8 @@ import numpy as np
 import optax
 import pytest
 
-from dadac_jax import algorithms, baselines, learner as L
-from dadac_jax.learner import LearnerConfig
+from dadac_jax.agent import algorithms, baselines, learner as L
+from dadac_jax.agent.learner import LearnerConfig
 from test_learner_by_hand import (ACT, B, CLIP_SCALE, DSAC_EPS, GAMMA, KEY, OBS, PMF, TAU_B,
                                   compiled, f64, initial_state, make_batch, ref_discounts,
                                   ref_dsac_t, ref_offset_weights, ref_tanh_gaussian, ref_twin_mse)

@@ -28,10 +28,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dadac_jax import delays
-from dadac_jax.learner import LearnerConfig, make_learner
-from dadac_jax.replay import make_replay
-from dadac_jax.types import Transition
+from dadac_jax.core import delays
+from dadac_jax.agent.learner import LearnerConfig, make_learner
+from dadac_jax.agent.replay import make_replay
+from dadac_jax.core.types import Transition
 
 HORIZON = 25
 N_ENVS = 16

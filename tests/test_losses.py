@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dadac_jax import losses
-from dadac_jax.networks import action_from_noise, sample_action
+from dadac_jax.agent import losses
+from dadac_jax.agent.networks import action_from_noise, sample_action
 
 
 def numpy_dsac_t_grads(mu, sigma, y, z, w, b, omega, eps):

@@ -1,6 +1,6 @@
 """The module map: imports that run one way, and a library that names no flag.
 
-* ``dadac_jax.delays``, ``dadac_jax.validation`` and ``dadac_jax.env_info``
+* ``dadac_jax.core.delays``, ``dadac_jax.core.validation`` and ``dadac_jax.core.env_info``
   are leaves: they import nothing of the project;
 * ``envs`` imports only those leaves of ``dadac_jax``;
 * in ``dadac_jax`` only the assembly modules (``config``, where an env is
@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from dadac_jax import errors
+from dadac_jax.core import errors
 
 ROOT = Path(__file__).resolve().parents[1]
-LEAVES = {"dadac_jax.delays", "dadac_jax.validation", "dadac_jax.env_info"}
+LEAVES = {"dadac_jax.core.delays", "dadac_jax.core.validation", "dadac_jax.core.env_info"}
 ASSEMBLY = {"dadac_jax.config", "dadac_jax.policy"}
 
 
@@ -124,8 +124,8 @@ def test_options_render_as_fields_in_the_library_and_as_flags_on_the_command_lin
 def test_the_env_writes_exactly_the_info_fields_of_the_contract():
     import jax
 
-    import envs
-    from dadac_jax import env_info
+    import dadac_envs as envs
+    from dadac_jax.core import env_info
 
     required = {f.name for f in env_info.FIELDS if not f.optional}
     for kwargs, extra in (({}, set()),

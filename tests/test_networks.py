@@ -6,7 +6,7 @@ import ml_dtypes
 import numpy as np
 import pytest
 
-from dadac_jax.networks import MLP, TwinCritic, dense_dot_general
+from dadac_jax.agent.networks import MLP, TwinCritic, dense_dot_general
 
 
 def _round_bf16(x):

@@ -84,7 +84,7 @@ def test_as_pmf_rejects(bad, needle):
 
 
 def test_matches_dadac_delays_pmfs():
-    delays = pytest.importorskip("dadac_jax.delays")
+    delays = pytest.importorskip("dadac_jax.core.delays")
     for name in ("gamma", "double_gaussian", "uniform"):
         d = delays.get(name)
         env = DelayedEnv(CounterEnv(), obs_delay=d, action_delay=d.pmf)
@@ -255,8 +255,8 @@ def test_agrees_with_the_jax_transform_step_by_step():
     from brax.envs.base import Env, State
     from brax.envs.wrappers.training import EpisodeWrapper
 
-    from dadac_jax import delays
-    from envs.delay import DelayWrapper
+    from dadac_jax.core import delays
+    from dadac_envs.delay import DelayWrapper
 
     class CounterBrax(Env):
         def reset(self, rng):

@@ -15,8 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dadac_jax import compile_cache, program_cache, train
-from dadac_jax.learner import LearnerConfig
+from dadac_jax.training import compile_cache, program_cache, trainer as train
+from dadac_jax.agent.learner import LearnerConfig
 
 
 def tiny(**changes):
@@ -94,7 +94,7 @@ def test_damaged_entry_is_rebuilt_with_a_warning(tmp_path):
 
 
 def test_store_not_used_for_an_env_object_or_without_a_directory(tmp_path):
-    from envs import make
+    from dadac_envs import make
     config = tiny()
     progs = train.compile_programs(config, env=make("point", obs_delay="uniform:0:2"),
                                    store_dir=tmp_path)

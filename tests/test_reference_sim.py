@@ -22,8 +22,8 @@ import pytest
 from brax.envs.base import Env, State
 from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper
 
-from dadac_jax import delays
-from envs.delay import DelayWrapper
+from dadac_jax.core import delays
+from dadac_envs.delay import DelayWrapper
 
 TERM_ACTION = 7.0
 

@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dadac_jax import targets
-from dadac_jax.replay import bytes_per_transition, make_replay, replay_bytes
-from dadac_jax.types import Batch, Transition
+from dadac_jax.agent import targets
+from dadac_jax.agent.replay import bytes_per_transition, make_replay, replay_bytes
+from dadac_jax.core.types import Batch, Transition
 
 
 def example(obs=2, act=1, extras=None):

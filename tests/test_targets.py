@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dadac_jax import targets
+from dadac_jax.agent import targets
 
 MODES = ("offset", "one")
 

@@ -11,8 +11,11 @@ import jax
 import numpy as np
 import pytest
 
-from dadac_jax import checkpoint, presets, train
-from dadac_jax.learner import LearnerConfig
+from dadac_jax.runfiles import checkpoint
+from dadac_jax.config import presets
+from dadac_jax.config import serialization
+from dadac_jax.training import trainer as train
+from dadac_jax.agent.learner import LearnerConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,7 +97,7 @@ def test_resume_in_fresh_process_is_bitwise_equal(tmp_path):
     run_cli(*TINY_FLAGS, "--replay-size", "160", "--steps", "200", "--out", str(split))
     assert checkpoint.latest(split / "checkpoints") == 200
     run_cli("--resume", str(split), "--steps", "400", "--no-progress")
-    config = presets.config_from_dict(json.load(open(straight / "config.json")))
+    config = serialization.config_from_dict(json.load(open(straight / "config.json")))
     s1, a = load_state(straight, config)
     s2, b = load_state(split, config)
     assert s1 == s2 == 400

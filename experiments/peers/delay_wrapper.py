@@ -33,7 +33,7 @@ convention of Brax's ``EpisodeWrapper``).
 
 Delays: each stream's PMF (index = delay in agent steps) comes from ``None``
 (no delay), an int ``k`` (fixed delay), a probability vector, or any object
-with a ``.pmf`` attribute (e.g. a :class:`dadac_jax.delays.DelayDistribution`).
+with a ``.pmf`` attribute (e.g. a :class:`dadac_jax.core.delays.DelayDistribution`).
 Each step draws the action delay, then the observation delay, by inverse CDF
 from one ``Generator.random()`` each (no draw for a deterministic stream).
 ``delay_source`` replaces the draws with a callable returning
@@ -51,7 +51,7 @@ import numpy as np
 
 __all__ = ["DelayedEnv", "as_pmf", "SUM_TOLERANCE"]
 
-#: Tolerance on ``sum(pmf) == 1`` (the same as :mod:`dadac_jax.delays`).
+#: Tolerance on ``sum(pmf) == 1`` (the same as :mod:`dadac_jax.core.delays`).
 SUM_TOLERANCE = 1e-3
 
 
@@ -72,7 +72,7 @@ def as_pmf(delay: Any) -> np.ndarray:
         p[-1] = 1.0
         return p
     if isinstance(delay, str):
-        raise ValueError(f"delay names need dadac_jax.delays: pass delays.get({delay!r}).pmf")
+        raise ValueError(f"delay names need dadac_jax.core.delays: pass delays.get({delay!r}).pmf")
     probs = getattr(delay, "pmf", delay)
     try:
         p = np.asarray(probs, dtype=np.float64)

@@ -9,7 +9,7 @@ Layout of ``out/``::
   curve.png        eval return against env steps (step 0: the untrained policy),
                    a marker per evaluation, mean and band over seeds
   tb/              TensorBoard events
-  checkpoints/     see dadac_jax.checkpoint
+  checkpoints/     see dadac_jax.runfiles.checkpoint
   summary.md       the final summary table
 
 On resume, rows after the checkpoint's step are dropped (that stretch is

@@ -22,7 +22,7 @@ import os
 import shutil
 from pathlib import Path
 
-from dadac_jax.errors import RunDirectoryError, option
+from dadac_jax.core.errors import RunDirectoryError, option
 
 __all__ = ["RunDir", "open_run_dir", "RUN_FILES", "holds_run"]
 
@@ -97,7 +97,7 @@ def open_run_dir(path: str | os.PathLike, resume: bool = False,
     A fresh run (``resume=False``) into a directory that holds a run is
     refused, naming ``resume`` and ``overwrite``, unless ``overwrite``
     (the old run's files are removed once the lock is held). Raises
-    :class:`~dadac_jax.errors.RunDirectoryError`.
+    :class:`~dadac_jax.core.errors.RunDirectoryError`.
     """
     if resume and overwrite:
         raise RunDirectoryError(f"{option('resume')} continues the run in the directory and "

@@ -1,6 +1,6 @@
 """Traced programs kept on disk (``jax.export``), so a warm start does not trace.
 
-JAX's persistent compilation cache (:mod:`dadac_jax.compile_cache`) lets a
+JAX's persistent compilation cache (:mod:`dadac_jax.training.compile_cache`) lets a
 second start skip XLA compilation, but its key is the lowered program, so
 every start still traces and lowers the program first. For the MJX humanoid
 train step that is most of a warm start (about 15 s of Python: MJX's jaxprs
@@ -49,7 +49,7 @@ import numpy as np
 from jax import export
 from jax._src import tree_util as _tree_util
 
-from dadac_jax.compile_cache import private_dir
+from dadac_jax.training.compile_cache import private_dir
 
 __all__ = ["ProgramStore", "StoredFunction", "program_key", "source_digest", "same_shapes",
            "encode_tree", "decode_tree"]
@@ -61,7 +61,7 @@ LIBRARIES = ("jax", "jaxlib", "flax", "optax", "distrax", "chex", "brax", "mujoc
 JAX_FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_rank_promotion",
              "jax_default_prng_impl", "jax_threefry_partitionable", "jax_use_shardy_partitioner")
 #: Packages whose classes may be named as pytree node types in a stored structure.
-TRUSTED_MODULES = ("dadac_jax", "envs", "brax", "mujoco", "flax", "optax", "jax", "jaxlib",
+TRUSTED_MODULES = ("dadac_jax", "dadac_envs", "brax", "mujoco", "flax", "optax", "jax", "jaxlib",
                    "distrax", "chex", "collections", "builtins")
 #: Classes that node data may hold, built from one numpy array (kept as ``.array``):
 #: MJX keeps its models' static arrays so.
@@ -75,7 +75,7 @@ _FORMAT = 2  # bump when the stored layout changes
 @functools.lru_cache(maxsize=None)
 def source_digest() -> str:
     """sha256 over the ``.py`` files of ``dadac_jax`` and ``envs`` (paths and bytes)."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     h = hashlib.sha256()
     for pkg in _PACKAGES:
         for path in sorted((root / pkg).rglob("*.py")):

@@ -50,7 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dadac_jax.validation import check_int, check_number
+from dadac_jax.core.validation import check_int, check_number
 
 __all__ = ["EstimatorState", "ChannelEstimates", "init", "update", "pmf", "fold", "total_pmf",
            "init_channels", "update_channels", "mean_delay", "total_variation", "check_forgetting",

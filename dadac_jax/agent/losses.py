@@ -36,7 +36,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dadac_jax.targets import clip_to_bound
+from dadac_jax.agent.targets import clip_to_bound
 
 __all__ = [
     "dsac_t_loss",

@@ -13,8 +13,8 @@ import jax
 import numpy as np
 
 from dadac_jax.config import TrainConfig
-from dadac_jax.errors import MemoryLimitError, option
-from dadac_jax.programs import Components, TrainState
+from dadac_jax.core.errors import MemoryLimitError, option
+from dadac_jax.training.programs import Components, TrainState
 
 __all__ = ["memory_estimate", "total_memory_bytes", "check_memory"]
 
@@ -64,7 +64,7 @@ def total_memory_bytes() -> int:
 def _process_share(state_shape: TrainState, mesh) -> float:
     """The fraction of the training state's bytes that this process holds on
     ``mesh`` (its devices' shards, a replicated leaf once per device)."""
-    from dadac_jax.layout import shardings
+    from dadac_jax.training.layout import shardings
 
     mine = [d for d in mesh.devices.flat if d.process_index == jax.process_index()]
     held = sum(math.prod(sh.shard_shape(x.shape)) * np.dtype(x.dtype).itemsize * len(mine)
@@ -80,12 +80,12 @@ def check_memory(c: Components, state_shape: TrainState, fraction: float = 0.7, 
     temporaries, the program and a checkpoint's host copy). Under
     ``jax.distributed`` (a ``mesh`` over several processes) each process
     needs its share of the state, and the processes on one machine share its
-    memory. Raises :class:`~dadac_jax.errors.MemoryLimitError`.
+    memory. Raises :class:`~dadac_jax.core.errors.MemoryLimitError`.
     """
     parts = memory_estimate(c, state_shape)
     where = ""
     if mesh is not None and len({d.process_index for d in mesh.devices.flat}) > 1:
-        from dadac_jax import distributed
+        from dadac_jax.training import distributed
 
         here = distributed.processes_on_this_host()
         share = _process_share(state_shape, mesh) * here

@@ -1,6 +1,6 @@
 """The algorithm table: one row per ``LearnerConfig.algo``.
 
-Every algorithm is the same learner (:mod:`dadac_jax.learner`) with the
+Every algorithm is the same learner (:mod:`dadac_jax.agent.learner`) with the
 switches of its row:
 
 | algo            | critic        | value correction | actor input             | critic view                 | replay window |
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple, Optional
 
-from dadac_jax import baselines
+from dadac_jax.agent import baselines
 
 __all__ = ["Algorithm", "ALGORITHMS", "ALGOS", "get"]
 

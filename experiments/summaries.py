@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dadac_jax.progress import phase
+from dadac_jax.runfiles.progress import phase
 
 __all__ = ["curve", "summarize", "phase_rates", "format_mean_std"]
 

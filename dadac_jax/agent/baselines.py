@@ -48,7 +48,7 @@ from typing import Mapping, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dadac_jax.types import Batch
+from dadac_jax.core.types import Batch
 
 __all__ = [
     "CriticView",

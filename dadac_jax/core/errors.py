@@ -20,6 +20,7 @@ __all__ = [
     "MemoryLimitError",
     "RunDirectoryError",
     "CheckpointError",
+    "IncompatibleCheckpoint",
     "TrainingInterrupted",
     "NonFiniteError",
 ]
@@ -30,7 +31,7 @@ _OPTION = re.compile(r"<<([A-Za-z_.]+)\|([^|>]*)\|([^|>]*)>>")
 
 def option(name: str, api_value: str = "", cli_value: str = "") -> str:
     """A placeholder, in an error message, for the option that fixes it:
-    ``name`` is a config field or a :func:`~dadac_jax.train.train` argument
+    ``name`` is a config field or a :func:`~dadac_jax.training.trainer.train` argument
     (``total_steps``, ``resume``). The library renders it as ``name`` or
     ``name=api_value`` (:func:`api_name`); a command line renders it as its
     own flag, followed by ``cli_value`` (``--resume DIR``). So the library's
@@ -71,6 +72,10 @@ class RunDirectoryError(ConfigError):
 
 class CheckpointError(ConfigError):
     """No intact checkpoint to resume from (the message lists what is wrong with each)."""
+
+
+class IncompatibleCheckpoint(ConfigError):
+    """The checkpoint was written by a config, or a process count, this run cannot continue."""
 
 
 class TrainingInterrupted(_Rendered, KeyboardInterrupt):

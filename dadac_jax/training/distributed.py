@@ -35,7 +35,9 @@ from typing import Any, Callable, Optional
 import jax
 import numpy as np
 
-from dadac_jax.errors import ConfigError
+from dadac_jax.core import errors
+from dadac_jax.core.errors import ConfigError
+from dadac_jax.core.processes import barrier, is_primary, process_count, process_index
 
 __all__ = ["initialize", "shutdown", "PrimaryError", "process_count", "process_index",
            "is_primary", "from_primary", "first_signal", "barrier", "fetch",
@@ -107,24 +109,8 @@ def shutdown() -> None:
         jax.distributed.shutdown()
 
 
-def process_count() -> int:
-    return jax.process_count()
-
-
-def process_index() -> int:
-    return jax.process_index()
-
-
-def is_primary() -> bool:
-    """Whether this is process 0, the one that writes a run's files."""
-    return jax.process_index() == 0
-
-
 def _error_classes() -> dict:
-    from dadac_jax import checkpoint, errors
-
     classes = [getattr(errors, n) for n in dir(errors)]
-    classes += [checkpoint.IncompatibleCheckpoint]
     return {c.__name__: c for c in classes if isinstance(c, type) and issubclass(c, ConfigError)}
 
 
@@ -214,11 +200,3 @@ def processes_on_this_host() -> int:
     mine = np.uint32(zlib.crc32(socket.gethostname().encode()))
     hosts = np.asarray(multihost_utils.process_allgather(mine)).reshape(-1)
     return int(np.sum(hosts == mine))
-
-
-def barrier(name: str) -> None:
-    """Waits until every process has reached ``barrier(name)`` (no-op in one process)."""
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(name)

@@ -24,7 +24,7 @@ of the module's named pure functions (``make_learner`` only assembles them,
 with the static :class:`TargetSpec` of its targets):
 
 1. :func:`prepare_batch`: offset weights ``w [B, W]`` and a per-sample
-   ``valid`` flag (:func:`dadac_jax.targets.offset_weights`, episode ends
+   ``valid`` flag (:func:`dadac_jax.agent.targets.offset_weights`, episode ends
    and buffer mask), the target networks' inputs on the PMF's support
    (a :class:`PreparedBatch`);
 2. :func:`target_values`: ``a'_k ~ pi(.|next_obs_{t+k})`` and the target twin
@@ -43,7 +43,7 @@ with the static :class:`TargetSpec` of its targets):
    the actor's loss :func:`policy_loss`.
 
 Which critic, target and inputs an ``algo`` uses is its row of the
-algorithm table, :mod:`dadac_jax.algorithms`.
+algorithm table, :mod:`dadac_jax.agent.algorithms`.
 
 Two cheaper estimators of the value-corrected target (dadac, sac_vc), static
 switches of :class:`LearnerConfig` (docs/design.md section 4.8):
@@ -56,7 +56,7 @@ switches of :class:`LearnerConfig` (docs/design.md section 4.8):
   consecutive transitions (``Replay.sample_segments``); step 2 runs once per
   position and window ``i`` of a segment reads positions ``i .. i + W - 1``
   (:func:`entry_values`); steps 3-5 see the ``B`` windows
-  (:func:`dadac_jax.replay.segment_windows`).
+  (:func:`dadac_jax.agent.replay.segment_windows`).
 
 None and 1 are the exact correction, the same program as before they existed.
 
@@ -64,7 +64,7 @@ The PMF itself is a constant of the program (``delay_model="known"``) or
 traced data (``delay_model="estimated"``): ``LearnerState.pmf [K + 1]``
 with ``K = config.max_delay``, which the caller replaces between updates
 (the trainer does, from the delays it measures,
-:mod:`dadac_jax.delay_estimation`); the window and the support are then
+:mod:`dadac_jax.agent.delay_estimation`); the window and the support are then
 every offset ``0..K``, and offsets of weight 0 cost what the others do.
 
 Hyperparameters that may change without recompiling (learning rates,
@@ -73,7 +73,7 @@ float32 scalars: replace them for a sweep, or ``vmap`` ``init`` over
 different :class:`Hyperparams`. Shapes (network sizes, window) and modes are
 static fields of :class:`LearnerConfig`.
 
-The baselines (docs/design.md section 5, :mod:`dadac_jax.baselines`) run the same
+The baselines (docs/design.md section 5, :mod:`dadac_jax.agent.baselines`) run the same
 code with expected-value critics and a one-step target, on the *critic view*
 of the batch their module defines:
 
@@ -101,16 +101,16 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dadac_jax import algorithms, baselines, env_info
-from dadac_jax import delays as delays_lib
-from dadac_jax import losses
-from dadac_jax import replay as replay_lib
-from dadac_jax import targets
-from dadac_jax.config import Hyperparams, LearnerConfig  # defined with the other configs
-from dadac_jax.networks import (CriticOutput, TanhGaussianActor, TwinCritic, action_from_noise,
-                                deterministic_action)
-from dadac_jax.types import Batch
-from dadac_jax.validation import check_int
+from dadac_jax.agent import algorithms, baselines
+from dadac_jax.core import env_info
+from dadac_jax.core import delays as delays_lib
+from dadac_jax.agent import losses
+from dadac_jax.agent import replay as replay_lib
+from dadac_jax.agent import targets
+from dadac_jax.agent.learner_config import Hyperparams, LearnerConfig
+from dadac_jax.agent.networks import CriticOutput, TanhGaussianActor, TwinCritic, action_from_noise, deterministic_action
+from dadac_jax.core.types import Batch
+from dadac_jax.core.validation import check_int
 
 __all__ = [
     "ALGOS",
@@ -144,7 +144,7 @@ __all__ = [
     "adam_step",
 ]
 
-#: Valid ``LearnerConfig.algo`` values: the rows of :mod:`dadac_jax.algorithms`.
+#: Valid ``LearnerConfig.algo`` values: the rows of :mod:`dadac_jax.agent.algorithms`.
 ALGOS = algorithms.ALGOS
 #: One line per algorithm, for ``--list`` and help texts.
 ALGO_DESCRIPTIONS = {a.name: a.description for a in algorithms.ALGORITHMS.values()}
@@ -218,7 +218,7 @@ class Learner(NamedTuple):
         metrics)``; one critic update (and every ``policy_delay``-th call,
         ``state.step % policy_delay == policy_delay - 1``, an actor,
         temperature and target update, after the critic step). ``batch`` is
-        a :class:`~dadac_jax.types.Batch` with window >= ``window`` (extra
+        a :class:`~dadac_jax.core.types.Batch` with window >= ``window`` (extra
         positions are ignored); with ``segment_length = L > 1``, ``B / L``
         segments of at least ``L + window - 1`` positions. ``do_policy`` overrides
         the schedule with a bool; pass an *unbatched* one when vmapping over
@@ -303,7 +303,7 @@ def _extras_at(extras: Mapping[str, jax.Array], position, nxt: bool) -> dict:
     """Extras of one window position (every position when None), as the
     actor's input reads them at the state (``nxt=False``) or at the next
     observation (each field replaced by its next value,
-    :func:`dadac_jax.env_info.at_next`)."""
+    :func:`dadac_jax.core.env_info.at_next`)."""
     take = (lambda v: v) if position is None else (lambda v: v[:, position])
     chosen = env_info.at_next(extras) if nxt else env_info.at_state(extras)
     return {k: take(v) for k, v in chosen.items()}
@@ -326,11 +326,11 @@ class TargetSpec(NamedTuple):
       support: the offsets with ``p_k > 0``: a slice when contiguous, else
         an int array (the target networks run on these only).
       full_support: every offset has ``p_k > 0``.
-      discount_mode: ``"one"`` or ``"offset"`` (:mod:`dadac_jax.targets`).
+      discount_mode: ``"one"`` or ``"offset"`` (:mod:`dadac_jax.agent.targets`).
       offset_samples: ``M`` offsets drawn per window (:func:`draw_offsets`),
         or None: every offset on the support (the exact correction).
       segment_length: ``L`` windows per segment of consecutive transitions
-        (:func:`dadac_jax.replay.segment_windows`); 1: one window per sample.
+        (:func:`dadac_jax.agent.replay.segment_windows`); 1: one window per sample.
     """
 
     pmf: np.ndarray
@@ -372,7 +372,7 @@ class PreparedBatch(NamedTuple):
     segments), or its ``M`` drawn offsets (``offset_samples``).
 
     ``weights [B, E]`` (the loss's weight of each entry: the offset weights
-    of :func:`dadac_jax.targets.offset_weights`, or :func:`draw_offsets`'s)
+    of :func:`dadac_jax.agent.targets.offset_weights`, or :func:`draw_offsets`'s)
     and ``valid [B]``, ``reward [B, E]``, and the target networks' inputs
     ``next_obs [.., O]``, ``next_input [.., P]`` (the actor's input at each
     next observation) and ``noise [.., A]`` (standard normal, for ``a'``):
@@ -407,7 +407,7 @@ def draw_offsets(key: jax.Array, weights: jax.Array,
     so a loss that is linear in the offset weights gets an unbiased
     estimate of its exact value and gradient. Both critic losses are (given
     the targets, which carry no gradient): the DSAC-T surrogate is
-    ``sum_k w_k l_k(theta)`` (:func:`dadac_jax.losses.dsac_t_loss`), and the
+    ``sum_k w_k l_k(theta)`` (:func:`dadac_jax.agent.losses.dsac_t_loss`), and the
     expected-value loss ``1/2 (Q - sum_k w_k y_k)^2`` has the gradient
     ``(Q - sum_k w_k y_k) dQ/dtheta``, linear in ``w`` (its value, not its
     gradient, is biased by the draws' variance). The target networks' own
@@ -446,7 +446,7 @@ def prepare_batch(spec: TargetSpec, view: baselines.CriticView, key: jax.Array,
 
     With ``spec.offset_samples`` the entries are :func:`draw_offsets`'s
     draws (keys split from ``key``); with ``spec.segment_length > 1``
-    ``view.critic`` holds segments (:func:`dadac_jax.replay.segment_windows`
+    ``view.critic`` holds segments (:func:`dadac_jax.agent.replay.segment_windows`
     gives their windows) and the networks' inputs are the segments'
     positions.
 
@@ -569,7 +569,7 @@ def critic_targets(spec: TargetSpec, prep: PreparedBatch, terminated: jax.Array,
     ``z_k = r_{t+k} + g_k (1 - term_{t+k}) (mu'_* + sigma'_* clip(eps, -3, 3)
     - alpha log pi)`` from the head ``*`` with the smaller mean, ``eps ~ N(0, 1)``
     drawn from ``key`` (``g_k`` by ``spec.discount_mode``,
-    :func:`dadac_jax.targets.offset_targets`).
+    :func:`dadac_jax.agent.targets.offset_targets`).
     """
     t_mean, ent = entry_values(spec, values.mean), entry_values(spec, values.entropy_term)
     t_std = None if values.std is None else entry_values(spec, values.std)
@@ -611,7 +611,7 @@ def critic_loss(critic, critic_params, obs: jax.Array, action: jax.Array, tgt: C
                 clip_scale: float) -> tuple[jax.Array, CriticStats]:
     """Step 4: the critic loss on ``Q(obs [B, O], action [B, A])``.
 
-    Distributional (:func:`dadac_jax.losses.dsac_t_loss`, per head and
+    Distributional (:func:`dadac_jax.agent.losses.dsac_t_loss`, per head and
     sample): ``b <- running mean of the batch-mean sigma``, ``omega <-
     running mean of the batch-mean sigma^2`` (rate ``tau_b``; set to the
     batch value when ``first``), then the DSAC-T surrogate over the offsets
@@ -759,7 +759,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
       obs_size: observation size ``O`` (the critic's state input).
       action_size: action size ``A``; actions are in ``[-1, 1]``.
       delay: the TOTAL delay distribution (observation delay convolved with
-        action delay), anything :func:`dadac_jax.delays.resolve` accepts.
+        action delay), anything :func:`dadac_jax.core.delays.resolve` accepts.
         Ignored (one-hot at 0) for sac and dsac, which still record it.
         With ``config.delay_model == "estimated"`` it is not used by the
         target: the window is ``config.max_delay + 1`` and the PMF is

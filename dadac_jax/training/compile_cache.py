@@ -4,7 +4,7 @@ MJX environments take 10-15 s to compile one humanoid step on CPU; the cache
 makes a second start (a resumed run, a rerun of the tests) skip that.
 Set ``DADAC_JAX_CACHE_DIR`` to move it, or ``DADAC_JAX_CACHE_DIR=off`` to
 disable it. Beside it, :func:`program_dir` holds the traced programs of
-:mod:`dadac_jax.program_cache` (so a warm start does not trace either); it
+:mod:`dadac_jax.training.program_cache` (so a warm start does not trace either); it
 follows the compile cache: moved and disabled with it.
 
 Both live in directories private to the user (mode 0700, made so by

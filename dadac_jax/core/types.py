@@ -52,7 +52,7 @@ class Batch(NamedTuple):
     the written data or across the ring's overwrite point; the data there is
     arbitrary and must not be used (the learner's offset weights zero it).
     Episode boundaries are *not* masked here: they are in ``terminated`` /
-    ``truncated``, and :func:`dadac_jax.targets.offset_weights` cuts the
+    ``truncated``, and :func:`dadac_jax.agent.targets.offset_weights` cuts the
     window after the first one.
 
     Attributes:

@@ -19,11 +19,11 @@ branch, not a select.
 leaf carries a leading axis of size S and the whole step is ``vmap``-ed over
 it (seed ``s`` uses ``PRNGKey(seed + s)``, so ``seeds=2`` equals two
 single-seed runs). Replay sampling is stratified over env rows and vmapped
-over them, so with the rows split over devices (:mod:`dadac_jax.layout`)
+over them, so with the rows split over devices (:mod:`dadac_jax.training.layout`)
 each device gathers from its own rows.
 
 Nothing here is jitted, sharded or run: the caller decides
-(:mod:`dadac_jax.compiling` compiles them, :mod:`dadac_jax.train` runs them).
+(:mod:`dadac_jax.training.compiling` compiles them, :mod:`dadac_jax.training.trainer` runs them).
 """
 
 from __future__ import annotations
@@ -35,12 +35,14 @@ from typing import Any, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from dadac_jax import delay_estimation, env_info, evaluation
-from dadac_jax import learner as learner_lib
-from dadac_jax import replay as replay_lib
+from dadac_jax.agent import delay_estimation
+from dadac_jax.core import env_info
+from dadac_jax.training import evaluation
+from dadac_jax.agent import learner as learner_lib
+from dadac_jax.agent import replay as replay_lib
 from dadac_jax.config import TrainConfig
-from dadac_jax.errors import ConfigError, option
-from dadac_jax.types import Transition
+from dadac_jax.core.errors import ConfigError, option
+from dadac_jax.core.types import Transition
 
 __all__ = ["TrainState", "SeedState", "ChunkMetrics", "Components", "build", "make_train",
            "make_evaluate", "transition_from_step", "example_transition"]
@@ -143,7 +145,7 @@ def transition_from_step(learner, state, action, next_state) -> Transition:
     delivered after the step *before* any auto-reset. A learner's extra
     field is read from ``state.info`` (its value when acting) when it
     describes the state, from ``next_state.info`` (pre-reset) when it
-    describes the step (:mod:`dadac_jax.env_info`: ``env_reward``,
+    describes the step (:mod:`dadac_jax.core.env_info`: ``env_reward``,
     ``next_true_obs``, ...).
     """
     extras = {}
@@ -344,7 +346,7 @@ def make_evaluate(config: TrainConfig, env=None, learner=None):
     eval_episodes]``.
 
     Deterministic policy, ``eval_episodes`` delayed envs per seed, each run
-    to its agent-side episode end (:func:`dadac_jax.evaluation.run_episodes`;
+    to its agent-side episode end (:func:`dadac_jax.training.evaluation.run_episodes`;
     seed ``i`` uses ``split(key, seeds)[i]``). Pure; the caller jits it.
     ``env_step`` (env steps per seed, may be traced): with an observation-delay
     switch, evaluate under the delay in force at that step of training

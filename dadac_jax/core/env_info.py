@@ -17,8 +17,8 @@ observation (:func:`at_next`).
 
 This module imports nothing of the project: the env package and the learner
 both read it (imports run one way: ``dadac_jax``'s assembly modules import
-``envs``, which imports only this module, :mod:`dadac_jax.delays` and
-:mod:`dadac_jax.validation`).
+``envs``, which imports only this module, :mod:`dadac_jax.core.delays` and
+:mod:`dadac_jax.core.validation`).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Compiling a config's programs, as fast as a start can.
 
 Traced programs are read back from the program store
-(:mod:`dadac_jax.program_cache`) when a previous start left them, and the
+(:mod:`dadac_jax.training.program_cache`) when a previous start left them, and the
 init, chunk and evaluation programs compile concurrently, with the XLA
 options of :func:`compiler_options`.
 """
@@ -16,9 +16,9 @@ import jax
 import jax.numpy as jnp
 
 from dadac_jax.config import TrainConfig
-from dadac_jax.layout import make_mesh, shardings
-from dadac_jax.memory import check_memory
-from dadac_jax.programs import Components, TrainState, _make_train, build, make_evaluate
+from dadac_jax.training.layout import make_mesh, shardings
+from dadac_jax.training.memory import check_memory
+from dadac_jax.training.programs import Components, TrainState, _make_train, build, make_evaluate
 
 __all__ = ["Programs", "compile_programs", "compiler_options", "NO_YNN"]
 
@@ -78,8 +78,8 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
     first update, as fast as a start can.
 
     * On one device, and unless ``env`` is an object (not described by the
-      config), the traced programs live in a :class:`~dadac_jax.program_cache.ProgramStore`
-      (``store_dir``; ``"default"``: :func:`dadac_jax.compile_cache.program_dir`,
+      config), the traced programs live in a :class:`~dadac_jax.training.program_cache.ProgramStore`
+      (``store_dir``; ``"default"``: :func:`dadac_jax.training.compile_cache.program_dir`,
       None while the compilation cache is off): a warm start reads them back
       instead of tracing (with the env's observation size recorded beside
       them), and their compiles are compilation-cache hits. What is read back
@@ -98,7 +98,7 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
     """
     import warnings
 
-    from dadac_jax import compile_cache, program_cache
+    from dadac_jax.training import compile_cache, program_cache
 
     mesh = make_mesh(config, devices)
     if store_dir == "default":

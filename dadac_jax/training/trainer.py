@@ -5,12 +5,12 @@ and progress.
 The trainer's parts, one concept a module:
 
 * :mod:`dadac_jax.config`: what to train (``TrainConfig``, presets);
-* :mod:`dadac_jax.programs`: the pure programs (``make_train`` gives ``init``
+* :mod:`dadac_jax.training.programs`: the pure programs (``make_train`` gives ``init``
   and ``run_chunk``; ``make_evaluate``; the env-to-replay adapter);
-* :mod:`dadac_jax.layout`: the data-parallel mesh and shardings;
-* :mod:`dadac_jax.memory`: the memory estimate and the refusal of a run that
+* :mod:`dadac_jax.training.layout`: the data-parallel mesh and shardings;
+* :mod:`dadac_jax.training.memory`: the memory estimate and the refusal of a run that
   cannot fit;
-* :mod:`dadac_jax.compiling`: ``compile_programs``, with the program store;
+* :mod:`dadac_jax.training.compiling`: ``compile_programs``, with the program store;
 * this module: the host loop (chunks, evaluations, checkpoints, the
   NaN stop, interrupts). Its names above are re-exported here.
 """
@@ -27,16 +27,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dadac_jax import distributed, evaluation
-from dadac_jax.compiling import Programs, compile_programs
+from dadac_jax.training import distributed, evaluation
+from dadac_jax.training.compiling import Programs, compile_programs
 from dadac_jax.config import INT32_MAX, WARMUP_ACTIONS, TrainConfig
-from dadac_jax.errors import (CheckpointError, ConfigError, NonFiniteError, TrainingInterrupted,
-                              option)
-from dadac_jax.layout import make_mesh, shardings
-from dadac_jax.memory import check_memory, memory_estimate, total_memory_bytes
-from dadac_jax.programs import (ChunkMetrics, Components, TrainState, build, example_transition,
-                                make_evaluate, make_train, transition_from_step)
-from dadac_jax.stop_signals import StopSignals
+from dadac_jax.core.errors import CheckpointError, ConfigError, NonFiniteError, TrainingInterrupted, option
+from dadac_jax.training.layout import make_mesh, shardings
+from dadac_jax.training.memory import check_memory, memory_estimate, total_memory_bytes
+from dadac_jax.training.programs import ChunkMetrics, Components, TrainState, build, example_transition, make_evaluate, make_train, transition_from_step
+from dadac_jax.runfiles.stop_signals import StopSignals
 
 #: What this module's users import from it (the trainer's parts live in
 #: programs, layout, memory and compiling; they are re-exported here).
@@ -59,16 +57,16 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
       config: a :class:`TrainConfig` (defaults: the paper's).
       out: run directory for config, metrics, curve and checkpoints; None
         keeps everything in memory (no checkpoints). One run per directory:
-        it is locked while training (:mod:`dadac_jax.run_dir`), and a fresh
+        it is locked while training (:mod:`dadac_jax.runfiles.run_dir`), and a fresh
         run into a directory that holds a run is refused unless ``overwrite``.
       resume: continue from the newest intact checkpoint in ``out``.
       overwrite: delete the run in ``out`` first and start again.
       progress: show a progress bar (env steps, steps/s, last eval, ETA).
       devices: devices to shard envs and replay over (default: all of them;
-        under ``jax.distributed`` every process's, see :mod:`dadac_jax.distributed`).
+        under ``jax.distributed`` every process's, see :mod:`dadac_jax.training.distributed`).
       handle_signals: SIGINT and SIGTERM stop the run after saving the last
         completed chunk (from the main thread only; see
-        :mod:`dadac_jax.stop_signals`).
+        :mod:`dadac_jax.runfiles.stop_signals`).
 
     Under ``jax.distributed`` every process calls ``train`` with the same
     arguments: each steps its own envs and holds its own replay rows (or its
@@ -82,7 +80,7 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
     (the chunk program does not donate its input, so two states are alive).
 
     Raises:
-      ConfigError (and its kinds, from :mod:`dadac_jax.errors`): before
+      ConfigError (and its kinds, from :mod:`dadac_jax.core.errors`): before
         anything is compiled: a bad config, a run directory in use or holding
         another run, no intact checkpoint, a checkpoint of another config, a
         run that cannot fit in memory.
@@ -99,7 +97,7 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
       params: the acting (actor) params of every seed, leading axis = seed.
       metrics: the list of logged rows (train and eval).
     """
-    from dadac_jax import run_dir as run_dir_lib
+    from dadac_jax.runfiles import run_dir as run_dir_lib
 
     config = config or TrainConfig()
     env_obj = None
@@ -177,9 +175,9 @@ def _wait_ready(tree, stop: Optional[StopSignals]) -> bool:
 def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, log_fn,
                 handle_signals):
     """The host side of :func:`train` once its run directory is held."""
-    from dadac_jax import checkpoint as ckpt_lib
-    from dadac_jax import run_log
-    from dadac_jax.progress import Progress, Throughput
+    from dadac_jax.runfiles import checkpoint as ckpt_lib
+    from dadac_jax.runfiles import run_log
+    from dadac_jax.runfiles.progress import Progress, Throughput
 
     config_dict = config.to_dict()
     ckpt_dir = os.path.join(out, "checkpoints") if out else None
@@ -347,7 +345,7 @@ def _delay_truth(env, config: TrainConfig):
     totals in the last offset) at env step ``step``, for the logs of an
     estimated delay; None without an estimate or for an env that does not
     say its delays."""
-    from dadac_jax import delay_estimation
+    from dadac_jax.agent import delay_estimation
 
     if not config.learner.estimated_delay or not hasattr(env, "total_delay"):
         return None
@@ -363,7 +361,7 @@ def _delay_row(estimates: np.ndarray, truth, step: int) -> dict:
     """What a train row logs of the estimated total delay ``[S, K + 1]``: its
     mean (over delays, then seeds) and, when the truth is known, the total
     variation to it (``delay_tv``, mean over seeds) and the true mean."""
-    from dadac_jax import delay_estimation
+    from dadac_jax.agent import delay_estimation
 
     row = {"delay_mean": float(np.mean(delay_estimation.mean_delay(estimates)))}
     if truth is not None:

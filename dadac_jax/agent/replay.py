@@ -17,7 +17,7 @@ is equally likely to be offset 0; positions at logical time ``>= n`` (past
 the newest transition, which in the ring is where the oldest data is about to
 be overwritten) are masked out: ``mask`` is False there and that data must
 not be used. Episode boundaries are not masked here; the flags are in the
-window and :func:`dadac_jax.targets.offset_weights` cuts at them.
+window and :func:`dadac_jax.agent.targets.offset_weights` cuts at them.
 
 Stored dtypes: floating leaves as float32, bools as bool, integers as int32.
 Only the fields of the example transition are stored (extras only when a
@@ -32,8 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dadac_jax.types import Batch, Transition
-from dadac_jax.validation import check_int
+from dadac_jax.core.types import Batch, Transition
+from dadac_jax.core.validation import check_int
 
 __all__ = [
     "ReplayState",
@@ -51,7 +51,7 @@ class ReplayState(NamedTuple):
     """Ring buffers of all env rows.
 
     Attributes:
-      data: a :class:`~dadac_jax.types.Transition` whose leaves are
+      data: a :class:`~dadac_jax.core.types.Transition` whose leaves are
         ``[N, C, ...]`` (row, slot).
       pos: int32 ``[N]``, the slot the next transition of each row goes to.
       count: int32 ``[N]``, transitions written to each row so far (not capped).
@@ -114,7 +114,7 @@ def stored_dtype(dtype) -> np.dtype:
 
 def _check_example(example) -> Transition:
     if not isinstance(example, Transition):
-        raise TypeError(f"the example must be a dadac_jax.types.Transition, "
+        raise TypeError(f"the example must be a dadac_jax.core.types.Transition, "
                         f"got {type(example).__name__}")
     return example
 
@@ -229,7 +229,7 @@ def windows_of_positions(x: jax.Array, length: int, window: int) -> jax.Array:
 
 def segment_windows(segments: Batch, window: int) -> Batch:
     """The windows of a batch of segments (``Replay.sample_segments``): a
-    :class:`~dadac_jax.types.Batch` of ``N * L`` windows of ``window``
+    :class:`~dadac_jax.core.types.Batch` of ``N * L`` windows of ``window``
     transitions, ``L = positions - window + 1`` (see :func:`windows_of_positions`)."""
     length = segments.reward.shape[1] - window + 1
     if length < 1:

@@ -11,8 +11,8 @@ import jax
 import numpy as np
 
 from dadac_jax.config import TrainConfig
-from dadac_jax.errors import ConfigError, option
-from dadac_jax.programs import TrainState
+from dadac_jax.core.errors import ConfigError, option
+from dadac_jax.training.programs import TrainState
 
 __all__ = ["make_mesh", "shardings"]
 

@@ -40,7 +40,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from dadac_jax.config import ADDED_FIELDS, RESUMABLE_FIELDS, config_differences
-from dadac_jax.errors import CheckpointError, ConfigError
+from dadac_jax.core import processes
+from dadac_jax.core.errors import CheckpointError, ConfigError, IncompatibleCheckpoint
 
 __all__ = [
     "save",
@@ -60,10 +61,6 @@ __all__ = [
 ]
 
 _STEP = re.compile(r"^step_(\d+)$")
-
-
-class IncompatibleCheckpoint(ConfigError):
-    """The checkpoint was written by a config this run cannot continue."""
 
 
 class DamagedCheckpoint(ValueError):
@@ -141,27 +138,26 @@ def save(directory: str | os.PathLike, step: int, state: Any, meta: dict, keep: 
     them into the record. So a checkpoint is complete only when every
     process's shards are, whichever process dies during the save.
     """
-    from dadac_jax import distributed
 
     d = Path(directory).absolute()
     step = int(step)
     target = d / f"step_{step}"
     record = d / f"step_{step}.json"
-    if distributed.is_primary():
+    if processes.is_primary():
         d.mkdir(parents=True, exist_ok=True)
         record.unlink(missing_ok=True)  # from here until the new record lands, step_N is incomplete
         if target.exists():
             shutil.rmtree(target)
-    distributed.barrier(f"checkpoint {step}: cleared")
+    processes.barrier(f"checkpoint {step}: cleared")
     checkpointer = ocp.StandardCheckpointer()
     checkpointer.save(target, _nonempty_leaves(state))
     checkpointer.wait_until_finished()
     checkpointer.close()
-    distributed.barrier(f"checkpoint {step}: every shard written")
-    if distributed.is_primary():
+    processes.barrier(f"checkpoint {step}: every shard written")
+    if processes.is_primary():
         _write_json_atomic(record, dict(meta, step=step, files=_files_record(target)))
         _prune(d, step, keep)
-    distributed.barrier(f"checkpoint {step}: recorded")
+    processes.barrier(f"checkpoint {step}: recorded")
     return target
 
 
@@ -229,7 +225,7 @@ def newest_intact(directory: str | os.PathLike) -> tuple[int, dict]:
     """``(step, record)`` of the newest checkpoint that :func:`verify` accepts.
 
     Each newer, damaged one is skipped with a warning naming it and the
-    fault. Raises :class:`~dadac_jax.errors.CheckpointError` when none is
+    fault. Raises :class:`~dadac_jax.core.errors.CheckpointError` when none is
     intact (listing each fault) or there is none at all.
     """
     steps = list_steps(directory)
