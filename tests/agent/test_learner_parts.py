@@ -12,7 +12,7 @@ import pytest
 
 from dadac_jax.agent import algorithms, baselines, learner as L
 from dadac_jax.agent.learner import LearnerConfig
-from test_learner_by_hand import (ACT, B, CLIP_SCALE, DSAC_EPS, GAMMA, KEY, OBS, PMF, TAU_B,
+from tests.agent.test_learner_by_hand import (ACT, B, CLIP_SCALE, DSAC_EPS, GAMMA, KEY, OBS, PMF, TAU_B,
                                   compiled, f64, initial_state, make_batch, ref_discounts,
                                   ref_dsac_t, ref_offset_weights, ref_tanh_gaussian, ref_twin_mse)
 
@@ -211,7 +211,7 @@ def _uspec(c):
 
 @pytest.mark.parametrize("algo", ["dadac", "sac"])
 def test_critic_update_against_the_by_hand_reference(algo):
-    from test_learner_by_hand import reference_update
+    from tests.agent.test_learner_by_hand import reference_update
 
     c = compiled(algo, "one")
     state = initial_state(c, "fresh")

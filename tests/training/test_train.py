@@ -17,7 +17,7 @@ from dadac_jax.config import serialization
 from dadac_jax.training import trainer as train
 from dadac_jax.agent.learner import LearnerConfig
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 TINY_FLAGS = ["--env", "pendulum", "--delay", "gamma", "--preset", "fast", "--hidden", "32,32",
               "--batch-size", "16", "--num-envs", "2", "--warmup", "100", "--chunk-steps", "50",
@@ -213,7 +213,7 @@ def test_two_seeds_equal_two_single_seed_runs():
 DEVICE_SCRIPT = """
 import sys, jax, numpy as np
 sys.path.insert(0, {root!r})
-from tests.test_train import device_run
+from tests.training.test_train import device_run
 n_devices, leaves = device_run()
 np.savez({out!r}, n_devices=n_devices, *leaves)
 """

@@ -18,8 +18,8 @@ from dadac_jax.training import trainer as train
 from dadac_jax.agent import learner as learner_lib
 from dadac_jax.config import LearnerConfig
 from dadac_jax.core.errors import ConfigError
-from tests.test_learner_by_hand import ACT, DELAY, OBS, PMF, make_batch
-from tests.test_train import (TINY_FLAGS, assert_trees_equal, cli_refusal, load_state, run_cli,
+from tests.agent.test_learner_by_hand import ACT, DELAY, OBS, PMF, make_batch
+from tests.training.test_train import (TINY_FLAGS, assert_trees_equal, cli_refusal, load_state, run_cli,
                               train_rows)
 
 N_ENVS = 8
@@ -301,7 +301,7 @@ def test_the_embedding_doc_snippet_runs():
     import re
     from pathlib import Path
 
-    doc = (Path(__file__).resolve().parent.parent / "docs" / "embedding.md").read_text()
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "embedding.md").read_text()
     block = next(b for b in re.findall(r"```python\n(.*?)```", doc, flags=re.S)
                  if "delay_estimation" in b)
     env = envs.make("pendulum", obs_delay="double_gaussian", action_delay="fixed:1")

@@ -23,7 +23,7 @@ from dadac_jax.runfiles import checkpoint
 from dadac_jax.config import presets
 from dadac_jax.config import serialization
 from dadac_jax.training import trainer as train
-from tests.test_train import ROOT, TINY_FLAGS, assert_trees_equal, load_state, run_cli, train_rows
+from tests.training.test_train import ROOT, TINY_FLAGS, assert_trees_equal, load_state, run_cli, train_rows
 
 STEPS = 2000
 FLAGS = [f for f in TINY_FLAGS]

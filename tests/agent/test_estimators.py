@@ -24,9 +24,9 @@ from dadac_jax.agent import algorithms, learner as L
 from dadac_jax.agent.learner import LearnerConfig
 from dadac_jax.agent.replay import make_replay, segment_windows
 from dadac_jax.core.types import Batch, Transition
-from test_learner_by_hand import (ACT, B, GAMMA, KEY, OBS, PMF, compiled, f64, initial_state,
+from tests.agent.test_learner_by_hand import (ACT, B, GAMMA, KEY, OBS, PMF, compiled, f64, initial_state,
                                   make_batch, random_windows, ref_discounts, ref_offset_weights)
-from test_train import cli_refusal
+from tests.training.test_train import cli_refusal
 
 
 def view_of(batch):

@@ -25,7 +25,7 @@ import pytest
 from dadac_jax.runfiles import checkpoint
 from dadac_jax.config import presets
 from dadac_jax.config import serialization
-from tests.test_train import ROOT, TINY_FLAGS, assert_trees_equal, load_state, run_cli, train_rows
+from tests.training.test_train import ROOT, TINY_FLAGS, assert_trees_equal, load_state, run_cli, train_rows
 
 STEPS = 400
 TWO_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
@@ -237,7 +237,7 @@ def test_the_launcher_refuses_what_it_sets_itself(capsys):
 ])
 def test_bad_distributed_options_are_refused_by_name(argv, says, capsys):
     from experiments import run
-    from tests.test_train import cli_refusal
+    from tests.training.test_train import cli_refusal
 
     assert says in cli_refusal(run.main, ["--env", "pendulum", *argv], capsys)
 
@@ -247,7 +247,7 @@ def test_a_layout_that_does_not_divide_is_refused_with_the_figures():
 
     from dadac_jax.training import layout
     from dadac_jax.core.errors import ConfigError
-    from tests.test_train import tiny_config
+    from tests.training.test_train import tiny_config
 
     two = [jax.devices()[0]] * 2  # only the layout is inspected
     with pytest.raises(ConfigError, match=r"layout='env' splits num_envs over 2 devices: "
