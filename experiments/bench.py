@@ -24,7 +24,7 @@ SECTIONS = ("env", "learner", "train", "peers", "all")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from experiments.run import _Formatter as HelpFormatter  # one default per flag
+    from experiments.run import HelpFormatter  # one default per flag
 
     parser = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from experiments._startup import quiet_dependencies
+    from experiments.startup import quiet_dependencies
 
     quiet_dependencies()  # before the sections import Brax
     args = build_parser().parse_args(argv)

@@ -413,7 +413,7 @@ def main(args) -> dict:
 
 
 if __name__ == "__main__":  # also runnable on its own: python -m experiments.bench_all
-    from experiments._startup import quiet_dependencies
+    from experiments.startup import quiet_dependencies
 
     quiet_dependencies()
     _p = argparse.ArgumentParser(prog="python -m experiments.bench_all", description=__doc__,

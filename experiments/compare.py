@@ -58,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     from dadac_jax.config import presets
 
     p = argparse.ArgumentParser(prog="python -m experiments.compare", description=__doc__,
-                                formatter_class=run_cli._Formatter)
+                                formatter_class=run_cli.HelpFormatter)
     p.add_argument("--algos", default=",".join(presets.algos()),
                    help="comma-separated algorithms to compare")
     p.add_argument("--variant", action="append", default=[], metavar="NAME=FLAGS",

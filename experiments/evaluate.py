@@ -41,7 +41,7 @@ import time
 import numpy as np
 
 from dadac_jax.runfiles.run_log import write_atomic
-from experiments import _startup
+from experiments import startup
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -201,7 +201,7 @@ def _save_entry(run_dir: str, entry: dict) -> str:
 
 
 def main(argv=None) -> int:
-    _startup.quiet_dependencies()
+    startup.quiet_dependencies()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.episodes is not None and args.episodes < 1:

@@ -53,10 +53,10 @@ import sys
 import time
 import warnings
 
-from experiments._startup import quiet_dependencies
+from experiments.startup import quiet_dependencies
 
 
-class _Formatter(argparse.RawDescriptionHelpFormatter):
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
     """Help with one default per flag: ``(default: X)`` is appended only where
     the flag has a real default (not None, not a bare switch's False) and its
     help does not state one already in ``[...]`` (``[paper: 256]``: the
@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     from dadac_jax.config import presets
 
     p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__,
-                                formatter_class=_Formatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--algo", default="dadac", choices=presets.algos(),
                    help="algorithm (--list describes each)")
     add_config_arguments(p)

@@ -1,13 +1,21 @@
-"""The module map: imports that run one way, and a library that names no flag.
+"""The module map: every import runs one way, and the library names no flag.
 
-* ``dadac_jax.core.delays``, ``dadac_jax.core.validation`` and ``dadac_jax.core.env_info``
-  are leaves: they import nothing of the project;
-* ``envs`` imports only those leaves of ``dadac_jax``;
-* in ``dadac_jax`` only the assembly modules (``config``, where an env is
-  made from its registered name, and ``policy``) import ``envs``;
-* ``dadac_jax``'s modules import each other without a cycle;
-* the library's error messages name options, not command-line flags
-  (``experiments`` renders them as flags).
+The project's modules, each in one layer; an import (top-level or inside a
+function, ``from`` or plain, relative included) may only point to a module of
+its own layer or a lower one:
+
+0. ``dadac_jax.core`` (leaves: import nothing else of the project)
+1. ``dadac_envs`` (the ``envs/`` folder: imports only the leaves)
+2. ``dadac_jax.agent`` (the algorithm: never imports ``dadac_envs``)
+3. ``dadac_jax.config``
+4. ``dadac_jax.runfiles``
+5. ``dadac_jax.training``
+6. ``dadac_jax.policy`` (loading a trained run) and the package ``dadac_jax`` itself
+7. ``experiments`` (command-line entry points)
+
+and beside that: no import cycle between modules (function-level imports
+included), no module importing another module's private (``_``) name, and
+nothing importing ``envs`` (the folder's import name is ``dadac_envs``).
 """
 
 import ast
@@ -19,61 +27,126 @@ import pytest
 from dadac_jax.core import errors
 
 ROOT = Path(__file__).resolve().parents[1]
-LEAVES = {"dadac_jax.core.delays", "dadac_jax.core.validation", "dadac_jax.core.env_info"}
-ASSEMBLY = {"dadac_jax.config", "dadac_jax.policy"}
+#: (folder, the import name of the package it holds)
+PACKAGES = (("dadac_jax", "dadac_jax"), ("envs", "dadac_envs"), ("experiments", "experiments"))
+LAYERS = ("dadac_jax.core", "dadac_envs", "dadac_jax.agent", "dadac_jax.config",
+          "dadac_jax.runfiles", "dadac_jax.training", "dadac_jax.policy", "experiments")
 
 
-def module_name(path: Path) -> str:
-    parts = path.relative_to(ROOT).with_suffix("").parts
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+def layer(module: str) -> int:
+    if module == "dadac_jax":
+        return LAYERS.index("dadac_jax.policy")
+    for i, prefix in enumerate(LAYERS):
+        if module == prefix or module.startswith(prefix + "."):
+            return i
+    raise AssertionError(f"{module} is in no layer: add it to LAYERS")
 
 
-def project_imports(path: Path, top_level_only=False) -> set:
-    """The project modules (``dadac_jax.*``, ``envs.*``) a file imports."""
-    tree = ast.parse(path.read_text())
-    nodes = tree.body if top_level_only else ast.walk(tree)
-    found = set()
-    for node in nodes:
+def module_paths() -> dict:
+    """Every module of the project: its import name -> its file."""
+    out = {}
+    for folder, name in PACKAGES:
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            parts = path.relative_to(ROOT / folder).with_suffix("").parts
+            parts = parts[:-1] if parts[-1] == "__init__" else parts
+            out[".".join((name, *parts))] = path
+    return out
+
+
+MODULES = module_paths()
+
+
+def imports(module: str) -> list:
+    """``(line, imported module, imported name or None)`` for every import of
+    ``module``'s file, at any depth; relative imports resolved; names that
+    are submodules counted as modules."""
+    path = MODULES[module]
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
-        else:
-            continue
-        for name in names:
-            if name.split(".")[0] in ("dadac_jax", "envs"):
-                found.add(name)
-    modules = {module_name(p) for p in ROOT.glob("dadac_jax/*.py")} | {
-        module_name(p) for p in ROOT.glob("envs/*.py")}
-    return {n for n in found if n in modules and n != module_name(path)}
+            found += [(node.lineno, a.name, None) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[:len(package.split(".")) - node.level + 1]
+                base = ".".join(anchor + ([base] if base else []))
+            for a in node.names:
+                sub = f"{base}.{a.name}"
+                found.append((node.lineno, sub, None) if sub in MODULES else
+                             (node.lineno, base, a.name))
+    return found
 
 
-def files(package):
-    return sorted((ROOT / package).glob("*.py"))
+def project_imports(module: str) -> list:
+    """The imports of ``module`` that name a project module (or ``envs``)."""
+    out = []
+    for line, target, name in imports(module):
+        top = target.split(".")[0]
+        if top in ("dadac_jax", "dadac_envs", "experiments", "envs", "tests"):
+            out.append((line, target, name))
+    return out
 
 
-def test_leaves_import_nothing_of_the_project():
-    for leaf in LEAVES:
-        path = ROOT / (leaf.replace(".", "/") + ".py")
-        assert project_imports(path) <= {"dadac_jax"}, (leaf, project_imports(path))
+def test_every_module_is_in_a_layer():
+    for module in MODULES:
+        layer(module)
 
 
-def test_envs_import_only_the_leaves():
-    for path in files("envs"):
-        theirs = {m for m in project_imports(path) if m.startswith("dadac_jax")}
-        assert theirs <= LEAVES | {"dadac_jax"}, (path.name, theirs - LEAVES)
+def test_imports_point_down_the_layers():
+    wrong = []
+    for module in MODULES:
+        for line, target, _ in project_imports(module):
+            if target.split(".")[0] in ("envs", "tests"):
+                wrong.append(f"{module}:{line} imports {target}")
+            elif target in MODULES and layer(target) > layer(module):
+                wrong.append(f"{module}:{line} imports {target} (layer {LAYERS[layer(target)]} "
+                             f"above {LAYERS[layer(module)]})")
+            elif target not in MODULES:
+                wrong.append(f"{module}:{line} imports {target}, no module of the project")
+    assert not wrong, "\n".join(wrong)
 
 
-def test_only_the_assembly_modules_import_envs():
-    importers = {module_name(p) for p in files("dadac_jax")
-                 if any(m.split(".")[0] == "envs" for m in project_imports(p))}
-    assert importers == ASSEMBLY
+def test_the_algorithm_never_imports_the_envs():
+    for module in MODULES:
+        if layer(module) == LAYERS.index("dadac_jax.agent"):
+            assert not [t for _, t, _ in project_imports(module) if t.startswith("dadac_envs")], module
 
 
-def test_the_library_has_no_import_cycle():
-    graph = {module_name(p): {m for m in project_imports(p, top_level_only=True)
-                              if m.startswith("dadac_jax.")}
-             for p in files("dadac_jax")}
+def test_no_private_name_crosses_a_module():
+    crossing = []
+    for module in MODULES:
+        for line, target, name in project_imports(module):
+            private = (name or "").startswith("_") or any(
+                part.startswith("_") and part != "__init__" for part in target.split("."))
+            if private and target != module:
+                crossing.append(f"{module}:{line} imports {target}{'.' + name if name else ''}")
+        crossing += [f"{module}:{line} reads {name}" for line, name in private_attributes(module)]
+    assert not crossing, "\n".join(crossing)
+
+
+def private_attributes(module: str) -> list:
+    """``(line, "alias._name")`` where ``module`` reads a private name of a
+    project module it imported as ``alias``."""
+    tree = ast.parse(MODULES[module].read_text())
+    aliases = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            for a in node.names:
+                target = a.name if isinstance(node, ast.Import) else f"{node.module}.{a.name}"
+                if target.split(".")[0] in ("dadac_jax", "dadac_envs", "experiments") \
+                        and target in MODULES and target != module:
+                    aliases.add(a.asname or a.name.split(".")[0])
+    return [(node.lineno, f"{node.value.id}.{node.attr}") for node in ast.walk(tree)
+            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+            and node.value.id in aliases and node.attr.startswith("_")
+            and not node.attr.startswith("__")]
+
+
+def test_no_import_cycle_among_the_modules():
+    graph = {m: {t for _, t, _ in project_imports(m) if t in MODULES and t != m
+                 and not m.startswith(t + ".")}  # a package's own __init__ runs first anyway
+             for m in MODULES}
     state = {}
 
     def visit(node, path):
@@ -81,12 +154,21 @@ def test_the_library_has_no_import_cycle():
             return
         assert state.get(node) != "open", f"import cycle: {' -> '.join(path + [node])}"
         state[node] = "open"
-        for nxt in graph.get(node, ()):
+        for nxt in sorted(graph.get(node, ())):
             visit(nxt, path + [node])
         state[node] = "done"
 
-    for node in graph:
+    for node in sorted(graph):
         visit(node, [])
+
+
+def test_the_walker_sees_function_level_and_relative_imports():
+    source = MODULES["dadac_jax.training.trainer"].read_text()
+    top_level = [n for n in ast.parse(source).body if isinstance(n, (ast.Import, ast.ImportFrom))]
+    nested = {t for line, t, _ in imports("dadac_jax.training.trainer")
+              if line not in {n.lineno for n in top_level}}
+    assert "dadac_jax.agent.delay_estimation" in nested, nested
+    assert ("dadac_envs.delay" in {t for _, t, _ in imports("dadac_envs")})
 
 
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z-]+")
@@ -106,7 +188,8 @@ def string_literals(path: Path):
             yield node.lineno, node.value
 
 
-@pytest.mark.parametrize("path", files("dadac_jax") + files("envs"), ids=lambda p: p.name)
+@pytest.mark.parametrize("path", [p for m, p in MODULES.items() if layer(m) < LAYERS.index("experiments")],
+                         ids=lambda p: str(p.relative_to(ROOT)))
 def test_library_messages_name_no_flag(path):
     flags = [(line, text) for line, text in string_literals(path) if FLAG.search(text)]
     assert not flags, f"{path.name}: command-line flags in library strings: {flags}"
@@ -138,3 +221,21 @@ def test_the_env_writes_exactly_the_info_fields_of_the_contract():
     assert set(envs.STEP_INFO_KEYS) == {f.name for f in env_info.FIELDS if f.describes == "step"}
     assert env_info.at_next({"true_obs": 1, "next_true_obs": 2, "env_reward": 3}) == {
         "true_obs": 2, "env_reward": 3}
+
+
+def test_a_users_own_envs_package_does_not_shadow_ours(tmp_path):
+    """An RL project with its own ``envs`` package, first on the path: the library
+    still builds its envs (it imports them as ``dadac_envs``) and theirs is theirs."""
+    import subprocess
+    import sys
+
+    (tmp_path / "envs").mkdir()
+    (tmp_path / "envs" / "__init__.py").write_text("OURS = False\ndef names():\n    return ['theirs']\n")
+    program = ("import envs, dadac_jax\n"
+               "config = dadac_jax.presets.make('fast', env='pendulum', algo='state_aug_mlp')\n"
+               "env = config.make_env()\n"
+               "print(envs.names(), type(env).__name__, env.observation_size)\n")
+    proc = subprocess.run([sys.executable, "-c", program], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=300, env={**__import__("os").environ, "PYTHONPATH": ""})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.splitlines()[-1].split()[:2] == ["['theirs']", "DelayWrapper"], proc.stdout

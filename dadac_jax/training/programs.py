@@ -180,10 +180,10 @@ def make_train(config: TrainConfig, env=None):
     every seed by ``config.steps_per_chunk`` env steps.
     """
     c = build(config, env)
-    return _make_train(c)
+    return make_train(c)
 
 
-def _make_train(c: Components):
+def make_train(c: Components):
     config, env, learner, replay = c.config, c.env, c.learner, c.replay
     n = config.num_envs
     env_repeats, updates_per_iter = config.iteration

@@ -166,7 +166,7 @@ def _python(code_or_args, cwd) -> subprocess.CompletedProcess:
 
 
 def test_startup_filter_drops_dependency_noise_and_keeps_our_warnings(tmp_path):
-    setup = "from experiments import _startup; _startup.quiet_dependencies()"
+    setup = "from experiments import startup; startup.quiet_dependencies()"
     quiet = _python(_SCRIPT.format(setup=setup), tmp_path)
     assert quiet.returncode == 0, quiet.stderr
     both = quiet.stdout + quiet.stderr
