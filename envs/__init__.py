@@ -26,7 +26,8 @@ from .pendulum import Pendulum
 from .point import PointReach
 
 __all__ = ["make", "make_simulator", "names", "describe", "EnvInfo", "DelayWrapper", "DelayState",
-           "Pendulum", "PointReach", "canonicalize", "STEP_INFO_KEYS", "BRAX_ENVS", "DEFAULT_EPISODE_LENGTH"]
+           "Pendulum", "PointReach", "canonicalize", "STEP_INFO_KEYS", "BRAX_ENVS", "BRAX_SIZES",
+           "DEFAULT_EPISODE_LENGTH"]
 
 #: Registered name -> the name in ``brax.envs``.
 BRAX_ENVS: Dict[str, str] = {
@@ -40,6 +41,18 @@ BRAX_ENVS: Dict[str, str] = {
 
 #: Brax's conventional time limit for its tasks.
 DEFAULT_EPISODE_LENGTH = 1000
+
+#: ``(observation size, action size)`` of each MJX task as Brax builds it by
+#: default: what :func:`describe` reports without building the model (a real
+#: build checks it, tests/envs/test_envs_mjx.py).
+BRAX_SIZES: Dict[str, tuple] = {
+    "humanoid": (244, 17),
+    "ant": (27, 8),
+    "halfcheetah": (17, 6),
+    "hopper": (11, 3),
+    "walker2d": (17, 6),
+    "reacher": (11, 2),
+}
 
 
 def _pure_jax(cls) -> Callable:
@@ -107,16 +120,21 @@ class EnvInfo(NamedTuple):
 
 
 @functools.lru_cache(maxsize=None)
-def describe(name: str) -> EnvInfo:
+def describe(name: str, build: bool = False) -> EnvInfo:
     """Sizes and defaults of the env ``name``, without running it.
 
-    The observation size comes from ``jax.eval_shape`` of the simulator's
-    ``reset`` (shapes only: nothing is compiled or run, unlike Brax's
-    ``env.observation_size``, which runs a real reset).
+    An MJX task's sizes are :data:`BRAX_SIZES` (building its model takes
+    seconds); ``build=True``, and every pure-JAX env, take the observation
+    size from ``jax.eval_shape`` of the simulator's ``reset`` (shapes only:
+    nothing is compiled or run).
     """
     import jax
 
     key = _check_name(name)
+    if key in BRAX_SIZES and not build:
+        obs_size, action_size = BRAX_SIZES[key]
+        return EnvInfo(name=key, obs_size=obs_size, action_size=action_size,
+                       episode_length=DEFAULT_EPISODE_LENGTH, kind="mjx")
     sim, _ = make_simulator(key)
     state = jax.eval_shape(sim.reset, jax.random.PRNGKey(0))
     return EnvInfo(name=key, obs_size=int(state.obs.shape[-1]), action_size=int(sim.action_size),

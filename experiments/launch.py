@@ -16,8 +16,14 @@ the lost process within ``--heartbeat-timeout`` seconds); any still running
 ``--grace`` seconds later are killed. If the launcher itself is killed, its
 processes get SIGTERM (Linux).
 
+Where GPUs are visible (``CUDA_VISIBLE_DEVICES``, ``nvidia-smi``) the launcher
+first checks that JAX sees them and refuses to start (exit 2) when it does
+not (a CPU-only JAX install): ``pip install -e ".[cuda]"`` installs CUDA JAX,
+``--cpu`` trains on host CPU devices anyway. ``--check-gpus`` makes only that
+check (exit 0 or 2; ``experiments/slurm.sbatch`` runs it before ``srun``).
+
 Exit code: the first non-zero exit code of a process (a process killed by a
-signal counts as 128 + the signal's number), else 0.
+signal counts as 128 + the signal's number), 2 for a refusal, else 0.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ import subprocess
 import sys
 import time
 
-__all__ = ["main", "free_port", "child_commands"]
+__all__ = ["main", "free_port", "child_commands", "jax_backend", "gpu_refusal"]
 
 
 def free_port() -> int:
@@ -51,6 +57,25 @@ def _visible_gpus() -> list[str]:
     except (OSError, subprocess.TimeoutExpired):
         return []
     return [str(i) for i, line in enumerate(out.stdout.splitlines()) if line.startswith("GPU ")]
+
+
+def jax_backend() -> str:
+    """The backend JAX picks in a fresh process of this Python (``gpu``, ``cpu``, ...),
+    asked of a child so that this launcher holds no device."""
+    code = "import jax; print(jax.default_backend())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    lines = out.stdout.strip().splitlines()
+    return lines[-1] if out.returncode == 0 and lines else f"none ({out.stderr.strip()[-300:]})"
+
+
+def gpu_refusal(gpus: list[str]) -> str | None:
+    """Why a run asked to use the GPUs ``gpus`` cannot (JAX sees no GPU), or None."""
+    backend = jax_backend()
+    if backend in ("gpu", "cuda", "rocm"):
+        return None
+    return (f"GPUs {','.join(gpus)} were asked for, but JAX sees none (its backend here is "
+            f"{backend}): install the CUDA build of JAX with pip install -e \".[cuda]\", "
+            "or pass --cpu to train on the host's CPUs")
 
 
 def child_commands(processes: int, run_args: list[str], port: int, devices_per_process: int = 1,
@@ -111,7 +136,12 @@ def _die_with_parent() -> None:  # in each child, before exec: SIGTERM when the 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.launch", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--processes", type=int, required=True, metavar="N",
+    p.add_argument("--cpu", action="store_true",
+                   help="train on host CPU devices even where GPUs are visible")
+    p.add_argument("--check-gpus", action="store_true",
+                   help="only check that JAX sees the visible GPUs (exit 0) or say why not "
+                        "(exit 2), and start nothing")
+    p.add_argument("--processes", type=int, metavar="N",
                    help="how many processes train together")
     p.add_argument("--devices-per-process", type=int, default=1, metavar="D",
                    help="devices of each process: GPUs where there are, else host CPU devices "
@@ -133,6 +163,15 @@ def main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
     run_args = args.run_args[1:] if args.run_args[:1] == ["--"] else args.run_args
+    gpus = [] if args.cpu else _visible_gpus()
+    if args.check_gpus:
+        why = gpu_refusal(gpus) if gpus else "no GPU is visible (CUDA_VISIBLE_DEVICES, nvidia-smi)"
+        if why:
+            print(f"launch: {why}", file=sys.stderr)
+            return 2
+        return 0
+    if args.processes is None:
+        p.error("--processes is required")
     if args.processes < 1:
         p.error(f"--processes must be >= 1, got {args.processes}")
     if args.devices_per_process < 1:
@@ -145,10 +184,15 @@ def main(argv=None) -> int:
              if any(r == a or r.startswith(a + "=") for r in run_args)]
     if taken:
         p.error(f"{', '.join(taken)}: the launcher sets these for each process; leave them out")
+    if gpus:
+        why = gpu_refusal(gpus)
+        if why:
+            print(f"launch: {why}", file=sys.stderr)
+            return 2
     port = args.port or free_port()
     try:
         commands = child_commands(args.processes, run_args, port, args.devices_per_process,
-                                  args.heartbeat_timeout, args.module)
+                                  args.heartbeat_timeout, args.module, gpus=gpus)
     except ValueError as e:
         p.error(str(e))
 

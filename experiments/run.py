@@ -194,6 +194,18 @@ def start_distributed(args, parser) -> None:
         parser.error(cli_message(e))
 
 
+def backend_line() -> str:
+    """What JAX runs on: ``"cpu, 2 devices"``, ``"gpu (NVIDIA H100), 8 devices over 2 processes"``."""
+    import jax
+
+    devices = jax.devices()
+    kinds = sorted({d.device_kind for d in devices})
+    where = f" ({', '.join(kinds)})" if jax.default_backend() != "cpu" else ""
+    over = f" over {jax.process_count()} processes" if jax.process_count() > 1 else ""
+    return (f"{jax.default_backend()}{where}, {len(devices)} device{'s' * (len(devices) > 1)}"
+            f"{over}")
+
+
 def fit_to_devices(config, args):
     """A distributed run's config with the env layout's default: when
     ``--num-envs`` is not given and neither it nor the seeds divide over the
@@ -470,6 +482,7 @@ def main(argv=None) -> int:
         print(f"training {config.learner.algo} on {config.env}: {config.total_steps} steps x "
               f"{config.seeds} seed(s), {config.num_envs} env(s), utd {config.utd:g}{processes}; "
               f"run directory {out}", file=sys.stderr)
+        print(f"backend: {backend_line()}", file=sys.stderr)
     t0 = time.time()
     try:
         rows, code = train_or_exit_code(config, out=out, resume=bool(args.resume),

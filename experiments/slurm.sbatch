@@ -6,8 +6,12 @@
 # file system every node sees (each process writes its own checkpoint shards).
 #
 #   sbatch experiments/slurm.sbatch                      # the defaults below
-#   sbatch --nodes 4 experiments/slurm.sbatch --env ant  # extra flags for experiments.run
+#   sbatch --nodes 4 experiments/slurm.sbatch --env ant  # flags added to (or overriding) them
 #   sbatch experiments/slurm.sbatch --resume runs/humanoid-8seeds   # the same task count
+#
+# With --resume the saved run's config is used and the defaults are not added.
+# When the job has GPUs and JAX sees none (a CPU-only install), it stops before
+# srun with exit 2: install CUDA JAX with pip install -e ".[cuda]".
 #
 # Layouts (see the README): --layout seed puts whole seeds on each GPU (no
 # gradient traffic; --seeds a multiple of the GPU count), --layout env splits
@@ -30,7 +34,12 @@ cd "${SLURM_SUBMIT_DIR:-.}"
 source "${VENV:-.venv}/bin/activate"
 export PYTHONUNBUFFERED=1
 
-if [ "$#" -eq 0 ]; then
-  set -- --env humanoid --delay double_gaussian --seeds 8 --layout seed --out runs/humanoid-8seeds
+DEFAULTS=(--env humanoid --delay double_gaussian --seeds 8 --layout seed)
+for arg in "$@"; do
+  if [ "$arg" = "--resume" ] || [[ "$arg" == --resume=* ]]; then DEFAULTS=(); fi
+done
+if [ -n "${SLURM_JOB_GPUS:-}${SLURM_GPUS_PER_TASK:-}${SLURM_GPUS_ON_NODE:-}" ]; then
+  python -m experiments.launch --check-gpus   # exit 2, saying why, where JAX sees no GPU
 fi
-srun --kill-on-bad-exit=1 python -m experiments.run "$@" --distributed --no-progress
+# later flags win: the user's come after the defaults
+srun --kill-on-bad-exit=1 python -m experiments.run "${DEFAULTS[@]}" "$@" --distributed --no-progress

@@ -44,6 +44,13 @@ def test_registry_names_exist_in_brax():
         assert name in brax_envs._envs, name
 
 
+@pytest.mark.slow
+def test_the_sizes_describe_gives_are_the_built_models():
+    """``describe``'s table (what ``--list`` prints) against each model built."""
+    for name in envs.BRAX_ENVS:
+        assert envs.describe(name) == envs.describe(name, build=True), name
+
+
 def test_hopper_api(hopper):
     env, _, _ = hopper
     assert env.backend == "mjx"
