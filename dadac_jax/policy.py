@@ -152,7 +152,7 @@ def load_run(run_dir: str | os.PathLike, step: Optional[int] = None) -> LoadedRu
         raise CheckpointError(f"checkpoint {ckpt_dir}/step_{step} records a config this "
                               f"version cannot read: {e}") from None
     components = programs.build(config)
-    init, _ = programs.make_train(components)
+    init, _ = programs.make_train_from(components)
     state_shape = jax.eval_shape(init)  # shapes only: no env, replay or learner is allocated
     try:
         learner_states = ckpt_lib.restore_part(ckpt_dir, step, state_shape, lambda s: s.learner)

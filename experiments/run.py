@@ -57,16 +57,16 @@ from experiments.startup import quiet_dependencies
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
-    """Help with one default per flag: ``(default: X)`` is appended only where
-    the flag has a real default (not None, not a bare switch's False) and its
-    help does not state one already in ``[...]`` (``[paper: 256]``: the
-    default that the preset gives)."""
+    """Help with one default per flag, always in brackets: ``[X]`` is appended
+    only where the flag has a real default (not None, not a bare switch's
+    False) and its help does not state one already (``[paper: 256; fast: 64]``:
+    the default each preset gives)."""
 
     def _get_help_string(self, action):
         text = action.help or ""
         if "[" in text or "%(default)" in text or not _has_real_default(action):
             return text
-        return text + " (default: %(default)s)"
+        return text + " [%(default)s]"
 
 
 def _has_real_default(action: argparse.Action) -> bool:
@@ -106,11 +106,14 @@ def _preset_dict(preset: str) -> dict:
 
 
 def preset_changes(preset: str, base: str = "paper") -> str:
-    """What ``preset`` changes from ``base``, in one line, from the configs
-    themselves (``hidden_sizes 64,64, batch_size 64, lr 1e-3, ...``)."""
+    """What ``preset`` changes from ``base``, in one line of the flags that
+    set it, from the configs themselves (``--hidden 64,64, --lr 1e-3, ...``)."""
     from dadac_jax.runfiles import checkpoint
 
+    from dadac_jax import config as config_lib
+
     a, b = _preset_dict(base), _preset_dict(preset)
+    flags = {o.path: o.name for o in config_lib.cli_options()} | {"learner.lr": "lr"}
     diffs = {key: new for key, _, new in checkpoint.config_differences(a, b)}
     diffs.update({key: b[key] for key in checkpoint.RESUMABLE_FIELDS  # budgets, schedules
                   if key in a and a[key] != b.get(key)})
@@ -120,7 +123,7 @@ def preset_changes(preset: str, base: str = "paper") -> str:
         del diffs["learner.actor_lr"]
     order = ["learner." + k for k in ("hidden_sizes", "lr", *b["learner"])] + list(b)
     keys = sorted(diffs, key=lambda k: order.index(k) if k in order else len(order))
-    return ", ".join(f"{k.removeprefix('learner.')} {_short(diffs[k])}" for k in keys)
+    return ", ".join(f"--{flags.get(k, k)} {_short(diffs[k])}" for k in keys)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -233,7 +236,7 @@ def list_lines():
     """The lines of ``--list``: envs, delays, algorithms (one line each)."""
     import dadac_envs as envs
     from dadac_jax.core import delays
-    from dadac_jax.agent.learner import ALGO_DESCRIPTIONS, ALGOS
+    from dadac_jax.agent.algorithms import ALGO_DESCRIPTIONS, ALGOS
 
     yield "environments (--env): observation size, action size, default episode length, simulator"
     for name in envs.names():
@@ -323,9 +326,9 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
                    help="environment (experiments.run --list gives their sizes)")
     default_delay = presets.make("paper").delays.obs.name
     p.add_argument("--delay", default=None,
-                   help="observation delay (short for --obs-delay): "
+                   help="observation delay (short for --obs-delay; give one of the two): "
                         f"{', '.join(delays.names())} (experiments.run --list "
-                        f"gives their means) [default: {default_delay}]")
+                        f"gives their means) [{default_delay}]")
     p.add_argument("--preset", default="paper", choices=sorted(presets.PRESETS),
                    help="defaults for every flag left unset: paper (the paper's table), "
                         "official (the authors' code: 20 envs, 1 update per 20 env steps for 1e6 "

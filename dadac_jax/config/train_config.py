@@ -107,8 +107,8 @@ class TrainConfig:
         none_means="the env's true total delay")
     delay_forgetting: float = config_field(
         1.0, "with an estimated delay model: each env step weighs the delay counts seen so far by "
-        "F (1: keep all; below 1 the estimate follows a drifting delay, memory about 1/(1-F) "
-        "env steps)")
+        "F, in (0, 1] (1: keep all; below 1 the estimate follows a drifting delay, memory about "
+        "1/(1-F) env steps)")
     delay_prior: float = config_field(1.0, "with an estimated delay model: the Dirichlet prior count "
                                  "of every delay 0..K")
     obs_delay_switch: Optional[str] = config_field(

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from dadac_jax.config import TrainConfig
 from dadac_jax.training.layout import make_mesh, shardings
 from dadac_jax.training.memory import check_memory
-from dadac_jax.training.programs import Components, TrainState, make_train, build, make_evaluate
+from dadac_jax.training.programs import Components, TrainState, make_train_from, build, make_evaluate
 
 __all__ = ["Programs", "compile_programs", "compiler_options", "NO_YNN"]
 
@@ -124,7 +124,7 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
                               f"stored init ({why}); rebuilding it")
             meta = None
     c = build(config, env, obs_size=meta["obs_size"] if meta else None)
-    init, run_chunk = make_train(c)
+    init, run_chunk = make_train_from(c)
     evaluate = make_evaluate(config, c.env, c.learner)
     options = compiler_options(config, mesh)
     key_shape = jax.ShapeDtypeStruct((2,), jnp.uint32)

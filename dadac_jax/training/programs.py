@@ -44,7 +44,7 @@ from dadac_jax.config import TrainConfig
 from dadac_jax.core.errors import ConfigError, option
 from dadac_jax.core.types import Transition
 
-__all__ = ["TrainState", "SeedState", "ChunkMetrics", "Components", "build", "make_train",
+__all__ = ["TrainState", "SeedState", "ChunkMetrics", "Components", "build", "make_train", "make_train_from",
            "make_evaluate", "transition_from_step", "example_transition"]
 
 
@@ -179,11 +179,11 @@ def make_train(config: TrainConfig, env=None):
     ``PRNGKey(config.seed + s)`` unless ``keys [S, 2]`` are given). ``run_chunk(state) -> (state, ChunkMetrics)`` advances
     every seed by ``config.steps_per_chunk`` env steps.
     """
-    c = build(config, env)
-    return make_train(c)
+    return make_train_from(build(config, env))
 
 
-def make_train(c: Components):
+def make_train_from(c: Components):
+    """:func:`make_train`'s ``(init, run_chunk)`` for components already built."""
     config, env, learner, replay = c.config, c.env, c.learner, c.replay
     n = config.num_envs
     env_repeats, updates_per_iter = config.iteration

@@ -47,12 +47,13 @@ def test_help_states_one_default_per_flag(command):
         assert "(default: None)" not in text and "(default: False)" not in text, (flag, text)
     # Real defaults that no hand-written [...] states are still shown, once.
     assert blocks["--seeds"].endswith("[1]")  # a config field: the presets' value
-    assert blocks["--preset"].endswith("(default: paper)")
-    assert blocks["--env"].endswith("(default: humanoid)")
+    assert blocks["--preset"].endswith("[paper]")
+    assert blocks["--env"].endswith("[humanoid]")
     assert blocks["--batch-size"].endswith("[paper: 256; fast: 64]")
     assert "(default:" not in blocks["--no-progress"]
     if command == "run":
-        assert blocks["--algo"].endswith("(default: dadac)")
+        assert blocks["--algo"].endswith("[dadac]")
+        assert blocks["--heartbeat-timeout"].endswith("[20]")
 
 
 def test_bench_help_states_one_default_per_flag():
@@ -71,12 +72,12 @@ def test_help_names_every_env_algo_preset_and_delay_and_what_fast_sets():
     import dadac_envs as envs
     from dadac_jax.core import delays
     from dadac_jax.config import presets
-    from dadac_jax.agent.learner import ALGOS
+    from dadac_jax.agent.algorithms import ALGOS
 
     text = " ".join(_parsers()["run"].format_help().split())
     for name in [*envs.names(), *ALGOS, *presets.PRESETS, *delays.names()]:
         assert re.search(rf"(?<![\w:]){re.escape(name)}(?![\w:])", text), name
-    # The fast preset's description says every field it changes, with its value.
+    # The fast preset's description says every field it changes, by its flag, with its value.
     fast, paper = presets.make("fast"), presets.make("paper")
     preset_help = _option_blocks(_parsers()["run"].format_help())["--preset"]
     changed = [(f.name, getattr(fast, f.name)) for f in dataclasses.fields(fast)
@@ -84,13 +85,15 @@ def test_help_names_every_env_algo_preset_and_delay_and_what_fast_sets():
     changed += [(f.name, getattr(fast.learner, f.name)) for f in dataclasses.fields(fast.learner)
                 if getattr(fast.learner, f.name) != getattr(paper.learner, f.name)]
     assert len(changed) >= 8
+    from dadac_jax import config as config_lib
+
+    flag = {o.path.removeprefix("learner."): o.name for o in config_lib.cli_options()}
     for name, value in changed:
-        if name in ("critic_lr", "actor_lr"):
-            name = "lr"  # both at once, as --lr sets them
+        name = "--" + ("lr" if name in ("critic_lr", "actor_lr") else flag[name])  # --lr: both
         if isinstance(value, tuple):
             value = ",".join(map(str, value))
         expected = f"{name} {value}" if isinstance(value, (int, str)) else f"{name} "
-        assert re.search(rf"(?<!\w){re.escape(expected)}", preset_help), (expected, preset_help)
+        assert re.search(rf"(?<![\w-]){re.escape(expected)}", preset_help), (expected, preset_help)
 
 
 def test_env_names_are_choices_and_case_insensitive():
@@ -104,7 +107,7 @@ def test_env_names_are_choices_and_case_insensitive():
 def test_list_prints_every_env_delay_and_algo_with_their_sizes(capsys):
     import dadac_envs as envs
     from dadac_jax.core import delays
-    from dadac_jax.agent.learner import ALGO_DESCRIPTIONS, ALGOS
+    from dadac_jax.agent.algorithms import ALGO_DESCRIPTIONS, ALGOS
     from experiments import run
 
     assert run.main(["--list"]) == 0

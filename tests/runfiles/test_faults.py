@@ -309,7 +309,7 @@ def test_limits_are_refused_before_compiling(args, message, capsys, tmp_path, mo
 
     def no_tracing(*a, **k):
         raise AssertionError("reached the trainer's tracing")
-    monkeypatch.setattr(compiling, "make_train", no_tracing)  # what compile_programs traces
+    monkeypatch.setattr(compiling, "make_train_from", no_tracing)  # what compile_programs traces
     assert main(*FLAGS, *args, "--out", tmp_path / "run") == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
