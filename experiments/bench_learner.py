@@ -38,7 +38,7 @@ under both compiler settings (which one is faster depends on the row: YNNPACK
 for matmuls of a few hundred rows, Eigen for the exact target's thousands),
 all in the same interleaved blocks. Each row is quoted at its faster setting,
 named, with its update rate as a ratio to exact DADAC's at the same delay and
-to SAC's, and the issue's targets are checked (:data:`ESTIMATOR_TARGETS`).
+to SAC's, and the estimators' targets are checked (:data:`ESTIMATOR_TARGETS`).
 The ``est. <estimator>`` rows (``--estimated``) are the same learners with
 ``delay_model="estimated"`` at the same window (``max_delay`` = the delay's
 ``K``): the PMF traced in the learner state instead of a constant of the
@@ -63,7 +63,7 @@ _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else o
 COMPILERS = (("default", {}), ("no_ynn", NO_YNN))
 #: The compiler settings measured for each matmul dtype (see the module doc).
 COMPILERS_FOR = {"float32": COMPILERS, "bfloat16": COMPILERS[:1]}
-#: The estimator table's targets (issue 16; float32, this project's 2-core CPU), each
+#: The estimator table's targets (float32, a 2-core CPU), each
 #: ``(DADAC's estimator, what, its value from the row, bound, "max" or "min")``: with
 #: M=1 at most 1.2x SAC's update time, with L=8 at least 2.5x exact DADAC's updates/s.
 ESTIMATOR_TARGETS = (
@@ -198,7 +198,8 @@ def _setup(algo, args, delay, hidden, matmul_dtype="float32", **estimator):
     for :class:`LearnerConfig`), its initial state and a synthetic batch for it: ``B``
     windows of ``W``, or with segments of ``L`` windows ``B / L`` rows of ``L + W - 1``."""
     from dadac_jax.core import delays as delays_lib
-    from dadac_jax.agent.learner import LearnerConfig, make_learner
+    from dadac_jax.agent.learner import make_learner
+    from dadac_jax.agent.learner_config import LearnerConfig
     if estimator.get("delay_model") == "estimated":  # the same window as the known delay's
         estimator = dict(estimator, max_delay=delays_lib.resolve(delay).max_delay)
     cfg = LearnerConfig(algo=algo, hidden_sizes=hidden, activation=args.activation,

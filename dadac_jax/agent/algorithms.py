@@ -23,7 +23,7 @@ from typing import Callable, NamedTuple, Optional
 
 from dadac_jax.agent import baselines
 
-__all__ = ["Algorithm", "ALGORITHMS", "ALGOS", "get"]
+__all__ = ["Algorithm", "ALGORITHMS", "ALGOS", "ALGO_DESCRIPTIONS", "get"]
 
 
 def _no_history(max_delay: int, mean_delay: float, bpql_delay: Optional[int]) -> int:
@@ -97,6 +97,8 @@ ALGORITHMS = {a.name: a for a in (
 
 #: The algorithm names, in the table's order.
 ALGOS = tuple(ALGORITHMS)
+#: One line per algorithm, for ``--list`` and help texts.
+ALGO_DESCRIPTIONS = {a.name: a.description for a in ALGORITHMS.values()}
 
 
 def get(name: str) -> Algorithm:

@@ -36,10 +36,8 @@ channels, the same assumption the env makes) and truncates the sum at
 Censoring: packets in flight when an episode resets are lost (the env
 resets its queues), and those are the long delays more often than the
 short ones; over episodes of length ``T`` a delay ``d`` loses about
-``d / T`` of its packets, a small bias toward short delays: on pendulum's
-200-step episodes, after 200,000 packets, the estimate is 0.003 (gamma),
-0.006 (double_gaussian) and 0.008 (uniform:0:9) from the sampling PMF in
-total variation.
+``d / T`` of its packets, a small bias toward short delays (docs/design.md
+gives its size on pendulum).
 """
 
 from __future__ import annotations

@@ -66,7 +66,7 @@ class LearnerConfig:
       target_policy_tau`` (None: ``tau``).
 
     Cheaper estimators of the value-corrected target (dadac, sac_vc only;
-    static, one at a time; :mod:`dadac_jax.agent.learner` states the maths):
+    static, one at a time; :mod:`dadac_jax.agent.estimators` states the maths):
 
     * ``offset_samples=M``: each window draws ``M`` offsets from its offset
       weights and the target networks run on those only (None: every offset,
@@ -106,8 +106,8 @@ class LearnerConfig:
     batch_size: int = config_field(256, "samples per update")
     policy_delay: int = config_field(2, "critic updates per actor, temperature and target update")
     discount_mode: str = config_field(
-        targets.DEFAULT_DISCOUNT_MODE, "discount of offset k: gamma (one: the authors' code; 3.5x "
-        "the final return of offset on hopper) or gamma^max(k,1) (offset: the equations as printed)",
+        targets.DEFAULT_DISCOUNT_MODE, "discount of offset k: gamma (one: the authors' code) or "
+        "gamma^max(k,1) (offset: the equations as printed)",
         choices=targets.DISCOUNT_MODES)
     dsac_eps: float = config_field(0.1, "DSAC-T's epsilon in its gradient scale")
     clip_scale: float = config_field(3.0, "DSAC-T's clip of the sampled target, in units of b")
@@ -116,8 +116,8 @@ class LearnerConfig:
     bpql_delay: Optional[int] = config_field(None, "BPQL's assumed constant delay",
                                          none_means="the rounded mean of the total delay")
     matmul_dtype: str = config_field(
-        "float32", "dense-layer matmul operands: float32, or bfloat16 with float32 accumulation "
-        "(faster on CPUs with AMX / AVX-512 BF16)", choices=MATMUL_DTYPES)
+        "float32", "dense-layer matmul operands: float32, or bfloat16 with float32 accumulation",
+        choices=MATMUL_DTYPES)
     log_std_min: float = config_field(-20.0, "lower clip of the actor's log-std")
     log_std_max: float = config_field(2.0, "upper clip of the actor's log-std")
     target_policy: bool = config_field(False, "draw the target's next actions from a Polyak-averaged "
@@ -126,8 +126,8 @@ class LearnerConfig:
                                                   none_means="tau")
     offset_samples: Optional[int] = config_field(
         None, "value correction (dadac, sac_vc) on M offsets drawn per window from its offset "
-        "weights instead of on every offset: an unbiased estimate of the exact update at about "
-        "SAC's cost", none_means="every offset (exact)")
+        "weights instead of on every offset: an unbiased estimate of the exact update, the target "
+        "networks on M next observations per window", none_means="every offset (exact)")
     segment_length: int = config_field(
         1, "value correction (dadac, sac_vc) on segments of L consecutive windows of one env "
         "row: the target networks run once per position (L + K rows, not L (K + 1)); the batch "
@@ -137,8 +137,9 @@ class LearnerConfig:
         "(known), or measured from the packets' delays while training (estimated, with a max "
         "delay)", choices=DELAY_MODELS)
     max_delay: Optional[int] = config_field(
-        None, "with an estimated delay model: the largest total delay the window holds (K; "
-        "longer delays count as K)", none_means="the known distribution's")
+        None, "the largest total delay the window holds with an estimated delay model (K; "
+        "longer delays count as K); a known delay sets its own window, so it is refused there",
+        none_means="none: required with an estimated delay model")
 
     def __post_init__(self):
         algorithms.get(self.algo)  # a ValueError naming the valid ones

@@ -40,7 +40,6 @@ from dadac_jax.agent.targets import clip_to_bound
 
 __all__ = [
     "dsac_t_loss",
-    "dsac_t_gradients",
     "expected_value_loss",
     "actor_loss",
     "temperature_loss",
@@ -80,16 +79,6 @@ def dsac_t_loss(mu: jax.Array, sigma: jax.Array, y: jax.Array, z: jax.Array,
     coef_sigma = ((zc - mu_c) ** 2 - sigma_c ** 2) / (sigma_c ** 3 + eps)
     per_offset = -(coef_mu * mu + coef_sigma * sigma)
     return omega * jnp.sum(jnp.where(weights > 0, weights * per_offset, 0.0))
-
-
-def dsac_t_gradients(mu, sigma, y, z, weights, b, omega, eps: float = 0.1,
-                     clip_scale: float = 3.0):
-    """Closed-form ``(dL/dmu, dL/dsigma)`` of :func:`dsac_t_loss` (for tests and docs)."""
-    zc = clip_to_bound(z, mu, clip_scale * b)
-    w = jnp.where(weights > 0, weights, 0.0)
-    d_mu = -omega * jnp.sum(w * (y - mu) / (sigma ** 2 + eps))
-    d_sigma = -omega * jnp.sum(w * ((zc - mu) ** 2 - sigma ** 2) / (sigma ** 3 + eps))
-    return d_mu, d_sigma
 
 
 def expected_value_loss(q: jax.Array, target: jax.Array) -> jax.Array:

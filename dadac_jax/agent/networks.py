@@ -2,8 +2,8 @@
 
 * :class:`TanhGaussianActor`: ``obs -> (mean, log_std)`` of a diagonal Gaussian
   over pre-squash actions; the action is ``tanh(u)``, ``u ~ N(mean, std)``.
-  :func:`sample_action` draws a reparameterised action with its log-prob,
-  including the tanh change of variables
+  :func:`action_from_noise` maps standard-normal noise to a reparameterised
+  action with its log-prob, including the tanh change of variables
   ``log pi(a) = log N(u) - sum_i log(1 - tanh(u_i)^2)``, computed stably as
   ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))`` (distrax's Tanh).
 * :class:`TwinCritic`: two independent heads evaluated in one call (their
@@ -22,8 +22,7 @@ batch axes.
 are rounded to, ``"float32"`` (default, exact float32) or ``"bfloat16"``
 (mixed precision: inputs and kernels rounded to bfloat16, products
 accumulated and returned in float32; parameters, biases, activations and
-everything else stay float32). On CPUs with AMX or AVX-512 BF16 units the
-bfloat16 matmuls run several times faster (see ``experiments.bench learner``).
+everything else stay float32).
 """
 
 from __future__ import annotations
@@ -46,8 +45,6 @@ __all__ = [
     "CriticOutput",
     "CriticHead",
     "TwinCritic",
-    "action_distribution",
-    "sample_action",
     "action_from_noise",
     "deterministic_action",
 ]
@@ -136,29 +133,15 @@ class TanhGaussianActor(nn.Module):
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
 
-def action_distribution(mean: jax.Array, log_std: jax.Array) -> distrax.Distribution:
-    """The tanh-squashed diagonal Gaussian, event shape ``[A]``."""
-    base = distrax.MultivariateNormalDiag(loc=mean, scale_diag=jnp.exp(log_std))
-    return distrax.Transformed(base, distrax.Block(distrax.Tanh(), ndims=1))
-
-
-def sample_action(mean: jax.Array, log_std: jax.Array,
-                  key: jax.Array) -> Tuple[jax.Array, jax.Array]:
-    """Reparameterised ``a = tanh(mean + std * eps)`` and ``log pi(a)`` ``[...]``.
-
-    The log-prob is evaluated at the pre-squash sample (no ``atanh``), so it
-    stays finite when ``a`` rounds to +-1.
-    """
-    return action_distribution(mean, log_std).sample_and_log_prob(seed=key)
-
-
 def action_from_noise(mean: jax.Array, log_std: jax.Array,
                       noise: jax.Array) -> Tuple[jax.Array, jax.Array]:
     """``a = tanh(u)``, ``u = mean + std * noise``, and ``log pi(a)`` ``[...]``.
 
-    The same density as :func:`sample_action` with the standard-normal noise
-    given (so a caller can draw all noise of an update in one call):
-    ``log pi(a) = log N(u; mean, std) - sum_i log(1 - tanh(u_i)^2)``.
+    The reparameterised action from standard-normal noise given (so a caller
+    can draw all noise of an update in one call), with the tanh change of
+    variables ``log pi(a) = log N(u; mean, std) - sum_i log(1 - tanh(u_i)^2)``;
+    the log-prob is evaluated at the pre-squash ``u`` (no ``atanh``), so it
+    stays finite when ``a`` rounds to +-1.
     """
     u = mean + jnp.exp(log_std) * noise
     # log N(u; mean, std) from the noise directly (same value, fewer ops).

@@ -42,8 +42,6 @@ __all__ = [
     "segment_windows",
     "windows_of_positions",
     "stored_dtype",
-    "bytes_per_transition",
-    "replay_bytes",
 ]
 
 
@@ -117,21 +115,6 @@ def _check_example(example) -> Transition:
         raise TypeError(f"the example must be a dadac_jax.core.types.Transition, "
                         f"got {type(example).__name__}")
     return example
-
-
-def bytes_per_transition(example: Transition) -> int:
-    """Bytes one stored transition takes (all fields, stored dtypes)."""
-    _check_example(example)
-    return int(sum(int(np.prod(np.shape(x), dtype=np.int64))
-                   * stored_dtype(jnp.result_type(x)).itemsize
-                   for x in jax.tree.leaves(example)))
-
-
-def replay_bytes(capacity_per_env: int, num_envs: int, example) -> int:
-    """Bytes of a whole :class:`ReplayState` (data plus per-row pointers);
-    ``example``: an example :class:`Transition`, or its bytes per transition."""
-    per = int(example) if isinstance(example, (int, np.integer)) else bytes_per_transition(example)
-    return int(capacity_per_env) * int(num_envs) * per + 8 * int(num_envs)
 
 
 def make_replay(capacity_per_env: int, num_envs: int, window: int) -> Replay:

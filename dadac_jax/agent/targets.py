@@ -2,7 +2,8 @@
 
 All functions act on ONE unbatched window of ``K + 1`` consecutive
 transitions ``t .. t+K`` of one environment (index ``k`` = offset); batch them
-with ``jax.vmap``. ``K`` comes from the array shapes, so it is static.
+with ``jax.vmap`` (:func:`mix_offsets` and :func:`zero_where_not` take any
+leading axes). ``K`` comes from the array shapes, so it is static.
 
 Under a random total delay with PMF ``p`` (``p_k = P(delay = k)``), the reward
 caused by the action at step ``t`` arrives ``k`` steps later with probability
@@ -21,7 +22,7 @@ with ``V`` the soft value ``Qbar(s', a') - alpha log pi(a' | s')``,
 ``a' ~ pi(. | s')``. With ``p`` one-hot at 0 this is the plain SAC target.
 The same ``y_k`` formula with a sampled next return ``Z(s', a')`` in place of
 ``Qbar`` gives DSAC-T's sampled-return target ``z_k``
-(:func:`sampled_offset_targets`).
+(:func:`offset_targets` of :func:`sampled_value`).
 
 Offsets that are not valid may hold arbitrary data (even NaN, e.g. the next
 episode or unwritten buffer space): every function here selects them away
@@ -44,19 +45,16 @@ __all__ = [
     "offset_discounts",
     "one_step_target",
     "offset_targets",
-    "sampled_offset_targets",
     "sampled_value",
-    "corrected_target",
+    "mix_offsets",
+    "zero_where_not",
     "clip_to_bound",
 ]
 
 #: ``"offset"``: ``g_k = gamma ** max(k, 1)``; ``"one"``: ``g_k = gamma``.
 DISCOUNT_MODES = ("offset", "one")
 
-#: The default discount mode. ``"one"``: on hopper under the gamma delay it
-#: ended DADAC's runs at 3.5 times the final return of ``"offset"`` (whose
-#: mean discount under double_gaussian, 0.951, is a 20-step horizon instead of
-#: 100); on pendulum the two were within noise (docs/choices.md).
+#: The default discount mode, ``"one"`` (docs/choices.md says why).
 DEFAULT_DISCOUNT_MODE = "one"
 
 
@@ -175,21 +173,6 @@ def one_step_target(reward, next_value, terminated, discount) -> jax.Array:
     return reward + jnp.where(terminated, 0.0, discount * next_value)
 
 
-def sampled_offset_targets(reward: jax.Array, next_mean: jax.Array, next_std: jax.Array,
-                           noise: jax.Array, entropy_term: jax.Array, terminated: jax.Array,
-                           gamma, discount_mode: str = DEFAULT_DISCOUNT_MODE,
-                           noise_clip: float = 3.0) -> jax.Array:
-    """DSAC-T sampled-return targets at every offset, float ``[K+1]``.
-
-    ``z_k = r_{t+k} + g_k (1 - terminated_{t+k})
-    (next_mean_k + next_std_k clip(noise_k, -c, c) - entropy_term_k)``
-
-    with ``entropy_term = alpha log pi(a' | s')`` and ``noise ~ N(0, 1)``.
-    """
-    return offset_targets(reward, sampled_value(next_mean, next_std, noise, entropy_term, noise_clip),
-                          terminated, gamma, discount_mode)
-
-
 def sampled_value(next_mean: jax.Array, next_std: jax.Array, noise: jax.Array,
                   entropy_term: jax.Array, noise_clip: float = 3.0) -> jax.Array:
     """DSAC-T's sampled soft next value (elementwise, any shape):
@@ -198,16 +181,25 @@ def sampled_value(next_mean: jax.Array, next_std: jax.Array, noise: jax.Array,
     return next_mean + next_std * eps - entropy_term
 
 
-def corrected_target(reward: jax.Array, next_value: jax.Array, terminated: jax.Array,
-                     weights: jax.Array, gamma, discount_mode: str = DEFAULT_DISCOUNT_MODE) -> jax.Array:
-    """The delay-corrected target ``sum_k w_k y_k`` (a scalar).
+def mix_offsets(weights: jax.Array, y: jax.Array) -> jax.Array:
+    """The PMF mix of per-offset targets, ``sum_k w_k y_k`` over the last axis.
 
-    ``y_k = r_{t+k} + g_k (1 - terminated_{t+k}) next_value_k``, see
-    :func:`offset_targets`; ``weights`` from :func:`offset_weights`. Offsets
-    with zero weight do not enter (selected away, so NaN there is harmless).
+    ``weights`` from :func:`offset_weights`; offsets with zero weight do not
+    enter (selected away, so NaN there is harmless). With the one-step
+    targets ``y_k`` of :func:`offset_targets` this is the corrected target.
     """
-    y = offset_targets(reward, next_value, terminated, gamma, discount_mode)
-    return jnp.sum(jnp.where(weights > 0, weights * y, 0.0))
+    return jnp.sum(jnp.where(weights > 0, weights * y, 0.0), axis=-1)
+
+
+def zero_where_not(keep: jax.Array, x: jax.Array) -> jax.Array:
+    """``x`` where ``keep`` (broadcast over trailing axes), else 0.
+
+    What unused entries (an unwritten slot, the next episode) are set to
+    before they reach a network: a masked-out NaN still poisons backprop
+    through a net, a zero does not.
+    """
+    keep = keep.reshape(keep.shape + (1,) * (x.ndim - keep.ndim))
+    return jnp.where(keep, x, jnp.zeros((), x.dtype))
 
 
 def clip_to_bound(target: jax.Array, centre: jax.Array, bound: jax.Array) -> jax.Array:

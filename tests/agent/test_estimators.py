@@ -20,13 +20,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dadac_jax.agent import algorithms, learner as L
-from dadac_jax.agent.learner import LearnerConfig
+from dadac_jax.agent import algorithms, estimators as E, learner as L, updates as U
+from dadac_jax.agent.learner_config import LearnerConfig
 from dadac_jax.agent.replay import make_replay, segment_windows
 from dadac_jax.core.types import Batch, Transition
 from tests.agent.test_learner_by_hand import (ACT, B, GAMMA, KEY, OBS, PMF, compiled, f64, initial_state,
                                   make_batch, random_windows, ref_discounts, ref_offset_weights)
-from tests.training.test_train import cli_refusal
+from tests.support.runs import cli_refusal
 
 
 def view_of(batch):
@@ -44,7 +44,7 @@ def test_draws_follow_the_offset_weights():
     flags = [np.asarray(x) for x in (batch.terminated, batch.truncated, batch.mask)]
     w, valid = ref_offset_weights(np.array(PMF), *flags)
     m, keys = 4, jax.random.split(jax.random.key(0), 10_000)
-    draw = jax.jit(jax.vmap(jax.vmap(lambda k, wi: L.draw_offsets(k, wi, m), (None, 0)),
+    draw = jax.jit(jax.vmap(jax.vmap(lambda k, wi: E.draw_offsets(k, wi, m), (None, 0)),
                             (0, None)))
     offsets, weights = draw(keys, jnp.asarray(w, jnp.float32))  # [keys, B, M]
     offsets, weights = np.asarray(offsets), np.asarray(weights)
@@ -61,17 +61,17 @@ def test_draws_follow_the_offset_weights():
 
 def test_draws_are_a_function_of_the_key():
     w = jnp.asarray([0.1, 0.2, 0.3, 0.4])
-    a = L.draw_offsets(jax.random.key(1), w, 8)[0]
-    np.testing.assert_array_equal(a, L.draw_offsets(jax.random.key(1), w, 8)[0])
-    assert not np.array_equal(a, L.draw_offsets(jax.random.key(2), w, 8)[0])
+    a = E.draw_offsets(jax.random.key(1), w, 8)[0]
+    np.testing.assert_array_equal(a, E.draw_offsets(jax.random.key(1), w, 8)[0])
+    assert not np.array_equal(a, E.draw_offsets(jax.random.key(2), w, 8)[0])
 
 
 def test_prepared_draws_gather_their_offsets():
-    """prepare_batch with draws: every entry is its offset's reward, end flag,
+    """prepare with draws: every entry is its offset's reward, end flag,
     next observation; weight-0 entries (samples without weight) zeroed."""
     batch = make_batch()
-    spec = L.make_target_spec(PMF, "offset", offset_samples=3)
-    prep = jax.jit(lambda b, k: L.prepare_batch(spec, view_of(b), k, ACT))(batch, KEY)
+    sampled = E.sampled_offsets(E.make_target_offsets(PMF, "offset"), 3)
+    prep = jax.jit(lambda b, k: sampled.prepare(view_of(b), k, ACT))(batch, KEY)
     off = np.asarray(prep.offsets)
     assert off.shape == (B, 3) and prep.noise.shape == (B, 3, ACT)
     rows = np.arange(B)[:, None]
@@ -95,12 +95,12 @@ def _per_offset_values(seed=3):
     return mean, np.zeros_like(mean), ent
 
 
-def _loss_grad(c, state, distributional, spec, prep, values, batch):
-    tgt = L.critic_targets(spec, prep, batch.terminated, values, jnp.float32(GAMMA),
+def _loss_grad(c, state, distributional, estimator, prep, values, batch):
+    tgt = U.critic_targets(estimator, prep, batch.terminated, values, jnp.float32(GAMMA),
                            jax.random.key(5), distributional)
     obs0 = jnp.where(prep.valid[:, None], batch.obs[:, 0], 0.0)
     act0 = jnp.where(prep.valid[:, None], batch.action[:, 0], 0.0)
-    loss = lambda p: L.critic_loss(  # noqa: E731
+    loss = lambda p: U.critic_loss(  # noqa: E731
         c.learner.critic, p, obs0, act0, tgt, prep.weights, prep.valid, state.b, state.omega,
         state.step == 0, state.hparams.tau_b, distributional, 0.1, 3.0)[0]
     return jax.grad(loss)(state.target_critic)  # any parameters of the critic's shape
@@ -119,22 +119,23 @@ def test_sampled_gradient_is_unbiased(algo):
     mean, std, ent = _per_offset_values()
     std_or_none = (lambda x: jnp.asarray(x)) if distributional else (lambda x: None)
 
-    exact_spec = L.make_target_spec(PMF, "offset")
-    prep = L.prepare_batch(exact_spec, view_of(batch), KEY, ACT)
-    sup = exact_spec.support
-    exact_values = L.TargetValues(jnp.asarray(mean[:, sup]), std_or_none(std[:, sup]),
+    offsets = E.make_target_offsets(PMF, "offset")
+    exact_estimator = E.exact(offsets)
+    prep = exact_estimator.prepare(view_of(batch), KEY, ACT)
+    sup = offsets.support
+    exact_values = U.TargetValues(jnp.asarray(mean[:, sup]), std_or_none(std[:, sup]),
                                   jnp.asarray(ent[:, sup]))
-    exact = _loss_grad(c, state, distributional, exact_spec, prep, exact_values, batch)
+    exact = _loss_grad(c, state, distributional, exact_estimator, prep, exact_values, batch)
 
-    spec = L.make_target_spec(PMF, "offset", offset_samples=2)
+    estimator = E.sampled_offsets(offsets, 2)
 
     def sampled(key):
-        p = L.prepare_batch(spec, view_of(batch), key, ACT)
+        p = estimator.prepare(view_of(batch), key, ACT)
         rows = jnp.arange(B)[:, None]
-        values = L.TargetValues(jnp.asarray(mean)[rows, p.offsets],
+        values = U.TargetValues(jnp.asarray(mean)[rows, p.offsets],
                                 std_or_none(jnp.asarray(std)[rows, p.offsets]),
                                 jnp.asarray(ent)[rows, p.offsets])
-        return _loss_grad(c, state, distributional, spec, p, values, batch)
+        return _loss_grad(c, state, distributional, estimator, p, values, batch)
 
     grads = jax.jit(jax.vmap(sampled))(jax.random.split(jax.random.key(9), 4000))
     flat = lambda g: np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)])  # noqa: E731
@@ -181,8 +182,8 @@ def test_segment_windows_are_consecutive_positions():
 @pytest.mark.parametrize("distributional", [True, False])
 def test_segment_targets_against_numpy(mode, distributional):
     seg = make_segments()
-    spec = L.make_target_spec(PMF, mode, segment_length=LENGTH)
-    prep = L.prepare_batch(spec, view_of(seg), KEY, ACT)
+    estimator = E.segments(E.make_target_offsets(PMF, mode), LENGTH)
+    prep = estimator.prepare(view_of(seg), KEY, ACT)
     p = LENGTH + len(PMF) - 1
     assert prep.next_obs.shape == (SEGMENTS, p, OBS)  # once per position, not per window
     assert np.isfinite(np.asarray(prep.next_obs)).all()  # unwritten positions zeroed
@@ -190,11 +191,11 @@ def test_segment_targets_against_numpy(mode, distributional):
     mean = rng.normal(size=(SEGMENTS, p, 2)).astype(np.float32)
     std = np.abs(rng.normal(size=(SEGMENTS, p, 2))).astype(np.float32) + 0.1
     ent = rng.normal(size=(SEGMENTS, p)).astype(np.float32)
-    values = L.TargetValues(jnp.asarray(mean), jnp.asarray(std) if distributional else None,
+    values = U.TargetValues(jnp.asarray(mean), jnp.asarray(std) if distributional else None,
                             jnp.asarray(ent))
     k_z = jax.random.key(11)
     windows = segment_windows(seg, len(PMF))
-    tgt = L.critic_targets(spec, prep, windows.terminated, values, jnp.float32(GAMMA), k_z,
+    tgt = U.critic_targets(estimator, prep, windows.terminated, values, jnp.float32(GAMMA), k_z,
                            distributional)
 
     xi = np.clip(f64(jax.random.normal(k_z, (SEGMENTS * LENGTH, len(PMF)))), -3, 3)
@@ -278,6 +279,15 @@ def test_update_cycle_equals_sequential_updates_with_an_estimator(kw):
 
 
 # ------------------------------------------------------------- refusals
+
+def test_make_estimator_chooses_one():
+    offsets = E.make_target_offsets(PMF, "one")
+    assert E.make_estimator(offsets).name == "exact"
+    assert E.make_estimator(offsets, offset_samples=2).name == "sampled_offsets"
+    segments = E.make_estimator(offsets, segment_length=LENGTH)
+    assert segments.name == "segments" and segments.segment_length == LENGTH
+
+
 
 @pytest.mark.parametrize("kw, message", [
     (dict(algo="sac", offset_samples=1), "offset_samples=1 applies to the value-corrected "

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from dadac_jax.core import delays
-from dadac_jax.agent.learner import ALGOS, LearnerConfig, LearnerState, make_learner
+from dadac_jax.agent.algorithms import ALGOS
+from dadac_jax.agent.learner import LearnerState, make_learner
+from dadac_jax.agent.learner_config import LearnerConfig
 from dadac_jax.core.types import Batch
 
 OBS, ACT, B = 5, 2, 16

@@ -37,7 +37,8 @@ import numpy as np
 import pytest
 
 from dadac_jax.core import delays
-from dadac_jax.agent.learner import LearnerConfig, make_learner
+from dadac_jax.agent.learner import make_learner
+from dadac_jax.agent.learner_config import LearnerConfig
 from dadac_jax.core.types import Batch
 
 OBS, ACT, B = 3, 2, 8

@@ -1,6 +1,7 @@
-"""Each named part of the learner's update against the numpy references of
-``test_learner_by_hand`` (the same fixture batch, PMF and hyperparameters),
-and the algorithm table."""
+"""Each named part of the learner's update (:mod:`dadac_jax.agent.updates`,
+the exact estimator of :mod:`dadac_jax.agent.estimators`) against the numpy
+references of ``test_learner_by_hand`` (the same fixture batch, PMF and
+hyperparameters), and the algorithm table."""
 
 import math
 
@@ -10,8 +11,8 @@ import numpy as np
 import optax
 import pytest
 
-from dadac_jax.agent import algorithms, baselines, learner as L
-from dadac_jax.agent.learner import LearnerConfig
+from dadac_jax.agent import algorithms, baselines, estimators as E, learner as L, updates as U
+from dadac_jax.agent.learner_config import LearnerConfig
 from tests.agent.test_learner_by_hand import (ACT, B, CLIP_SCALE, DSAC_EPS, GAMMA, KEY, OBS, PMF, TAU_B,
                                   compiled, f64, initial_state, make_batch, ref_discounts,
                                   ref_dsac_t, ref_offset_weights, ref_tanh_gaussian, ref_twin_mse)
@@ -24,20 +25,20 @@ def view_of(batch):
     return L.critic_view(algorithms.get("dadac"), batch, 0, L.default_policy_input)
 
 
-def test_make_target_spec_support():
-    spec = L.make_target_spec(PMF, "one")
-    assert spec.window == 4 and spec.support == slice(1, 4) and not spec.full_support
-    gappy = L.make_target_spec((0.5, 0.0, 0.5), "offset")
+def test_make_target_offsets_support():
+    offsets = E.make_target_offsets(PMF, "one")
+    assert offsets.window == 4 and offsets.support == slice(1, 4) and not offsets.full_support
+    gappy = E.make_target_offsets((0.5, 0.0, 0.5), "offset")
     np.testing.assert_array_equal(gappy.support, [0, 2])
-    assert L.make_target_spec((1.0,), "one").full_support
+    assert E.make_target_offsets((1.0,), "one").full_support
     with pytest.raises(ValueError, match="discount_mode"):
-        L.make_target_spec(PMF, "geometric")
+        E.make_target_offsets(PMF, "geometric")
 
 
-def test_prepare_batch_weights_zeroing_and_support():
+def test_exact_prepare_weights_zeroing_and_support():
     batch = make_batch()
-    spec = L.make_target_spec(PMF, "one")
-    prep = jax.jit(lambda b, k: L.prepare_batch(spec, view_of(b), k, ACT))(batch, KEY)
+    exact = E.exact(E.make_target_offsets(PMF, "one"))
+    prep = jax.jit(lambda b, k: exact.prepare(view_of(b), k, ACT))(batch, KEY)
     flags = [np.asarray(x) for x in (batch.terminated, batch.truncated, batch.mask)]
     w, valid = ref_offset_weights(np.array(PMF), *flags)
     np.testing.assert_allclose(prep.weights, w, rtol=RTOL, atol=ATOL)
@@ -49,7 +50,7 @@ def test_prepare_batch_weights_zeroing_and_support():
         prep.next_obs, np.where(used[..., None], np.asarray(batch.next_obs), 0.0)[:, 1:])
     assert np.isfinite(np.asarray(prep.next_obs)).all()  # sample 4's NaN at t+3 is zeroed
     np.testing.assert_array_equal(prep.noise, np.asarray(jax.random.normal(KEY, (B, 4, ACT)))[:, 1:])
-    back = L.on_window(spec, prep.noise)
+    back = E.on_window(exact.offsets, prep.noise)
     assert back.shape == (B, 4, ACT) and not np.asarray(back[:, 0]).any()
 
 
@@ -59,7 +60,7 @@ def test_target_values_against_numpy():
     rng = np.random.default_rng(0)
     next_obs = rng.normal(size=(B, 3, OBS)).astype(np.float32)
     noise = rng.normal(size=(B, 3, ACT)).astype(np.float32)
-    values = jax.jit(lambda s: L.target_values(
+    values = jax.jit(lambda s: U.target_values(
         c.learner.actor, c.learner.critic, s.params.actor, s.target_critic, s.params.log_alpha,
         next_obs, next_obs, noise))(state)
     mean, log_std = (f64(x) for x in c.actor(state.params.actor, next_obs))
@@ -75,16 +76,16 @@ def test_target_values_against_numpy():
 @pytest.mark.parametrize("distributional", [True, False])
 def test_critic_targets_against_numpy(mode, distributional):
     batch = make_batch()
-    spec = L.make_target_spec(PMF, mode)
-    prep = L.prepare_batch(spec, view_of(batch), KEY, ACT)
+    exact = E.exact(E.make_target_offsets(PMF, mode))
+    prep = exact.prepare(view_of(batch), KEY, ACT)
     rng = np.random.default_rng(3)
     mean = rng.normal(size=(B, 3, 2)).astype(np.float32)
     std = np.abs(rng.normal(size=(B, 3, 2))).astype(np.float32) + 0.1
     ent = rng.normal(size=(B, 3)).astype(np.float32)
-    values = L.TargetValues(jnp.asarray(mean), jnp.asarray(std) if distributional else None,
+    values = U.TargetValues(jnp.asarray(mean), jnp.asarray(std) if distributional else None,
                             jnp.asarray(ent))
     k_z = jax.random.PRNGKey(11)
-    tgt = L.critic_targets(spec, prep, batch.terminated, values, jnp.float32(GAMMA), k_z,
+    tgt = U.critic_targets(exact, prep, batch.terminated, values, jnp.float32(GAMMA), k_z,
                            distributional)
 
     w = f64(prep.weights)
@@ -119,13 +120,13 @@ def test_critic_loss_value_and_gradient_against_numpy(algo, which):
     w = rng.dirichlet(np.ones(4), size=B).astype(np.float32)
     y = rng.normal(size=(B, 4)).astype(np.float32)
     z = (y + rng.normal(size=(B, 4))).astype(np.float32)
-    tgt = L.CriticTargets(jnp.asarray(y), jnp.asarray(np.sum(w * y, -1)),
+    tgt = U.CriticTargets(jnp.asarray(y), jnp.asarray(np.sum(w * y, -1)),
                           jnp.asarray(z) if distributional else None)
     obs = rng.normal(size=(B, OBS)).astype(np.float32)
     act = rng.uniform(-1, 1, size=(B, ACT)).astype(np.float32)
 
     def loss(params):
-        return L.critic_loss(c.learner.critic, params, obs, act, tgt, w, valid, state.b,
+        return U.critic_loss(c.learner.critic, params, obs, act, tgt, w, valid, state.b,
                              state.omega, state.step == 0, jnp.float32(TAU_B), distributional,
                              DSAC_EPS, CLIP_SCALE)
 
@@ -166,7 +167,7 @@ def test_policy_loss_against_numpy():
     mask = np.array([True] * 6 + [False] * 2)
     alpha = jnp.float32(0.7)
     key = jax.random.PRNGKey(4)
-    loss, log_prob = jax.jit(lambda s: L.policy_loss(
+    loss, log_prob = jax.jit(lambda s: U.policy_loss(
         c.learner.actor, c.learner.critic, s.params.actor, s.params.critic, x, x, mask, alpha,
         key))(state)
     mean, log_std = (f64(v) for v in c.actor(state.params.actor, x))
@@ -178,14 +179,14 @@ def test_policy_loss_against_numpy():
 
 
 def test_the_algorithm_table_is_what_the_learner_uses():
-    assert L.ALGOS == algorithms.ALGOS == tuple(algorithms.ALGORITHMS)
+    assert algorithms.ALGOS == tuple(algorithms.ALGORITHMS)
     delay_max, delay_mean = 6, 2.097
     for name, row in algorithms.ALGORITHMS.items():
         config = LearnerConfig(algo=name)
         assert config.algorithm is row
         assert (config.distributional, config.value_correction) == (row.distributional,
                                                                     row.value_correction)
-        assert L.ALGO_DESCRIPTIONS[name] == row.description
+        assert algorithms.ALGO_DESCRIPTIONS[name] == row.description
     rows = algorithms.ALGORITHMS
     assert rows["state_aug_mlp"].history(delay_max, delay_mean, None) == 6
     assert rows["bpql"].history(delay_max, delay_mean, None) == 2
@@ -202,11 +203,13 @@ def test_the_algorithm_table_is_what_the_learner_uses():
         LearnerConfig(algo="ppo")
 
 
-def _uspec(c):
+def _constants(c):
     cfg = c.learner.config
-    return L.UpdateSpec(c.learner.actor, c.learner.critic, optax.scale_by_adam(eps=cfg.adam_eps),
-                        L.make_target_spec(c.learner.pmf, cfg.discount_mode), cfg.distributional,
-                        cfg.dsac_eps, cfg.clip_scale, cfg.target_policy, cfg.target_policy_tau)
+    exact = E.exact(E.make_target_offsets(c.learner.pmf, cfg.discount_mode))
+    return U.UpdateConstants(c.learner.actor, c.learner.critic,
+                             optax.scale_by_adam(eps=cfg.adam_eps), exact, cfg.distributional,
+                             cfg.dsac_eps, cfg.clip_scale, cfg.target_policy,
+                             cfg.target_policy_tau)
 
 
 @pytest.mark.parametrize("algo", ["dadac", "sac"])
@@ -216,20 +219,20 @@ def test_critic_update_against_the_by_hand_reference(algo):
     c = compiled(algo, "one")
     state = initial_state(c, "fresh")
     batch = make_batch()
-    uspec = _uspec(c)
+    consts = _constants(c)
     k_critic, _ = jax.random.split(KEY)  # the keys update() derives for its critic half
     k_next, k_z = jax.random.split(k_critic)
 
     @jax.jit
     def run(state, batch):
-        window = uspec.targets.window
+        window = consts.estimator.offsets.window
         b = jax.tree.map(lambda x: x[:, :window], batch)
         view = view_of(b)
-        prep = L.prepare_batch(uspec.targets, view, k_next, ACT)
-        values = L.target_values(uspec.actor, uspec.critic, state.params.actor,
+        prep = consts.estimator.prepare(view, k_next, ACT)
+        values = U.target_values(consts.actor, consts.critic, state.params.actor,
                                  state.target_critic, state.params.log_alpha, prep.next_input,
                                  prep.next_obs, prep.noise)
-        return L.critic_update(uspec, state, b, prep, values, k_z)
+        return U.critic_update(consts, state, b, prep, values, k_z)
 
     new_state, metrics = run(state, batch)
     want = reference_update(c, state, batch, KEY, algo, "one")
@@ -245,9 +248,9 @@ def test_critic_update_against_the_by_hand_reference(algo):
 def test_policy_update_polyak_and_temperature_direction():
     c = compiled("dadac", "one")
     state = initial_state(c, "fresh")
-    uspec = _uspec(c)
+    consts = _constants(c)
     batch = make_batch()
-    new = jax.jit(lambda s: L.policy_update(uspec, s, view_of(batch), jax.random.PRNGKey(2)))(state)
+    new = jax.jit(lambda s: U.policy_update(consts, s, view_of(batch), jax.random.PRNGKey(2)))(state)
     tau = float(state.hparams.tau)
     for old_t, online, new_t in zip(jax.tree.leaves(state.target_critic),
                                     jax.tree.leaves(state.params.critic),

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from dadac_jax.agent import losses
-from dadac_jax.agent.networks import action_from_noise, sample_action
+from dadac_jax.agent.networks import action_from_noise
+from tests.agent.reference import sample_action
 
 
 def numpy_dsac_t_grads(mu, sigma, y, z, w, b, omega, eps):
@@ -46,8 +47,6 @@ def test_dsac_t_gradient_equals_closed_form(seed):
     # Targets, clipping centre, b and omega carry no gradient.
     for g in (g_y, g_z, g_b, g_omega):
         np.testing.assert_array_equal(g, np.zeros_like(g))
-    closed = losses.dsac_t_gradients(mu, sigma, y, z, w, b, omega, eps)
-    np.testing.assert_allclose(closed, (want_mu, want_sigma), rtol=1e-5, atol=1e-6)
 
 
 def test_dsac_t_fixed_point_is_the_target_distribution():
@@ -119,5 +118,9 @@ def test_tanh_gaussian_log_prob():
     # Saturated actions: finite log-prob (the naive formula gives inf).
     a, lp = action_from_noise(jnp.full((3,), 30.0), jnp.zeros(3), jnp.zeros(3))
     assert np.all(np.abs(a) == 1.0) and np.isfinite(lp)
-    a, lp = sample_action(jnp.zeros((5, 3)), jnp.zeros((5, 3)), jax.random.key(0))
-    assert a.shape == (5, 3) and lp.shape == (5,) and np.all(np.isfinite(lp))
+    # distrax's tanh-transformed Gaussian: the same action and density
+    key = jax.random.key(0)
+    a_ref, lp_ref = sample_action(mean, log_std, key)
+    a, lp = action_from_noise(mean, log_std, jax.random.normal(key, mean.shape))
+    np.testing.assert_allclose(a, a_ref, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(lp, lp_ref, rtol=1e-5, atol=1e-5)

@@ -1,12 +1,14 @@
 """Replay: time order, masks at the write head and the overwrite point, episodes."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from dadac_jax.agent import targets
-from dadac_jax.agent.replay import bytes_per_transition, make_replay, replay_bytes
+from dadac_jax.agent.replay import make_replay
 from dadac_jax.core.types import Batch, Transition
 
 
@@ -143,11 +145,16 @@ def test_bad_inputs_are_refused():
         r.add(s, bad)
 
 
-def test_bytes_per_transition_humanoid():
+def replay_nbytes(capacity_per_env, num_envs, ex):
+    """Bytes of the state ``Replay.init`` builds (shapes only, nothing allocated)."""
+    state = jax.eval_shape(make_replay(capacity_per_env, num_envs, 1).init, ex)
+    return sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(state))
+
+
+def test_stored_bytes_per_transition_humanoid():
     ex = example(obs=244, act=17)
-    # obs + next_obs 2 x 244 x 4, action 17 x 4, reward 4, two bool flags
-    assert bytes_per_transition(ex) == 2 * 244 * 4 + 17 * 4 + 4 + 2 == 2026
-    total = replay_bytes(1_000_000, 1, ex)
-    assert total < 2.1e9  # about 1.9 GiB: fits 24 GiB with room to train
+    # obs + next_obs 2 x 244 x 4, action 17 x 4, reward 4, two bool flags; int32 pos, count
+    assert replay_nbytes(10, 1, ex) == 10 * (2 * 244 * 4 + 17 * 4 + 4 + 2) + 8 == 10 * 2026 + 8
+    assert replay_nbytes(1_000_000, 1, ex) < 2.1e9  # about 1.9 GiB: fits 24 GiB with room to train
     with_true = example(obs=244, act=17, extras={"true_obs": jnp.zeros((244,))})
-    assert bytes_per_transition(with_true) == 2026 + 976
+    assert replay_nbytes(10, 1, with_true) == 10 * (2026 + 976) + 8

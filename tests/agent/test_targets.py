@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from dadac_jax.agent import targets
+from tests.agent.reference import corrected_target, sampled_offset_targets
 
 MODES = ("offset", "one")
 
@@ -74,7 +75,7 @@ def test_weights_and_targets_match_numpy_loops_on_every_flag_pattern(pmf, mode):
 
     w, valid = jax.jit(jax.vmap(
         lambda a, b, c: targets.offset_weights(pmf, a, b, in_buffer=c)))(te, tr, ib)
-    y = jax.jit(jax.vmap(lambda r, v, t, ww: targets.corrected_target(r, v, t, ww, gamma, mode)))(
+    y = jax.jit(jax.vmap(lambda r, v, t, ww: corrected_target(r, v, t, ww, gamma, mode)))(
         reward, value, te, w)
     w, valid, y = np.asarray(w), np.asarray(valid), np.asarray(y)
     assert np.all(np.isfinite(w)) and np.all(np.isfinite(y))
@@ -125,8 +126,8 @@ def test_bad_discount_mode_is_refused_by_name():
     with pytest.raises(ValueError, match="'two'"):
         targets.offset_discounts(3, 0.9, "two")
     with pytest.raises(ValueError, match="'gamma'"):
-        targets.corrected_target(jnp.zeros(2), jnp.zeros(2), jnp.zeros(2, bool),
-                                 jnp.array([1.0, 0.0]), 0.9, discount_mode="gamma")
+        targets.offset_targets(jnp.zeros(2), jnp.zeros(2), jnp.zeros(2, bool), 0.9,
+                               discount_mode="gamma")
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -142,22 +143,22 @@ def test_one_hot_at_zero_is_exactly_the_sac_target(mode):
     gamma = np.float32(0.99)
     pmf = jnp.array([1.0] + [0.0] * (n - 1))
     w, valid = jax.vmap(lambda a, c: targets.offset_weights(pmf, a, c))(term, trunc)
-    y = jax.vmap(lambda r, v, t, ww: targets.corrected_target(r, v, t, ww, gamma, mode))(
+    y = jax.vmap(lambda r, v, t, ww: corrected_target(r, v, t, ww, gamma, mode))(
         reward, value, term, w)
     sac = reward[:, 0] + gamma * (1.0 - term[:, 0].astype(np.float32)) * value[:, 0]
     assert bool(jnp.all(valid))
     np.testing.assert_array_equal(np.asarray(y), sac.astype(np.float32))
     # Window of one (what sac/dsac sample) is the same thing.
-    y1 = jax.vmap(lambda r, v, t: targets.corrected_target(r, v, t, jnp.ones(1), gamma, mode))(
+    y1 = jax.vmap(lambda r, v, t: corrected_target(r, v, t, jnp.ones(1), gamma, mode))(
         reward[:, :1], value[:, :1], term[:, :1])
     np.testing.assert_array_equal(np.asarray(y1), sac.astype(np.float32))
 
 
 def test_sampled_targets_use_clipped_noise():
     r = jnp.array([1.0, 2.0])
-    z = targets.sampled_offset_targets(r, jnp.array([3.0, 4.0]), jnp.array([2.0, 1.0]),
-                                       jnp.array([10.0, -0.5]), jnp.array([0.5, 0.25]),
-                                       jnp.array([False, False]), 0.9, "one")
+    z = sampled_offset_targets(r, jnp.array([3.0, 4.0]), jnp.array([2.0, 1.0]),
+                               jnp.array([10.0, -0.5]), jnp.array([0.5, 0.25]),
+                               jnp.array([False, False]), 0.9, "one")
     np.testing.assert_allclose(z, [1.0 + 0.9 * (3.0 + 2.0 * 3.0 - 0.5),
                                    2.0 + 0.9 * (4.0 - 0.5 - 0.25)], rtol=1e-6)
 
@@ -203,7 +204,7 @@ def test_chain_fixed_point_matches_linear_solve(mode):
 
     def operator(v):
         nv = v[paths[:, 1:]]  # V(next_obs_{t+k}) = V(s_{t+k+1})
-        y = jax.vmap(lambda r, x, t, ww: targets.corrected_target(r, x, t, ww, gamma, mode))(
+        y = jax.vmap(lambda r, x, t, ww: corrected_target(r, x, t, ww, gamma, mode))(
             rewards, nv, no_end, w)
         return jax.ops.segment_sum(jnp.asarray(prob, jnp.float32) * y, start, num_segments=s)
 
@@ -278,7 +279,7 @@ def test_chain_with_episode_ends_fixed_point_matches_linear_solve(mode):
     def operator(v):
         nv = jnp.where(jnp.asarray(garbage), jnp.nan, v[nxt])  # NaN must not leak
         nv = jnp.where(jnp.asarray(term), jnp.nan, nv)  # nor a terminal next value
-        y = jax.vmap(lambda r, x, t, ww: targets.corrected_target(r, x, t, ww, gamma, mode))(
+        y = jax.vmap(lambda r, x, t, ww: corrected_target(r, x, t, ww, gamma, mode))(
             rew, nv, term, w)
         return jax.ops.segment_sum(jnp.asarray(probs) * y, starts, num_segments=s)
 
