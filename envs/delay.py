@@ -19,26 +19,13 @@
    held one. The agent's reward is the cumulative reward of the packet it now
    holds minus that of the packet it held before. So the agent's rewards sum
    to the env's rewards over each episode.
-
-   Implementation: instead of the cumulative sum, each packet stores its own
-   step's env reward, and the agent's reward is the sum over the packets
-   created after the old held one up to the new one. That is the same number
-   (all those packets are still in the ring buffer, see below) without the
-   float32 cancellation error of subtracting two large cumulative sums.
 6. The agent's episode ends (``done = 1``) at the step it receives a packet
    carrying a flag. Only then are the simulator, both queues and all counters
    reset (with ``auto_reset=True``, in the same step, Brax style).
 
-Every packet arrives within ``max_delay`` steps, so each stream is a ring
-buffer of ``max_delay + 1`` slots indexed by creation step modulo the size;
-"newest arrived" is a masked argmax over it. All per-step work is O(max_delay)
-work on small arrays (no Python loops over time): payload rows (observations,
-actions) are written with an in-place dynamic update and read with one
-dynamic index (a batched scatter/gather under ``vmap``, measured cheaper than
-one-hot selects over the whole buffer); the small per-slot metadata (send
-step, arrival step, reward, flags) uses one-hot selects. On an episode reset
-every slot is marked empty (``sent = -1``); payload rows of empty slots are
-never read and are overwritten before they can be, so they are not cleared.
+Every packet arrives within ``max_delay`` steps: each stream is a ring buffer
+of ``max_delay + 1`` slots (:mod:`dadac_envs.delay_queues`, which also says
+how the agent's reward is summed without float32 cancellation).
 
 Delays are drawn per env and per packet from the key in the state (inverse
 CDF of one uniform per packet; the key is split every step): identical keys
@@ -49,57 +36,8 @@ Conventions (``t`` = index of the step being taken, the reset state is "step
 once; the zero action counts as sent at step -1. Hence ``obs_age`` is
 ``t - creation step`` of the held packet (0 at reset and with no delay; ``k``
 once ``t >= k - 1`` under a fixed delay ``k``) and ``action_age`` is
-``t - send step`` of the applied action.
-
-``state.info`` keys (all present at reset and after every step, fixed dtypes):
-
-  ``obs_age``      int32    steps since the held observation was created
-  ``action_age``   int32    steps since the applied action was sent
-  ``true_obs``     float32  [obs_size] observation of the current simulator state
-  ``env_reward``   float32  the simulator's reward this step (0 while frozen)
-  ``env_terminated``, ``env_truncated`` float32  the simulator's own flags after
-                   this step (undelayed; they stay 1 while it is frozen)
-  ``env_stepped``  float32  1 when physics advanced this step, 0 while frozen
-                   (and at reset): the undelayed transition is a real one
-  ``terminated``   float32  flag in the delivered packet (agent side)
-  ``truncated``    float32  time-limit flag in the delivered packet (agent side)
-  ``next_obs``     float32  delivered observation before any auto-reset
-  ``next_true_obs`` float32 simulator observation before any auto-reset
-  ``action_history`` float32 [H, action_size] last H actions sent, oldest
-                   first (after step t it ends with a_t), only when H > 0
-  ``next_action_history`` the same before any auto-reset, only when H > 0
-  ``obs_delay_sample``, ``action_delay_sample`` int32, the delays drawn for
-                   this step's two packets, only with ``record_delays=True``
-  ``obs_arrivals`` int32    [K_o + 1] entry ``d``: how many observation packets
-                   reached the agent this step (arrival step ``t``) with delay
-                   ``d`` (arrival minus creation step); zeros at reset
-  ``action_arrivals`` int32 [K_a + 1] the same for the action packets that
-                   reached the simulator this step
-
-``K_o`` and ``K_a`` are the largest delays of the two ring buffers (their
-sizes minus one; ``K_o`` covers both observation distributions when the
-delay switches, see below). The arrival counts are what a real agent can
-measure of the delays: each arriving packet carries its send stamp. Every
-packet that arrives counts, also one that is dropped because it is older than
-the packet already held (or than the action already applied); the initial
-observation (created at step -1, delivered at once) is not a delayed packet
-and never counts. On a real system the agent reads the observation arrivals
-when they happen, but learns the action arrivals only one observation later,
-from the simulator's packets, which carry the send stamps of the actions it
-applied; here both are reported in the step they happen. The counts are taken
-from the step's ring buffers before any auto-reset, and packets still in
-flight when an episode ends are discarded with the queues and never counted:
-the arrivals are censored at each episode end, which slightly favours short
-delays (a long-delayed packet is more likely to be still in flight). Over a
-run with no episode end, the counts of each delay add up exactly to the
-number of packets drawn with that delay that have arrived.
-
-With auto-reset, ``obs``, ``obs_age``, ``action_age``, ``true_obs`` and
-``action_history`` describe the state after the reset (the new episode's
-first observation, ages 0, zero history); ``reward``, ``done``,
-``env_reward``, the ``env_*`` flags, ``terminated``, ``truncated`` and the ``next_*`` keys describe
-the transition that just ended. When ``done`` is 0 the ``next_*`` keys equal
-their current counterparts.
+``t - send step`` of the applied action. The ``state.info`` keys, and what
+they describe around an auto-reset: :mod:`dadac_envs.delay_info`.
 
 Drift (``obs_delay_switch=(S, delay)``): the observation delay of the packet
 created at a step whose ``clock`` is ``>= S`` is drawn from the second
@@ -111,9 +49,9 @@ the queues (``clock``, ``obs_switch_at``: ``S`` is set by ``reset`` and
 carried unchanged), so the switch firing compiles nothing, and one compiled
 step serves any ``S`` written into the state. The observation ring has
 ``max(K_1, K_2) + 1`` slots. Packets still in flight at the switch keep their
-old delays. Without a switch both fields are None and everything is as
-before, bitwise. ``obs_delay`` and ``total_delay`` are the distributions
-before the switch; :meth:`DelayWrapper.obs_delay_at` and
+old delays. Without a switch both fields are None (no leaves) and the step
+draws from ``obs_delay`` alone. ``obs_delay`` and ``total_delay`` are the
+distributions before the switch; :meth:`DelayWrapper.obs_delay_at` and
 :meth:`DelayWrapper.total_delay_at` give those in force at an env step.
 (The int32 clock wraps after 2**31 steps of one env.)
 
@@ -129,97 +67,29 @@ key keeps advancing, so delay draws are never reused.
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import Env, State
 from flax import struct
-from jax import lax
 
 from dadac_jax.core import delays as delays_lib
-from dadac_jax.core import env_info
 from dadac_jax.core.validation import check_int
 
+from .canonical import canonicalize
+from .delay_info import STEP_INFO_KEYS, step_info
+from .delay_queues import (PAYLOAD_FIELDS, DelayQueues, arrivals, deliver, draw_delay, empty_queues,
+                           send_action, send_observation, where_tree)
+
 __all__ = ["DelayWrapper", "DelayState", "DelayQueues", "canonicalize", "SIM_RESET_MODES",
-           "PAYLOAD_FIELDS", "resolve_switch"]
+           "PAYLOAD_FIELDS", "STEP_INFO_KEYS", "resolve_switch"]
 
 SIM_RESET_MODES = ("fresh", "cached")
 
-#: Queue fields holding packet contents. On an episode reset they are not
-#: cleared: the slots are marked empty and their rows can never be read.
-PAYLOAD_FIELDS = ("act_buf", "obs_buf", "obs_reward", "obs_term", "obs_trunc")
-
 _F32 = jnp.float32
 _I32 = jnp.int32
-
-
-def _canonical_leaf(x):
-    x = jnp.asarray(x)
-    dt = x.dtype
-    if jnp.issubdtype(dt, jnp.floating):
-        target = _F32
-    elif jnp.issubdtype(dt, jnp.bool_):
-        target = jnp.bool_
-    elif jnp.issubdtype(dt, jnp.unsignedinteger):
-        target = jnp.uint32
-    elif jnp.issubdtype(dt, jnp.integer):
-        target = _I32
-    else:  # PRNG key arrays and anything exotic: leave as is
-        return x
-    # convert_element_type also drops weak types, so reset and step agree.
-    return lax.convert_element_type(x, target)
-
-
-def canonicalize(tree):
-    """Casts every leaf to a fixed dtype (float32/int32/uint32/bool), not weak.
-
-    Brax envs return e.g. a strong float32 ``done`` from ``reset`` and a weak
-    one from ``step``; a jitted step fed its own output would then compile
-    twice. Casting both to the same types makes the pytrees identical.
-    Also rebuilds every container, so in-place ``dict`` updates made by
-    wrapped envs (``state.info[...] = ...``) cannot reach the caller's copy.
-    """
-    return jax.tree.map(_canonical_leaf, tree)
-
-
-#: ``info`` keys describing the step just taken (not the state after it): a
-#: transition reads these, and every ``next_*`` key, from the state *after*
-#: the step, and the other keys from the state it acted in.
-#: The ``info`` keys that describe the step just taken (:mod:`dadac_jax.core.env_info`).
-STEP_INFO_KEYS = env_info.STEP_FIELDS
-
-
-@struct.dataclass
-class DelayQueues:
-    """Internal state of the delay transform (one env, unbatched)."""
-
-    key: jax.Array            # uint32[2], advances every step and across episodes
-    t: jax.Array              # int32, agent steps taken in this episode
-    # action stream: ring buffer indexed by send step % (K_a + 1)
-    act_buf: jax.Array        # f32 [K_a+1, A]
-    act_sent: jax.Array       # i32 [K_a+1], -1 = empty
-    act_arrive: jax.Array     # i32 [K_a+1]
-    applied: jax.Array        # f32 [A], the action the simulator applies
-    applied_sent: jax.Array   # i32, its send step (-1 = the zero action)
-    # observation stream: ring buffer indexed by creation step % (K_o + 1)
-    obs_buf: jax.Array        # f32 [K_o+1, O]
-    obs_sent: jax.Array       # i32 [K_o+1], creation step, -1 = empty
-    obs_arrive: jax.Array     # i32 [K_o+1]
-    obs_reward: jax.Array     # f32 [K_o+1], env reward of the creating step (0 for copies)
-    obs_term: jax.Array       # bool [K_o+1]
-    obs_trunc: jax.Array      # bool [K_o+1]
-    held_obs: jax.Array       # f32 [O], the agent's observation
-    held_sent: jax.Array      # i32, its creation step (-1 = initial obs)
-    held_term: jax.Array      # bool
-    held_trunc: jax.Array     # bool
-    history: Optional[jax.Array]  # f32 [H, A] or None
-    sim: Any                  # inner sim State without pipeline_state (dict)
-    sim_init: Any             # cached initial inner sim State ("cached") or None
-    # only with an observation-delay switch (None otherwise):
-    clock: Optional[jax.Array] = None          # i32, steps since the explicit reset
-    obs_switch_at: Optional[jax.Array] = None  # i32, clock from which the second P_o holds
 
 
 @struct.dataclass
@@ -232,21 +102,6 @@ class DelayState(State):
     """
 
     delay: Optional[DelayQueues] = None
-
-
-def _where(c, x, y):
-    """``jnp.where`` over matching pytrees with a scalar condition."""
-    return jax.tree.map(lambda a, b: jnp.where(c, a, b), x, y)
-
-
-def _arrivals(sent, arrive, t):
-    """Per delay ``d`` (index), how many packets of a ring buffer arrive at
-    step ``t`` with delay ``d``: a one-hot compare-and-sum over the slots
-    (each slot's delay is its arrival minus its send step, at most the ring
-    size minus one; empty slots, ``sent = -1``, never count)."""
-    n = sent.shape[0]
-    delay = jnp.where((sent >= 0) & (arrive == t), arrive - sent, jnp.int32(-1))
-    return jnp.sum(delay[:, None] == jnp.arange(n, dtype=_I32)[None, :], axis=0, dtype=_I32)
 
 
 def resolve_switch(spec):
@@ -268,18 +123,6 @@ def resolve_switch(spec):
     except (TypeError, ValueError) as e:
         raise ValueError(f"obs_delay_switch delay {delay!r} is not a delay: {e}") from e
     return step, dist
-
-
-def _newest_arrived(sent, arrive, t, held_sent):
-    """Masked argmax over a ring buffer: the newest packet that has arrived by
-    ``t`` and is newer than the held one (older late arrivals are dropped).
-    Returns (its slot, found?, its send step or ``held_sent``)."""
-    ok = (arrive <= t) & (sent > held_sent)
-    score = jnp.where(ok, sent, jnp.int32(-2))
-    slot = jnp.argmax(score).astype(_I32)
-    best = score[slot]
-    found = best > held_sent
-    return slot, found, jnp.where(found, best, held_sent)
 
 
 class DelayWrapper(Env):
@@ -337,6 +180,7 @@ class DelayWrapper(Env):
         self._sim_reset_fn = jax.jit(lambda key: canonicalize(self.env.reset(key)))
         self._sim_step_fn = jax.jit(lambda s, a: canonicalize(self.env.step(s, a)))
 
+    # ------------------------------------------------------------------ API
     # ------------------------------------------------------------------ API
     @property
     def obs_delay(self) -> delays_lib.DelayDistribution:
@@ -443,14 +287,6 @@ class DelayWrapper(Env):
 
     # ------------------------------------------------------------ internals
     @staticmethod
-    def _draw(dist: delays_lib.DelayDistribution, u: jax.Array) -> jax.Array:
-        """Inverse-CDF draw from one uniform ``u`` in [0, 1): P(d = k) = pmf[k]."""
-        if dist.is_deterministic:
-            return jnp.int32(dist.max_delay)
-        cdf = np.cumsum(np.asarray(dist.pmf, np.float64))[:-1].astype(np.float32)
-        return jnp.sum(u >= jnp.asarray(cdf)).astype(_I32)
-
-    @staticmethod
     def _flags(sim: State):
         done = sim.done > 0
         trunc = jnp.asarray(sim.info.get("truncation", jnp.zeros((), _F32))) > 0
@@ -462,66 +298,64 @@ class DelayWrapper(Env):
 
     def _init_queues(self, sim: State, key, sim_init) -> DelayQueues:
         """Queues of a new episode whose simulator state is ``sim``."""
-        ka, ko = self._action_delay.max_delay + 1, self._obs_slots
-        obs = jnp.asarray(sim.obs, _F32)
-        a = self.action_size
-        empty = lambda n: jnp.full((n,), -1, _I32)
-        return DelayQueues(
-            key=key,
-            t=jnp.zeros((), _I32),
-            act_buf=jnp.zeros((ka, a), _F32),
-            act_sent=empty(ka),
-            act_arrive=jnp.zeros((ka,), _I32),
-            applied=jnp.zeros((a,), _F32),
-            applied_sent=jnp.full((), -1, _I32),
-            obs_buf=jnp.zeros((ko,) + obs.shape, _F32),
-            obs_sent=empty(ko),
-            obs_arrive=jnp.zeros((ko,), _I32),
-            obs_reward=jnp.zeros((ko,), _F32),
-            obs_term=jnp.zeros((ko,), bool),
-            obs_trunc=jnp.zeros((ko,), bool),
-            held_obs=obs,
-            held_sent=jnp.full((), -1, _I32),
-            held_term=jnp.zeros((), bool),
-            held_trunc=jnp.zeros((), bool),
-            history=jnp.zeros((self._history, a), _F32) if self._history else None,
-            sim=dict(obs=sim.obs, reward=sim.reward, done=sim.done, metrics=sim.metrics,
-                     info=sim.info),
-            sim_init=sim_init,
-            clock=None if self._obs_switch is None else jnp.zeros((), _I32),
-            obs_switch_at=(None if self._obs_switch is None
-                           else jnp.asarray(self._obs_switch[0], _I32)),
-        )
+        return empty_queues(sim, key, sim_init, action_slots=self._action_delay.max_delay + 1,
+                            obs_slots=self._obs_slots, action_size=self.action_size,
+                            history=self._history,
+                            switch_at=None if self._obs_switch is None else self._obs_switch[0])
 
     @staticmethod
     def _sim_state(pipeline_state, q: DelayQueues) -> State:
         return State(pipeline_state=pipeline_state, **q.sim)
 
-    def _info(self, q: DelayQueues, *, env_reward, env_flags, terminated, truncated, next_obs,
-              next_true_obs, next_history, d_o, d_a, obs_arrivals, action_arrivals) -> dict:
-        t_now = q.t - 1  # index of the step just taken (-1 at reset)
-        info = dict(
-            obs_age=(t_now - q.held_sent).astype(_I32),
-            action_age=(t_now - q.applied_sent).astype(_I32),
-            true_obs=jnp.asarray(q.sim["obs"], _F32),
-            env_reward=jnp.asarray(env_reward, _F32),
-            env_terminated=jnp.asarray(env_flags[0], _F32),
-            env_truncated=jnp.asarray(env_flags[1], _F32),
-            env_stepped=jnp.asarray(env_flags[2], _F32),
-            terminated=jnp.asarray(terminated, _F32),
-            truncated=jnp.asarray(truncated, _F32),
-            next_obs=jnp.asarray(next_obs, _F32),
-            next_true_obs=jnp.asarray(next_true_obs, _F32),
-            obs_arrivals=jnp.asarray(obs_arrivals, _I32),
-            action_arrivals=jnp.asarray(action_arrivals, _I32),
-        )
-        if self._history:
-            info["action_history"] = q.history
-            info["next_action_history"] = next_history
-        if self.record_delays:
-            info["obs_delay_sample"] = jnp.asarray(d_o, _I32)
-            info["action_delay_sample"] = jnp.asarray(d_a, _I32)
-        return info
+    def _info(self, q: DelayQueues, **values) -> dict:
+        """:func:`dadac_envs.delay_info.step_info` of this wrapper."""
+        return step_info(q, history=self._history, record_delays=self.record_delays, **values)
+
+    def _draw_delays(self, q: DelayQueues, key):
+        """``(d_a, d_o)``: the delays of this step's action and observation
+        packets, from one uniform each (the observation delay from the
+        distribution of the queues' clock)."""
+        # One uniform per packet: the two delays of a step are independent.
+        u = jax.random.uniform(key, (2,), _F32)
+        d_a = draw_delay(self._action_delay, u[0])
+        d_o = draw_delay(self._obs_delay, u[1])
+        if self._obs_switch is not None:  # drift: same uniform, the distribution of the clock
+            d_o = jnp.where(q.clock >= q.obs_switch_at, draw_delay(self._obs_switch[1], u[1]), d_o)
+        return d_a, d_o
+
+    def _physics(self, pipeline_state, q: DelayQueues, applied):
+        """Step 3: the simulator applies ``applied``, frozen once it is done.
+        Returns ``(sim, frozen, env_reward, terminated, truncated)``."""
+        sim_prev = self._sim_state(pipeline_state, q)
+        frozen = sim_prev.done > 0
+        # (envs mutate state.info / metrics in place: jit hands them fresh containers)
+        sim_next = self._sim_step_fn(sim_prev, applied)
+        sim = where_tree(frozen, sim_prev, sim_next)
+        env_reward = jnp.where(frozen, jnp.zeros((), _F32), sim.reward)
+        term, trunc = self._flags(sim)
+        return sim, frozen, env_reward, term, trunc
+
+    def _reset_ended(self, q: DelayQueues, nq: DelayQueues, done, keys, pipeline_state):
+        """Step 6: where the agent's episode ended (``done``), the simulator,
+        queues and counters of a new episode; else ``nq`` as it is. ``q``:
+        the queues before the step, ``keys``: the step's split of its key
+        (``keys[2]`` resets a fresh simulator). Returns the queues and the
+        simulator's pipeline state."""
+        new_sim = self._sim_reset(keys[2]) if self.sim_reset == "fresh" else q.sim_init
+        rq = self._init_queues(new_sim, nq.key, None)  # the key runs on across episodes
+        pipeline_state = where_tree(done, new_sim.pipeline_state, pipeline_state)
+        # Queues are reset by marking every slot empty (sent = -1). Payload
+        # rows of empty slots are unreachable (every read is masked by the
+        # metadata) and are overwritten before they become reachable, so
+        # they are not cleared: that would cost a pass over the buffers.
+        # The clock and the switch step run on across episodes.
+        keep = dict(act_buf=nq.act_buf, obs_buf=nq.obs_buf, obs_reward=nq.obs_reward,
+                    obs_term=nq.obs_term, obs_trunc=nq.obs_trunc, sim_init=None,
+                    clock=nq.clock, obs_switch_at=nq.obs_switch_at)
+        reset = where_tree(done, rq.replace(**keep), nq.replace(**keep))
+        reset = reset.replace(act_buf=nq.act_buf, obs_buf=nq.obs_buf, obs_reward=nq.obs_reward,
+                              obs_term=nq.obs_term, obs_trunc=nq.obs_trunc, sim_init=q.sim_init)
+        return reset, pipeline_state
 
     # --------------------------------------------------------------- reset
     def reset(self, rng: jax.Array) -> DelayState:
@@ -552,68 +386,29 @@ class DelayWrapper(Env):
         fresh = self.auto_reset and self.sim_reset == "fresh"
         keys = jax.random.split(q.key, 3 if fresh else 2)
         key, k_draw = keys[0], keys[1]
-        # One uniform per packet: the two delays of a step are independent.
-        u = jax.random.uniform(k_draw, (2,), _F32)
-        d_a = self._draw(self._action_delay, u[0])
-        d_o = self._draw(self._obs_delay, u[1])
-        if self._obs_switch is not None:  # drift: same uniform, the distribution of the clock
-            d_o = jnp.where(q.clock >= q.obs_switch_at, self._draw(self._obs_switch[1], u[1]), d_o)
+        d_a, d_o = self._draw_delays(q, k_draw)
         a = jnp.reshape(jnp.asarray(action, _F32), (self.action_size,))
 
         # 1-2. action packet in, newest arrived action applied.
-        ka = self._action_delay.max_delay + 1
-        slot_a = jnp.arange(ka, dtype=_I32) == t % ka  # small metadata: one-hot writes
-        act_buf = q.act_buf.at[t % ka].set(a)          # payload: in-place row write
-        act_sent = jnp.where(slot_a, t, q.act_sent)
-        act_arrive = jnp.where(slot_a, t + d_a, q.act_arrive)
-        i_a, found_a, applied_sent = _newest_arrived(act_sent, act_arrive, t, q.applied_sent)
-        applied = jnp.where(found_a, act_buf[i_a], q.applied)
-
+        act = send_action(q, t, a, d_a, self._action_delay.max_delay + 1)
         # 3. physics (frozen once the simulator is done).
-        sim_prev = self._sim_state(state.pipeline_state, q)
-        frozen = sim_prev.done > 0
-        # (envs mutate state.info / metrics in place: jit hands them fresh containers)
-        sim_next = self._sim_step_fn(sim_prev, applied)
-        sim = _where(frozen, sim_prev, sim_next)
-        env_reward = jnp.where(frozen, jnp.zeros((), _F32), sim.reward)
-        term, trunc = self._flags(sim)
-
+        sim, frozen, env_reward, term, trunc = self._physics(state.pipeline_state, q, act.applied)
         # 4. observation packet out.
-        ko = self._obs_slots
-        slot_o = jnp.arange(ko, dtype=_I32) == t % ko
-        obs_buf = q.obs_buf.at[t % ko].set(sim.obs)
-        obs_sent = jnp.where(slot_o, t, q.obs_sent)
-        obs_arrive = jnp.where(slot_o, t + d_o, q.obs_arrive)
-        obs_reward = jnp.where(slot_o, env_reward, q.obs_reward)
-        obs_term = jnp.where(slot_o, term, q.obs_term)
-        obs_trunc = jnp.where(slot_o, trunc, q.obs_trunc)
-
+        obs = send_observation(q, t, sim.obs, env_reward, term, trunc, d_o, self._obs_slots)
         # 5. the agent takes the newest arrived packet.
-        i_o, found_o, held_sent = _newest_arrived(obs_sent, obs_arrive, t, q.held_sent)
-        held_obs = jnp.where(found_o, obs_buf[i_o], q.held_obs)
-        held_term = jnp.where(found_o, obs_term[i_o], q.held_term)
-        held_trunc = jnp.where(found_o, obs_trunc[i_o], q.held_trunc)
-        # cum(new) - cum(old) == sum of the rewards of packets created in between.
-        between = (obs_sent > q.held_sent) & (obs_sent <= held_sent)
-        reward = jnp.sum(jnp.where(between, obs_reward, jnp.zeros((), _F32)))
-        done = held_term | held_trunc
+        held, reward = deliver(q, obs, t)
+        done = held.held_term | held.held_trunc
 
         # Arrival counts per delay, from this step's metadata (before any reset).
-        obs_arrivals = _arrivals(obs_sent, obs_arrive, t)
-        action_arrivals = _arrivals(act_sent, act_arrive, t)
+        obs_arrivals = arrivals(obs.obs_sent, obs.obs_arrive, t)
+        action_arrivals = arrivals(act.act_sent, act.act_arrive, t)
 
         history = q.history
         if self._history:
             history = jnp.concatenate([history[1:], a[None]], axis=0)
 
         nq = DelayQueues(
-            key=key, t=t + 1,
-            act_buf=act_buf, act_sent=act_sent, act_arrive=act_arrive,
-            applied=applied, applied_sent=applied_sent,
-            obs_buf=obs_buf, obs_sent=obs_sent, obs_arrive=obs_arrive,
-            obs_reward=obs_reward, obs_term=obs_term, obs_trunc=obs_trunc,
-            held_obs=held_obs, held_sent=held_sent,
-            held_term=held_term, held_trunc=held_trunc, history=history,
+            key=key, t=t + 1, **act._asdict(), **obs._asdict(), **held._asdict(), history=history,
             sim=dict(obs=sim.obs, reward=sim.reward, done=sim.done, metrics=sim.metrics,
                      info=sim.info),
             sim_init=q.sim_init,
@@ -624,24 +419,11 @@ class DelayWrapper(Env):
 
         # 6. the agent's episode ended: reset simulator, queues and counters.
         if self.auto_reset:
-            new_sim = self._sim_reset(keys[2]) if fresh else q.sim_init
-            rq = self._init_queues(new_sim, key, None)
-            pipeline_state = _where(done, new_sim.pipeline_state, pipeline_state)
-            # Queues are reset by marking every slot empty (sent = -1). Payload
-            # rows of empty slots are unreachable (every read is masked by the
-            # metadata) and are overwritten before they become reachable, so
-            # they are not cleared: that would cost a pass over the buffers.
-            # The clock and the switch step run on across episodes.
-            keep = dict(act_buf=nq.act_buf, obs_buf=nq.obs_buf, obs_reward=nq.obs_reward,
-                        obs_term=nq.obs_term, obs_trunc=nq.obs_trunc, sim_init=None,
-                        clock=nq.clock, obs_switch_at=nq.obs_switch_at)
-            nq = _where(done, rq.replace(**keep), nq.replace(**keep))
-            nq = nq.replace(act_buf=act_buf, obs_buf=obs_buf, obs_reward=obs_reward,
-                            obs_term=obs_term, obs_trunc=obs_trunc, sim_init=q.sim_init)
+            nq, pipeline_state = self._reset_ended(q, nq, done, keys, pipeline_state)
 
         info = self._info(nq, env_reward=env_reward, env_flags=(term, trunc, ~frozen),
-                          terminated=held_term, truncated=held_trunc,
-                          next_obs=held_obs, next_true_obs=sim.obs, next_history=history,
+                          terminated=held.held_term, truncated=held.held_trunc,
+                          next_obs=held.held_obs, next_true_obs=sim.obs, next_history=history,
                           d_o=d_o, d_a=d_a, obs_arrivals=obs_arrivals,
                           action_arrivals=action_arrivals)
         return DelayState(pipeline_state=pipeline_state, obs=nq.held_obs, reward=reward,

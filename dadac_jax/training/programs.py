@@ -182,161 +182,210 @@ def make_train(config: TrainConfig, env=None):
     return make_train_from(build(config, env))
 
 
-def make_train_from(c: Components):
-    """:func:`make_train`'s ``(init, run_chunk)`` for components already built."""
-    config, env, learner, replay = c.config, c.env, c.learner, c.replay
+class ChunkPlan(NamedTuple):
+    """The static sizes of a config's chunk program (from :func:`chunk_plan`)."""
+
+    c: Components
+    n: int                  # envs per seed
+    env_repeats: int        # vectorised env steps per iteration
+    updates_per_iter: int   # gradient updates per learning iteration
+    draws: int              # samples (windows, or segments of windows) per update
+    groups: int             # replay sampling strata of env rows
+    rows_per_group: int
+    samples_per_group: int
+    forgetting: float       # the estimator's forgetting per vector step
+
+
+def chunk_plan(c: Components) -> ChunkPlan:
+    """The sizes :func:`make_train_from`'s programs are built with."""
+    config = c.config
     n = config.num_envs
     env_repeats, updates_per_iter = config.iteration
-    b = config.learner.batch_size
-    segment_length = config.learner.segment_length
-    draws = b // segment_length  # samples (windows, or segments of windows) per update
+    draws = config.learner.batch_size // config.learner.segment_length
     groups = math.gcd(n, draws)  # min(n, draws) when one divides the other
-    rows_per_group, samples_per_group = n // groups, draws // groups
-    action_size = env.action_size
-    uniform_warmup = config.warmup_actions == "uniform"
-
-    estimated = config.learner.estimated_delay
-    max_delay = config.learner.max_delay
     # the estimator forgets once per vector step: F per env step, n env steps
     forgetting = config.delay_forgetting ** n
+    return ChunkPlan(c, n, env_repeats, updates_per_iter, draws, groups, n // groups,
+                     draws // groups, forgetting)
+
+
+def init_state(p: ChunkPlan, keys=None) -> TrainState:
+    """The state of all seeds (keys ``PRNGKey(config.seed + s)`` unless
+    ``keys [S, 2]`` are given)."""
+    c, config = p.c, p.c.config
 
     def init_one(key):
         k_learner, k_env, k_run = jax.random.split(key, 3)
-        env_state = jax.vmap(env.reset)(jax.random.split(k_env, n))
-        return (learner.init(k_learner), replay.init(c.example_transition), env_state, k_run,
-                jnp.zeros((n,), jnp.float32), jnp.zeros((n,), jnp.int32))
+        env_state = jax.vmap(c.env.reset)(jax.random.split(k_env, p.n))
+        return (c.learner.init(k_learner), c.replay.init(c.example_transition), env_state, k_run,
+                jnp.zeros((p.n,), jnp.float32), jnp.zeros((p.n,), jnp.int32))
 
-    def init(keys=None):
-        keys = _seed_keys(config) if keys is None else keys
-        parts = jax.vmap(init_one)(keys)
-        estimate = None
-        if estimated:
-            estimate = jax.vmap(lambda _: delay_estimation.init_channels(
-                max_delay, config.delay_prior))(keys)
-        return TrainState(*parts, step=jnp.int32(0), updates=jnp.int32(0),
-                          delay_estimate=estimate)
+    keys = _seed_keys(config) if keys is None else keys
+    parts = jax.vmap(init_one)(keys)
+    estimate = None
+    if config.learner.estimated_delay:
+        estimate = jax.vmap(lambda _: delay_estimation.init_channels(
+            config.learner.max_delay, config.delay_prior))(keys)
+    return TrainState(*parts, step=jnp.int32(0), updates=jnp.int32(0), delay_estimate=estimate)
 
-    def measure(estimate, arrivals):
-        """The estimator after this iteration's vector steps (``arrivals``:
-        ``(obs, action)`` counts ``[env_repeats, n, K + 1]``, summed over envs)."""
-        def one(est, arr):
-            return delay_estimation.update_channels(est, *(jnp.sum(a, axis=0) for a in arr),
-                                                    forgetting), None
-        return jax.lax.scan(one, estimate, arrivals)[0]
 
+def measure_delays(p: ChunkPlan, estimate, arrivals):
+    """The estimator after an iteration's vector steps (``arrivals``:
+    ``(obs, action)`` counts ``[env_repeats, n, K + 1]``, summed over envs)."""
+    def one(est, arr):
+        return delay_estimation.update_channels(est, *(jnp.sum(a, axis=0) for a in arr),
+                                                p.forgetting), None
+    return jax.lax.scan(one, estimate, arrivals)[0]
+
+
+def sample_batch(p: ChunkPlan, replay_state, key):
+    """One update's batch, stratified over env rows: ``groups`` groups of
+    rows, vmapped."""
+    replay, segment_length = p.c.replay, p.c.config.learner.segment_length
     if segment_length == 1:
-        sample_group = lambda s, k: replay.sample(s, k, samples_per_group)  # noqa: E731
+        sample_group = lambda s, k: replay.sample(s, k, p.samples_per_group)  # noqa: E731
     else:
         sample_group = lambda s, k: replay.sample_segments(  # noqa: E731
-            s, k, samples_per_group, segment_length)
+            s, k, p.samples_per_group, segment_length)
+    grouped = jax.tree.map(lambda x: x.reshape((p.groups, p.rows_per_group) + x.shape[1:]),
+                           replay_state)
+    keys = jax.random.split(key, p.groups)
+    batch = jax.vmap(sample_group)(grouped, keys)
+    return jax.tree.map(lambda x: x.reshape((p.draws,) + x.shape[2:]), batch)
 
-    def sample(replay_state, key):
-        """Stratified over env rows: ``groups`` groups of rows, vmapped."""
-        grouped = jax.tree.map(lambda x: x.reshape((groups, rows_per_group) + x.shape[1:]), replay_state)
-        keys = jax.random.split(key, groups)
-        batch = jax.vmap(sample_group)(grouped, keys)
-        return jax.tree.map(lambda x: x.reshape((draws,) + x.shape[2:]), batch)
 
-    def env_step(carry, key, params, learning):
-        env_state, replay_state, ep_return, ep_length, stats = carry
-        k_act, k_rand = jax.random.split(key)
-        obs = jax.vmap(learner.policy_input)(env_state.obs, env_state.info)
-        policy_action = learner.act(params, obs, k_act)
-        if uniform_warmup:
-            random_action = jax.random.uniform(k_rand, (n, action_size), jnp.float32, -1.0, 1.0)
-            action = jnp.where(learning, policy_action, random_action)
-        else:  # the (initial) policy acts in warm-up too: no update changed it yet
-            action = policy_action
-        next_state = jax.vmap(env.step)(env_state, action)
-        transition = transition_from_step(learner, env_state, action, next_state)
-        replay_state = replay.add(replay_state, transition)
-        done = next_state.done > 0
-        ep_return = ep_return + next_state.reward
-        ep_length = ep_length + 1
-        episodes, return_sum, length_sum = stats
-        stats = (episodes + jnp.sum(done),
-                 return_sum + jnp.sum(jnp.where(done, ep_return, 0.0)),
-                 length_sum + jnp.sum(jnp.where(done, ep_length, 0)))
-        ep_return = jnp.where(done, 0.0, ep_return)
-        ep_length = jnp.where(done, 0, ep_length)
-        arrivals = ((next_state.info["obs_arrivals"], next_state.info["action_arrivals"])
-                    if estimated else None)
-        return (next_state, replay_state, ep_return, ep_length, stats), arrivals
+def env_step(p: ChunkPlan, carry, key, params, learning):
+    """One vectorised step of a seed's ``n`` envs, into replay: the policy
+    acts (in warm-up, ``learning`` False, uniform actions unless
+    ``warmup_actions="policy"``); finished episodes add to the statistics.
+    Returns the carry and, with an estimated delay, the step's arrival counts."""
+    env, learner, replay = p.c.env, p.c.learner, p.c.replay
+    env_state, replay_state, ep_return, ep_length, stats = carry
+    k_act, k_rand = jax.random.split(key)
+    obs = jax.vmap(learner.policy_input)(env_state.obs, env_state.info)
+    policy_action = learner.act(params, obs, k_act)
+    if p.c.config.warmup_actions == "uniform":
+        random_action = jax.random.uniform(k_rand, (p.n, env.action_size), jnp.float32, -1.0, 1.0)
+        action = jnp.where(learning, policy_action, random_action)
+    else:  # the (initial) policy acts in warm-up too: no update changed it yet
+        action = policy_action
+    next_state = jax.vmap(env.step)(env_state, action)
+    transition = transition_from_step(learner, env_state, action, next_state)
+    replay_state = replay.add(replay_state, transition)
+    done = next_state.done > 0
+    ep_return = ep_return + next_state.reward
+    ep_length = ep_length + 1
+    episodes, return_sum, length_sum = stats
+    stats = (episodes + jnp.sum(done),
+             return_sum + jnp.sum(jnp.where(done, ep_return, 0.0)),
+             length_sum + jnp.sum(jnp.where(done, ep_length, 0)))
+    ep_return = jnp.where(done, 0.0, ep_return)
+    ep_length = jnp.where(done, 0, ep_length)
+    arrivals = ((next_state.info["obs_arrivals"], next_state.info["action_arrivals"])
+                if p.c.config.learner.estimated_delay else None)
+    return (next_state, replay_state, ep_return, ep_length, stats), arrivals
 
-    policy_delay = config.learner.policy_delay
+
+def update_steps(p: ChunkPlan, learner_state, replay_state, key, updates):
+    """``updates_per_iter`` updates; ``updates`` (shared by all seeds, so
+    unbatched under the seeds vmap) schedules the policy half, keeping its
+    ``lax.cond`` a real branch (equal to ``learner_state.step``). Returns
+    the learner state and its metrics averaged over the updates."""
+    learner, policy_delay = p.c.learner, p.c.config.learner.policy_delay
+
+    def one(ls, xs):
+        k, i = xs
+        k_sample, k_update = jax.random.split(k)
+        do_policy = (updates + i) % policy_delay == policy_delay - 1
+        ls, metrics = learner.update(ls, sample_batch(p, replay_state, k_sample), k_update,
+                                     do_policy)
+        return ls, metrics
+    xs = (jax.random.split(key, p.updates_per_iter),
+          jnp.arange(p.updates_per_iter, dtype=jnp.int32))
+    ls, metrics = jax.lax.scan(one, learner_state, xs)
+    return ls, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+
+
+def iteration(p: ChunkPlan, do_updates, seed: SeedState, learning, updates) -> SeedState:
+    """One seed's iteration: ``env_repeats`` env steps, the delay estimate
+    (when estimated) and, when ``learning``, ``do_updates`` (the jitted
+    :func:`update_steps`)."""
+    learner = p.c.learner
+    key, k_env, k_upd = jax.random.split(seed.key, 3)
+    carry = (seed.env, seed.replay, seed.ep_return, seed.ep_length, seed.stats)
+    params = learner.acting_params(seed.learner)
+    carry, arrivals = jax.lax.scan(lambda cr, k: env_step(p, cr, k, params, learning),
+                                   carry, jax.random.split(k_env, p.env_repeats))
+    env_state, replay_state, ep_return, ep_length, stats = carry
+    learner_state, estimate = seed.learner, seed.delay_estimate
+    if p.c.config.learner.estimated_delay:  # the delays measured so far set the target's PMF
+        estimate = measure_delays(p, estimate, arrivals)
+        learner_state = learner_state._replace(
+            pmf=delay_estimation.total_pmf(estimate.obs, estimate.action))
+    metrics_shape = jax.eval_shape(do_updates, learner_state, replay_state, k_upd, updates)[1]
+    learner_state, metrics = jax.lax.cond(
+        learning,
+        lambda: do_updates(learner_state, replay_state, k_upd, updates),
+        lambda: (learner_state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
+                                             metrics_shape)))
+    metric_sum = jax.tree.map(lambda a, m: a + jnp.where(learning, m, 0.0), seed.metric_sum,
+                              metrics)
+    return SeedState(learner_state, replay_state, env_state, key, ep_return, ep_length, stats,
+                     metric_sum, estimate)
+
+
+def scan_chunk(p: ChunkPlan, do_updates, state: TrainState):
+    """``iters_per_chunk`` iterations of every seed (vmapped): the new state
+    and the chunk's :class:`ChunkMetrics`."""
+    config = p.c.config
+    s = config.seeds
+    stats0 = (jnp.zeros((s,), jnp.int32), jnp.zeros((s,), jnp.float32), jnp.zeros((s,), jnp.int32))
+    one_ls = jax.tree.map(lambda x: x[0], state.learner)
+    one_rs = jax.tree.map(lambda x: x[0], state.replay)
+    mshape = jax.eval_shape(do_updates, one_ls, one_rs, jax.random.PRNGKey(0), state.updates)[1]
+    msum0 = jax.tree.map(lambda m: jnp.zeros((s,) + m.shape, jnp.float32), mshape)
+    per_seed = SeedState(state.learner, state.replay, state.env, state.key, state.ep_return,
+                         state.ep_length, stats0, msum0, state.delay_estimate)
+    one_iteration = functools.partial(iteration, p, do_updates)
+
+    def body(carry, _):
+        per_seed, step, updates = carry
+        learning = step >= config.warmup_steps
+        per_seed = jax.vmap(one_iteration, in_axes=(0, None, None))(per_seed, learning, updates)
+        step = step + config.steps_per_iter
+        updates = updates + jnp.where(learning, p.updates_per_iter, 0)
+        return (per_seed, step, updates), learning
+
+    (per_seed, step, updates), learned = jax.lax.scan(
+        body, (per_seed, state.step, state.updates), None, length=config.iters_per_chunk)
+    n_learn = jnp.maximum(jnp.sum(learned), 1)
+    episodes, return_sum, length_sum = per_seed.stats
+    estimate = per_seed.delay_estimate
+    metrics = ChunkMetrics(episodes=episodes, return_sum=return_sum, length_sum=length_sum,
+                           learner=jax.tree.map(lambda m: m / n_learn, per_seed.metric_sum),
+                           delay_pmf=None if estimate is None else jax.vmap(
+                               delay_estimation.total_pmf)(estimate.obs, estimate.action))
+    new_state = TrainState(per_seed.learner, per_seed.replay, per_seed.env, per_seed.key,
+                           per_seed.ep_return, per_seed.ep_length, step, updates, estimate)
+    return new_state, metrics
+
+
+def make_train_from(c: Components):
+    """:func:`make_train`'s ``(init, run_chunk)`` for components already built."""
+    p = chunk_plan(c)
 
     def do_updates(learner_state, replay_state, key, updates):
-        """``updates_per_iter`` updates; ``updates`` (shared by all seeds, so
-        unbatched under the seeds vmap) schedules the policy half, keeping
-        its ``lax.cond`` a real branch (equal to ``learner_state.step``)."""
-        def one(ls, xs):
-            k, i = xs
-            k_sample, k_update = jax.random.split(k)
-            do_policy = (updates + i) % policy_delay == policy_delay - 1
-            ls, metrics = learner.update(ls, sample(replay_state, k_sample), k_update, do_policy)
-            return ls, metrics
-        xs = (jax.random.split(key, updates_per_iter), jnp.arange(updates_per_iter, dtype=jnp.int32))
-        ls, metrics = jax.lax.scan(one, learner_state, xs)
-        return ls, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+        return update_steps(p, learner_state, replay_state, key, updates)
 
-    # Behind jit so its trace is cached: the metric-shape queries below and
-    # the step itself trace the learner once (inlined in the chunk program).
+    # Behind jit so its trace is cached: the metric-shape queries and the
+    # step itself trace the learner once (inlined in the chunk program).
     do_updates = jax.jit(do_updates)
 
-    def iteration_one(seed: SeedState, learning, updates) -> SeedState:
-        key, k_env, k_upd = jax.random.split(seed.key, 3)
-        carry = (seed.env, seed.replay, seed.ep_return, seed.ep_length, seed.stats)
-        params = learner.acting_params(seed.learner)
-        carry, arrivals = jax.lax.scan(lambda cr, k: env_step(cr, k, params, learning),
-                                       carry, jax.random.split(k_env, env_repeats))
-        env_state, replay_state, ep_return, ep_length, stats = carry
-        learner_state, estimate = seed.learner, seed.delay_estimate
-        if estimated:  # the delays measured so far set the target's PMF for these updates
-            estimate = measure(estimate, arrivals)
-            learner_state = learner_state._replace(
-                pmf=delay_estimation.total_pmf(estimate.obs, estimate.action))
-        metrics_shape = jax.eval_shape(do_updates, learner_state, replay_state, k_upd, updates)[1]
-        learner_state, metrics = jax.lax.cond(
-            learning,
-            lambda: do_updates(learner_state, replay_state, k_upd, updates),
-            lambda: (learner_state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
-                                                 metrics_shape)))
-        metric_sum = jax.tree.map(lambda a, m: a + jnp.where(learning, m, 0.0), seed.metric_sum,
-                                  metrics)
-        return SeedState(learner_state, replay_state, env_state, key, ep_return, ep_length, stats,
-                         metric_sum, estimate)
+    def init(keys=None):
+        return init_state(p, keys)
 
     def run_chunk(state: TrainState):
-        s = config.seeds
-        stats0 = (jnp.zeros((s,), jnp.int32), jnp.zeros((s,), jnp.float32), jnp.zeros((s,), jnp.int32))
-        one_ls = jax.tree.map(lambda x: x[0], state.learner)
-        one_rs = jax.tree.map(lambda x: x[0], state.replay)
-        mshape = jax.eval_shape(do_updates, one_ls, one_rs, jax.random.PRNGKey(0), state.updates)[1]
-        msum0 = jax.tree.map(lambda m: jnp.zeros((s,) + m.shape, jnp.float32), mshape)
-        per_seed = SeedState(state.learner, state.replay, state.env, state.key, state.ep_return,
-                             state.ep_length, stats0, msum0, state.delay_estimate)
-
-        def body(carry, _):
-            per_seed, step, updates = carry
-            learning = step >= config.warmup_steps
-            per_seed = jax.vmap(iteration_one, in_axes=(0, None, None))(per_seed, learning, updates)
-            step = step + config.steps_per_iter
-            updates = updates + jnp.where(learning, updates_per_iter, 0)
-            return (per_seed, step, updates), learning
-
-        (per_seed, step, updates), learned = jax.lax.scan(
-            body, (per_seed, state.step, state.updates), None, length=config.iters_per_chunk)
-        n_learn = jnp.maximum(jnp.sum(learned), 1)
-        episodes, return_sum, length_sum = per_seed.stats
-        estimate = per_seed.delay_estimate
-        metrics = ChunkMetrics(episodes=episodes, return_sum=return_sum, length_sum=length_sum,
-                               learner=jax.tree.map(lambda m: m / n_learn, per_seed.metric_sum),
-                               delay_pmf=None if estimate is None else jax.vmap(
-                                   delay_estimation.total_pmf)(estimate.obs, estimate.action))
-        new_state = TrainState(per_seed.learner, per_seed.replay, per_seed.env, per_seed.key,
-                               per_seed.ep_return, per_seed.ep_length, step, updates,
-                               estimate)
-        return new_state, metrics
+        return scan_chunk(p, do_updates, state)
 
     return init, run_chunk
 

@@ -175,95 +175,22 @@ def _wait_ready(tree, stop: Optional[StopSignals]) -> bool:
 def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, log_fn,
                 handle_signals):
     """The host side of :func:`train` once its run directory is held."""
-    from dadac_jax.runfiles import checkpoint as ckpt_lib
-    from dadac_jax.runfiles import run_log
-    from dadac_jax.runfiles.progress import Progress, Throughput
+    from dadac_jax.runfiles.progress import Progress
 
     config_dict = config.to_dict()
     ckpt_dir = os.path.join(out, "checkpoints") if out else None
     processes = distributed.process_count()
     primary = distributed.is_primary()
     start_step = None
-
-    def resume_step():  # checked before anything compiles: a wrong directory fails at once
-        step, record = ckpt_lib.newest_intact(ckpt_dir)
-        if config.total_steps < step:
-            raise ConfigError(f"the run in {out} is already at step {step}: "
-                              f"{option('total_steps', str(config.total_steps), str(config.total_steps))} "
-                              "is below it (give more steps to train longer)")
-        ckpt_lib.check_compatible(record["config"], config_dict, path=f"{ckpt_dir}/step_{step}")
-        ckpt_lib.check_processes(record, processes, path=f"{ckpt_dir}/step_{step}")
-        return step
-
-    if resume:  # verified by process 0, the answer shared
-        start_step = distributed.from_primary(resume_step)
-
+    if resume:  # verified by process 0 before anything compiles, the answer shared
+        start_step = distributed.from_primary(
+            lambda: _resume_step(config, config_dict, out, ckpt_dir, processes))
     progs = compile_programs(config, env_obj, devices)
-    c, run_j, eval_j = progs.components, progs.run_chunk, progs.evaluate
-    if resume:
-        try:
-            state = TrainState(*ckpt_lib.restore(ckpt_dir, start_step, progs.state_shape))
-        except Exception as e:  # verified bytes that are not this run's state
-            raise CheckpointError(f"checkpoint {ckpt_dir}/step_{start_step} is intact but does not "
-                                  f"restore into this run's state: {e}") from e
-    else:
-        state = progs.init()
-
-    log = run_log.RunLog(out, config_dict, resume_step=start_step, title=config.env,
-                         label=_label(config)) if out and primary else None
-    rows: list[dict] = list(log.rows) if log else []
-    if resume and not primary:  # the same rows as process 0's log (which warns of a cut line)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            rows = run_log.read_rows(out, up_to_step=start_step)
-    saved_step = start_step
-
-    def emit(row):
-        rows.append(row)
-        if log:
-            log.log(row)
-        if log_fn:
-            log_fn(row)
-
-    throughput = Throughput(config.warmup_steps, config.total_steps)
-
-    def save(completed):
-        nonlocal saved_step
-        if ckpt_dir:
-            t0 = time.perf_counter()
-            ckpt_lib.save(ckpt_dir, int(completed.step), completed,
-                          {"config": config_dict, "processes": processes})
-            saved_step = int(completed.step)
-            throughput.add_host("checkpoint", time.perf_counter() - t0)
-
-    switch = config.obs_switch
-    delay_truth = _delay_truth(c.env, config)
-
-    def evaluate(step):
-        t0 = time.perf_counter()
-        key = evaluation.evaluation_key(config.seed, step)
-        # with a drifting delay, evaluated under the delay in force at ``step``
-        at = (jnp.int32(step),) if switch is not None else ()
-        returns = distributed.fetch(eval_j(state.learner, key, *at))  # [S, E]
-        per_seed = returns.mean(axis=1)
-        emit({"kind": "eval", "step": step, "return_mean": float(per_seed.mean()),
-              "return_std": float(per_seed.std()), "returns": per_seed.tolist()})
-        throughput.add_host("eval", time.perf_counter() - t0)
-        return float(per_seed.mean())
-
-    def host_remaining(step):  # evaluations and checkpoints still to come after ``step``
-        def count(every):
-            if step >= config.total_steps:
-                return 0
-            if not every:
-                return 1
-            return config.total_steps // every - step // every + (config.total_steps % every != 0)
-        return {"eval": count(config.eval_every) if config.eval_every else 0,
-                "checkpoint": count(config.checkpoint_every) if ckpt_dir else 0}
-
-    finite_groups = jax.jit(_finite_groups)
+    state = _first_state(progs, ckpt_dir, start_step) if resume else progs.init()
+    host = _Host(config, config_dict, progs, out, ckpt_dir, resume, start_step, log_fn,
+                 processes, primary)
     step = int(state.step)
-    last_eval = next((r["return_mean"] for r in reversed(rows) if r["kind"] == "eval"), None)
+    last_eval = next((r["return_mean"] for r in reversed(host.rows) if r["kind"] == "eval"), None)
     seeds_note = f" ({config.seeds} seeds)" if config.seeds > 1 else ""
     bar = Progress(config.total_steps, initial=step, enabled=progress and primary,
                    desc=f"{config.learner.algo} {config.env}{seeds_note}")
@@ -277,11 +204,11 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
 
         try:
             if config.eval_every and step == 0 and not any(
-                    r["kind"] == "eval" and r["step"] == 0 for r in rows):
-                last_eval = evaluate(0)  # the untrained policy: where the curve starts
+                    r["kind"] == "eval" and r["step"] == 0 for r in host.rows):
+                last_eval = host.evaluate(state, 0)  # the untrained policy: where the curve starts
             while step < config.total_steps and not stop_requested():
                 t0 = time.perf_counter()
-                pending, m = run_j(state)  # ``state``, the last completed chunk, stays valid
+                pending, m = progs.run_chunk(state)  # ``state``, the last completed chunk, stays valid
                 # One process stops waiting at a signal; several finish the chunk together
                 # (its collectives need them all) and stop after it, at the next agreement.
                 if not _wait_ready((pending.step, m), stop if processes == 1 else None):
@@ -289,55 +216,182 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
                 m = distributed.fetch(m)
                 dt = time.perf_counter() - t0
                 new_step = int(pending.step)
-                which = throughput.add_chunk(step, new_step, dt)
-                episodes = np.asarray(m.episodes)
-                finished = episodes > 0
-                returns = np.asarray(m.return_sum)[finished] / episodes[finished]
-                row = {"kind": "train", "step": new_step, "updates": int(pending.updates),
-                       "phase": which,
-                       "steps_per_s": config.steps_per_chunk * config.seeds / dt,
-                       "updates_per_s": (int(pending.updates) - int(state.updates)) * config.seeds / dt,
-                       "seconds": dt, "episodes": int(episodes.sum()),
-                       "train_return": float(returns.mean()) if returns.size else None}
-                losses = m.learner if int(pending.updates) > 0 else {}
-                row.update({k: float(np.mean(v)) for k, v in losses.items()})
-                if m.delay_pmf is not None:
-                    row.update(_delay_row(np.asarray(m.delay_pmf), delay_truth, new_step))
-                emit(row)
-                bad = _first_nonfinite(losses, distributed.fetch(finite_groups(pending.learner)))
-                if bad is not None:
-                    seed, quantity = bad
-                    kept = (f"the newest checkpoint, step {saved_step} in {ckpt_dir}, holds finite "
-                            "values" if saved_step is not None else "no checkpoint had been written")
-                    raise NonFiniteError(
-                        f"non-finite {quantity} in seed {seed} (PRNG seed {config.seed + seed}) "
-                        f"after step {new_step}: training stopped; {kept}",
-                        seed=seed, step=new_step, quantity=quantity, checkpoint_step=saved_step)
+                which = host.throughput.add_chunk(step, new_step, dt)
+                losses = host.log_chunk(state, pending, new_step, m, dt, which)
+                host.check_finite(losses, pending, new_step)
                 state, prev_step, step = pending, step, new_step
-                crossed = lambda every: every and (step // every > prev_step // every)  # noqa: E731
-                if config.eval_every and (crossed(config.eval_every) or step >= config.total_steps):
-                    last_eval = evaluate(step)
-                if crossed(config.checkpoint_every) or step >= config.total_steps:
-                    save(state)
+                last_eval = host.evaluate_and_save(state, prev_step, step, last_eval)
                 now = "learning" if step >= config.warmup_steps else "warmup"
                 bar.update(step, which=now if config.warmup_steps else "",
-                           steps_per_s=throughput.rate(now) or (config.steps_per_chunk / dt),
-                           last_eval=last_eval, eta=throughput.eta(step, host_remaining(step)))
+                           steps_per_s=host.throughput.rate(now) or (config.steps_per_chunk / dt),
+                           last_eval=last_eval, eta=host.throughput.eta(step, host.remaining(step)))
             signum = stop.signum if processes == 1 else agreed
             if signum is not None and step < config.total_steps:
                 bar.close()
-                if ckpt_dir and saved_step != step:
-                    save(state)
-                message = (f"interrupted: checkpoint saved at step {step} in {out}; continue with "
-                           f"{option('resume', 'True', out)}" if ckpt_dir else
-                           f"interrupted at step {step}: no run directory, nothing saved")
-                raise TrainingInterrupted(message, signum=signum,
-                                          step=step if ckpt_dir else None, run_dir=out)
+                host.interrupted(state, step, signum)
         finally:
             bar.close()
-            if log:
-                log.close()
-    return state, c, rows
+            host.close()
+    return state, progs.components, host.rows
+
+
+def _resume_step(config: TrainConfig, config_dict: dict, out, ckpt_dir, processes: int) -> int:
+    """The step of the newest intact checkpoint of ``out``, checked against
+    ``config`` before anything compiles (a wrong directory fails at once)."""
+    from dadac_jax.runfiles import checkpoint as ckpt_lib
+
+    step, record = ckpt_lib.newest_intact(ckpt_dir)
+    if config.total_steps < step:
+        raise ConfigError(f"the run in {out} is already at step {step}: "
+                          f"{option('total_steps', str(config.total_steps), str(config.total_steps))} "
+                          "is below it (give more steps to train longer)")
+    ckpt_lib.check_compatible(record["config"], config_dict, path=f"{ckpt_dir}/step_{step}")
+    ckpt_lib.check_processes(record, processes, path=f"{ckpt_dir}/step_{step}")
+    return step
+
+
+def _first_state(progs: Programs, ckpt_dir, start_step) -> TrainState:
+    """The state restored from the checkpoint at ``start_step``."""
+    from dadac_jax.runfiles import checkpoint as ckpt_lib
+
+    try:
+        return TrainState(*ckpt_lib.restore(ckpt_dir, start_step, progs.state_shape))
+    except Exception as e:  # verified bytes that are not this run's state
+        raise CheckpointError(f"checkpoint {ckpt_dir}/step_{start_step} is intact but does not "
+                              f"restore into this run's state: {e}") from e
+
+
+class _Host:
+    """A run's host-side records: its rows and log, evaluations,
+    checkpoints and throughput (process 0 alone writes the log)."""
+
+    def __init__(self, config: TrainConfig, config_dict: dict, progs: Programs, out, ckpt_dir,
+                 resume: bool, start_step, log_fn, processes: int, primary: bool):
+        from dadac_jax.runfiles import run_log
+        from dadac_jax.runfiles.progress import Throughput
+
+        self.config, self.config_dict, self.out, self.ckpt_dir = config, config_dict, out, ckpt_dir
+        self.log_fn, self.processes, self.primary = log_fn, processes, primary
+        self.evaluate_fn = progs.evaluate
+        self.log = run_log.RunLog(out, self.config_dict, resume_step=start_step, title=config.env,
+                                  label=_label(config)) if out and self.primary else None
+        self.rows: list[dict] = list(self.log.rows) if self.log else []
+        if resume and not primary:
+            # the same rows as process 0's log (which warns of a cut line)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                self.rows = run_log.read_rows(out, up_to_step=start_step)
+        self.saved_step = start_step
+        self.throughput = Throughput(config.warmup_steps, config.total_steps)
+        self.delay_truth = _delay_truth(progs.components.env, config)
+        self.finite_groups = jax.jit(_finite_groups)
+
+    def emit(self, row: dict) -> None:
+        self.rows.append(row)
+        if self.log:
+            self.log.log(row)
+        if self.log_fn:
+            self.log_fn(row)
+
+    def save(self, completed: TrainState) -> None:
+        """A checkpoint of ``completed`` (none without a run directory)."""
+        from dadac_jax.runfiles import checkpoint as ckpt_lib
+
+        if self.ckpt_dir:
+            t0 = time.perf_counter()
+            ckpt_lib.save(self.ckpt_dir, int(completed.step), completed,
+                          {"config": self.config_dict, "processes": self.processes})
+            self.saved_step = int(completed.step)
+            self.throughput.add_host("checkpoint", time.perf_counter() - t0)
+
+    def evaluate(self, state: TrainState, step: int) -> float:
+        """Evaluates ``state``'s policies at env step ``step``, logs the row,
+        returns the mean return over seeds."""
+        t0 = time.perf_counter()
+        key = evaluation.evaluation_key(self.config.seed, step)
+        # with a drifting delay, evaluated under the delay in force at ``step``
+        at = (jnp.int32(step),) if self.config.obs_switch is not None else ()
+        returns = distributed.fetch(self.evaluate_fn(state.learner, key, *at))  # [S, E]
+        per_seed = returns.mean(axis=1)
+        self.emit({"kind": "eval", "step": step, "return_mean": float(per_seed.mean()),
+                   "return_std": float(per_seed.std()), "returns": per_seed.tolist()})
+        self.throughput.add_host("eval", time.perf_counter() - t0)
+        return float(per_seed.mean())
+
+    def evaluate_and_save(self, state: TrainState, prev_step: int, step: int, last_eval):
+        """The evaluation and checkpoint due after a chunk from ``prev_step``
+        to ``step`` (crossing a multiple of the period, or at the end);
+        returns the newest evaluation's mean return."""
+        config = self.config
+        crossed = lambda every: every and (step // every > prev_step // every)  # noqa: E731
+        if config.eval_every and (crossed(config.eval_every) or step >= config.total_steps):
+            last_eval = self.evaluate(state, step)
+        if crossed(config.checkpoint_every) or step >= config.total_steps:
+            self.save(state)
+        return last_eval
+
+    def remaining(self, step: int) -> dict:
+        """The evaluations and checkpoints still to come after ``step``."""
+        config = self.config
+
+        def count(every):
+            if step >= config.total_steps:
+                return 0
+            if not every:
+                return 1
+            return config.total_steps // every - step // every + (config.total_steps % every != 0)
+        return {"eval": count(config.eval_every) if config.eval_every else 0,
+                "checkpoint": count(config.checkpoint_every) if self.ckpt_dir else 0}
+
+    def log_chunk(self, state: TrainState, pending: TrainState, new_step: int, m: ChunkMetrics,
+                  dt: float, which: str) -> dict:
+        """Logs the train row of the chunk from ``state`` to ``pending`` (at
+        ``new_step``; ``m`` fetched, ``dt`` seconds, ``which`` phase);
+        returns its losses."""
+        config = self.config
+        episodes = np.asarray(m.episodes)
+        finished = episodes > 0
+        returns = np.asarray(m.return_sum)[finished] / episodes[finished]
+        row = {"kind": "train", "step": new_step, "updates": int(pending.updates),
+               "phase": which,
+               "steps_per_s": config.steps_per_chunk * config.seeds / dt,
+               "updates_per_s": (int(pending.updates) - int(state.updates)) * config.seeds / dt,
+               "seconds": dt, "episodes": int(episodes.sum()),
+               "train_return": float(returns.mean()) if returns.size else None}
+        losses = m.learner if int(pending.updates) > 0 else {}
+        row.update({k: float(np.mean(v)) for k, v in losses.items()})
+        if m.delay_pmf is not None:
+            row.update(_delay_row(np.asarray(m.delay_pmf), self.delay_truth, new_step))
+        self.emit(row)
+        return losses
+
+    def check_finite(self, losses: dict, pending: TrainState, new_step: int) -> None:
+        """Raises NonFiniteError at the first non-finite loss or parameter of a seed."""
+        bad = _first_nonfinite(losses, distributed.fetch(self.finite_groups(pending.learner)))
+        if bad is not None:
+            seed, quantity = bad
+            saved_step = self.saved_step
+            kept = (f"the newest checkpoint, step {saved_step} in {self.ckpt_dir}, holds finite "
+                    "values" if saved_step is not None else "no checkpoint had been written")
+            raise NonFiniteError(
+                f"non-finite {quantity} in seed {seed} (PRNG seed {self.config.seed + seed}) "
+                f"after step {new_step}: training stopped; {kept}",
+                seed=seed, step=new_step, quantity=quantity, checkpoint_step=saved_step)
+
+    def interrupted(self, state: TrainState, step: int, signum: int):
+        """Saves ``state`` (unless saved at ``step``) and raises TrainingInterrupted."""
+        ckpt_dir, out = self.ckpt_dir, self.out
+        if ckpt_dir and self.saved_step != step:
+            self.save(state)
+        message = (f"interrupted: checkpoint saved at step {step} in {out}; continue with "
+                   f"{option('resume', 'True', out)}" if ckpt_dir else
+                   f"interrupted at step {step}: no run directory, nothing saved")
+        raise TrainingInterrupted(message, signum=signum,
+                                  step=step if ckpt_dir else None, run_dir=out)
+
+    def close(self) -> None:
+        if self.log:
+            self.log.close()
 
 
 def _delay_truth(env, config: TrainConfig):

@@ -106,7 +106,7 @@ class _Stream:
     def draw(self, rng: np.random.Generator) -> int:
         if self.fixed:
             return self.max_delay
-        # P(sum(u >= cdf) = k) = pmf[k], as in envs.delay.DelayWrapper._draw.
+        # P(sum(u >= cdf) = k) = pmf[k], as in envs.delay_queues.draw_delay.
         return int(np.searchsorted(self.cdf, rng.random(), side="right"))
 
 
