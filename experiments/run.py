@@ -36,8 +36,12 @@ length), the delay distributions (support, mean) and the algorithms.
 
 Exit codes: 0 done; 2 a bad flag, value or run directory (nothing was
 compiled or changed); 3 training stopped because a loss or parameter became
-NaN or infinite (the newest checkpoint, from before, is kept); 130 / 143
-interrupted by SIGINT / SIGTERM after saving a checkpoint. Under
+NaN or infinite (the newest checkpoint, from before, is kept); 4 a file of
+the run could not be written or read (a full, read-only or vanished disk:
+the message names the file, the space free and needed, the newest intact
+checkpoint and the command that continues; nothing on disk is lost);
+130 / 143 interrupted by SIGINT / SIGTERM after saving a checkpoint. Errors
+are one line; ``--debug`` (or DADAC_DEBUG=1) adds the traceback. Under
 ``--distributed``, a process whose peer was lost is ended by JAX's runtime
 (SIGABRT, 134).
 """
@@ -51,6 +55,7 @@ import json
 import os
 import sys
 import time
+import traceback
 import warnings
 
 from experiments.startup import quiet_dependencies
@@ -141,6 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="start again in a run directory that holds a run, deleting that run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--debug", action="store_true",
+                   help="print the traceback of an error after its one-line message (also: "
+                        "the environment variable DADAC_DEBUG=1)")
     add_distributed_arguments(p)
     p.add_argument("--list", action="store_true",
                    help="print the environments (observation and action sizes, default episode "
@@ -457,6 +465,8 @@ def main(argv=None) -> int:
     quiet_dependencies()  # before anything imports Brax: our output comes first
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.debug:
+        os.environ["DADAC_DEBUG"] = "1"
     if args.list:
         for line in list_lines():
             print(line, flush=True)
@@ -527,12 +537,14 @@ def cli_message(error: BaseException) -> str:
 def train_or_exit_code(config, what: str = "", after_interrupt: str = "", **train_kwargs):
     """Runs ``train()``; ``(rows, 0)``, or ``(None, exit code)`` with the error
     printed: 2 for a :class:`~dadac_jax.core.errors.ConfigError`, 3 for a
-    :class:`~dadac_jax.core.errors.NonFiniteError`, 130 / 143 for an interrupt.
+    :class:`~dadac_jax.core.errors.NonFiniteError`, 4 for a
+    :class:`~dadac_jax.core.errors.StorageError`, 130 / 143 for an interrupt.
     ``what`` prefixes error messages; ``after_interrupt`` follows the
     interrupt message."""
     from dadac_jax.training import distributed
     from dadac_jax.training import trainer as train_lib
-    from dadac_jax.core.errors import ConfigError, NonFiniteError, TrainingInterrupted
+    from dadac_jax.core.errors import (ConfigError, NonFiniteError, StorageError,
+                                       TrainingInterrupted)
 
     # Under jax.distributed every process meets the same errors: process 0 reports
     # them, another process only what is its own (with its number).
@@ -541,10 +553,13 @@ def train_or_exit_code(config, what: str = "", after_interrupt: str = "", **trai
     try:
         _, _, rows = train_lib.train(config.env, config, **train_kwargs)
         return rows, 0
-    except (ConfigError, NonFiniteError) as e:
+    except (ConfigError, NonFiniteError, StorageError) as e:
         if primary or not (getattr(e, "from_primary", False) or isinstance(e, NonFiniteError)):
+            if debugging():
+                traceback.print_exc()
             print(f"error: {own}{what}{cli_message(e)}", file=sys.stderr)
-        return None, 2 if isinstance(e, ConfigError) else 3
+        return None, (2 if isinstance(e, ConfigError) else 3 if isinstance(e, NonFiniteError)
+                      else e.exit_code)
     except TrainingInterrupted as e:
         if primary:
             print(f"\n{cli_message(e)}{after_interrupt}", file=sys.stderr)
@@ -553,6 +568,11 @@ def train_or_exit_code(config, what: str = "", after_interrupt: str = "", **trai
         print(f"\ninterrupted before training started: nothing to save{after_interrupt}",
               file=sys.stderr)
         return None, 130
+
+
+def debugging() -> bool:
+    """Whether errors print their traceback (``--debug``, or DADAC_DEBUG=1)."""
+    return os.environ.get("DADAC_DEBUG", "") not in ("", "0")
 
 
 def exit_process(code: int) -> None:

@@ -2,9 +2,9 @@
 
 Every error here is raised before anything is compiled (:class:`ConfigError`
 and its kinds), or leaves the run directory resumable (:class:`TrainingInterrupted`,
-:class:`NonFiniteError`). ``experiments.run`` maps them to exit codes:
-2 for a :class:`ConfigError`, 3 for a :class:`NonFiniteError`, 130 / 143 for
-an interrupt by SIGINT / SIGTERM.
+:class:`NonFiniteError`, :class:`StorageError`). ``experiments.run`` maps them
+to exit codes: 2 for a :class:`ConfigError`, 3 for a :class:`NonFiniteError`,
+4 for a :class:`StorageError`, 130 / 143 for an interrupt by SIGINT / SIGTERM.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ __all__ = [
     "IncompatibleCheckpoint",
     "TrainingInterrupted",
     "NonFiniteError",
+    "StorageError",
 ]
 
 
@@ -107,3 +108,25 @@ class NonFiniteError(FloatingPointError):
         super().__init__(message)
         self.seed, self.step, self.quantity = seed, step, quantity
         self.checkpoint_step = checkpoint_step
+
+
+class StorageError(_Rendered, OSError):
+    """A file of the run could not be written or read: its file system is full,
+    read-only, or the run directory is gone. Training stopped; what is on disk
+    is intact (the message names the newest intact checkpoint and how to go on).
+
+    Attributes: ``what`` (the file's role: ``"checkpoint step 3000"``,
+    ``"metrics.jsonl"``), ``path``, ``reason`` (``"no space left on device"``),
+    ``free_bytes`` / ``needed_bytes`` (None where unknown), ``checkpoint_step``
+    (the newest intact checkpoint, or None) and ``run_dir``.
+    """
+
+    exit_code = 4
+
+    def __init__(self, message: str, *, what: str, path: str, reason: str,
+                 free_bytes: Optional[int] = None, needed_bytes: Optional[int] = None,
+                 checkpoint_step: Optional[int] = None, run_dir: Optional[str] = None):
+        super().__init__(message)
+        self.what, self.path, self.reason = what, path, reason
+        self.free_bytes, self.needed_bytes = free_bytes, needed_bytes
+        self.checkpoint_step, self.run_dir = checkpoint_step, run_dir

@@ -25,11 +25,14 @@ passed the damaged step. Orbax still writes and reads the arrays here
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import logging
 import os
 import re
 import shutil
+import sys
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Optional
@@ -41,6 +44,7 @@ import orbax.checkpoint as ocp
 
 from dadac_jax.config import ADDED_FIELDS, RESUMABLE_FIELDS, config_differences
 from dadac_jax.core import processes
+from dadac_jax.runfiles import storage
 from dadac_jax.core.errors import CheckpointError, ConfigError, IncompatibleCheckpoint
 
 __all__ = [
@@ -54,6 +58,8 @@ __all__ = [
     "DamagedCheckpoint",
     "check_compatible",
     "check_processes",
+    "remove_unfinished",
+    "checkpoint_bytes",
     "config_differences",
     "IncompatibleCheckpoint",
     "RESUMABLE_FIELDS",
@@ -144,21 +150,103 @@ def save(directory: str | os.PathLike, step: int, state: Any, meta: dict, keep: 
     target = d / f"step_{step}"
     record = d / f"step_{step}.json"
     if processes.is_primary():
-        d.mkdir(parents=True, exist_ok=True)
-        record.unlink(missing_ok=True)  # from here until the new record lands, step_N is incomplete
-        if target.exists():
-            shutil.rmtree(target)
+        with storage.writing(f"checkpoint step {step}", target):
+            d.mkdir(parents=True, exist_ok=True)
+            record.unlink(missing_ok=True)  # from here until the new record lands, step_N is incomplete
+            if target.exists():
+                shutil.rmtree(target)
     processes.barrier(f"checkpoint {step}: cleared")
-    checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(target, _nonempty_leaves(state))
-    checkpointer.wait_until_finished()
-    checkpointer.close()
-    processes.barrier(f"checkpoint {step}: every shard written")
+    try:
+        with storage.writing(f"checkpoint step {step}", target), _writer_logs_quiet():
+            checkpointer = ocp.StandardCheckpointer()
+            try:
+                checkpointer.save(target, _nonempty_leaves(state))
+                checkpointer.wait_until_finished()
+            finally:
+                checkpointer.close()  # its writer threads end here, whatever happened
+        processes.barrier(f"checkpoint {step}: every shard written")
+        if processes.is_primary():
+            files = _files_record(target)
+            if not files:
+                raise DamagedCheckpoint(f"the writer reported checkpoint step {step} saved, but "
+                                        f"{target} holds no file")
+            with storage.writing(f"the record of checkpoint step {step}", record):
+                _write_json_atomic(record, dict(meta, step=step, files=files))
+    except BaseException:
+        if processes.is_primary():
+            remove_unfinished(d, step)
+        raise
     if processes.is_primary():
-        _write_json_atomic(record, dict(meta, step=step, files=_files_record(target)))
         _prune(d, step, keep)
     processes.barrier(f"checkpoint {step}: recorded")
     return target
+
+
+@contextlib.contextmanager
+def _writer_logs_quiet():
+    """Orbax's writer threads log each storage failure of a save with its
+    traceback (one per thread, also after the save has raised it), and
+    echoes of it arrive once its event loop has closed (tensorstore's
+    callbacks, asyncio's unretrieved tasks): the raised error is the report,
+    so these are dropped (:func:`_drop_late_echoes`)."""
+    _drop_late_echoes()
+    yield
+
+
+class _StorageEcho(logging.Filter):
+    """A log record that reports a storage fault (orbax's threads, asyncio's
+    "Task exception was never retrieved") or the closed loop after one."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = record.getMessage()
+        if record.exc_info and record.exc_info[1] is not None:
+            text += f" {record.exc_info[1]}"
+        return storage.fault_reason(Exception(text)) is None and "Event loop is closed" not in text
+
+
+def _drop_late_echoes() -> None:
+    """Installs, once per process, the filters of :func:`_writer_logs_quiet`:
+    nothing else that asyncio logs, and no other unraisable error, is dropped."""
+    if getattr(_drop_late_echoes, "installed", False):
+        return
+    _drop_late_echoes.installed = True
+    for name in ("absl", "asyncio"):
+        logging.getLogger(name).addFilter(_StorageEcho())
+    warnings.filterwarnings("ignore", message=r"coroutine 'async_serialize", category=RuntimeWarning)
+    previous = sys.unraisablehook
+
+    def hook(unraisable):
+        error = unraisable.exc_value
+        if isinstance(error, RuntimeError) and str(error) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    sys.unraisablehook = hook
+
+
+def remove_unfinished(directory: str | os.PathLike, step: int) -> None:
+    """Removes what a save of ``step`` that did not finish left behind: its
+    temporary folders and record, and its data without a record. Older
+    checkpoints are not touched."""
+    d = Path(directory)
+    if not d.is_dir():
+        return
+    name = f"step_{int(step)}"
+    for p in d.iterdir():
+        if p.name.startswith(name + ".") and (".tmp" in p.name or "orbax-checkpoint-tmp" in p.name):
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+    if (d / name).is_dir() and not (d / f"{name}.json").is_file():
+        shutil.rmtree(d / name, ignore_errors=True)
+
+
+def checkpoint_bytes(state: Any) -> int:
+    """The bytes a checkpoint of ``state`` (a pytree of arrays or shapes) takes
+    on disk, at most: its arrays, orbax's metadata of each leaf (about 0.6 kB
+    in three files) and its record, and the block each of its few dozen
+    files rounds up to."""
+    leaves = [x for x in jax.tree.leaves(state) if _size(x)]
+    data = sum(_size(x) * np.dtype(x.dtype).itemsize for x in leaves)
+    return int(data + 1024 * len(leaves) + 192 * 1024)
 
 
 def check_processes(record: dict, processes: int, path: str = "") -> None:

@@ -1,8 +1,8 @@
 """Progress of a training run: one rate, the last evaluation, a truthful ETA.
 
-Warm-up steps make no update, so on humanoid they run about 40 times faster
-than learning steps: an ETA from the average rate so far is off by hours
-while warm-up dominates it. :class:`Throughput` measures the two phases
+Warm-up steps make no update, so they run many times faster than learning
+steps: an ETA from the average rate so far is far off while warm-up
+dominates it. :class:`Throughput` measures the two phases
 apart (chunks that straddle the switch count in neither) and the host's
 evaluations and checkpoints beside them, and predicts the rest from each.
 """

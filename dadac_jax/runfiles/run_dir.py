@@ -8,7 +8,8 @@ compiling anything:
 * takes an exclusive ``fcntl.flock`` on ``.lock`` inside it, holding this
   process's id; a second process on the same directory is refused with that
   id. The OS drops the lock when the process dies, however it dies
-  (``kill -9`` included), so a stale lock never blocks a later run;
+  (``kill -9`` included), so a stale lock never blocks a later run; a file
+  system without locks is refused, naming it;
 * refuses a fresh run into a directory that already holds a run (its config,
   logs or checkpoints) unless ``overwrite``, which first removes the files a
   run writes (:data:`RUN_FILES`) and nothing else.
@@ -23,6 +24,7 @@ import shutil
 from pathlib import Path
 
 from dadac_jax.core.errors import RunDirectoryError, option
+from dadac_jax.runfiles.storage import writing
 
 __all__ = ["RunDir", "open_run_dir", "RUN_FILES", "holds_run"]
 
@@ -61,7 +63,7 @@ class RunDir:
         before it wrote anything leaves no trace)."""
         if self._fd is None:
             return
-        if remove_if_unused and self.created and \
+        if remove_if_unused and self.created and self.path.is_dir() and \
                 [p.name for p in self.path.iterdir()] == [LOCK_NAME]:
             (self.path / LOCK_NAME).unlink(missing_ok=True)
             self.path.rmdir()
@@ -69,11 +71,23 @@ class RunDir:
         self._fd = None
 
 
+#: flock's errors on a file system that has no locks.
+NO_LOCKS = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL)
+
+
 def _lock(path: Path) -> int:
-    fd = os.open(path / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    with writing("the lock file", path / LOCK_NAME):
+        fd = os.open(path / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as e:
+        if e.errno in NO_LOCKS:
+            os.close(fd)
+            raise RunDirectoryError(
+                f"the file system of run directory {str(path)!r} has no file locks (flock: "
+                f"{e.strerror}), so a second process on it could not be refused: choose a run "
+                f"directory on a file system with locks (a local disk, or NFS with locking) as "
+                f"{option('out')}") from None
         if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
             os.close(fd)
             raise
@@ -85,9 +99,10 @@ def _lock(path: Path) -> int:
     return fd
 
 
-def _record_holder(fd: int) -> None:
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+def _record_holder(fd: int, path: Path) -> None:
+    with writing("the lock file", path / LOCK_NAME):
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
 
 
 def open_run_dir(path: str | os.PathLike, resume: bool = False,
@@ -130,6 +145,6 @@ def open_run_dir(path: str | os.PathLike, resume: bool = False,
     except BaseException:
         run.close(remove_if_unused=True)
         raise
-    _record_holder(fd)  # only once the run is accepted: a refused start changes no file
+    _record_holder(fd, p)  # only once the run is accepted: a refused start changes no file
     return run
 

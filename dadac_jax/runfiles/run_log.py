@@ -14,8 +14,10 @@ Layout of ``out/``::
 
 On resume, rows after the checkpoint's step are dropped (that stretch is
 re-run), so the files read as one uninterrupted run; a line of
-``metrics.jsonl`` cut short by a kill is dropped with a warning, and the
-CSVs are rewritten from it.
+``metrics.jsonl`` cut short by a kill or a full disk is dropped with a
+warning, and the CSVs are rewritten from it. A write that fails for lack of
+space or permission raises :class:`~dadac_jax.runfiles.storage.StorageFault`
+naming the file.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+
+from dadac_jax.runfiles.storage import writing
 
 __all__ = ["RunLog", "plot_curves", "plot_panels", "read_rows", "write_atomic"]
 
@@ -94,18 +98,21 @@ class RunLog:
         else:
             for name in ("metrics.jsonl", "train.csv", "eval.csv"):
                 (self.out / name).unlink(missing_ok=True)
-        write_atomic(self.out / "config.json", json.dumps(config, indent=2, default=str))
+        with writing("config.json", self.out / "config.json"):
+            write_atomic(self.out / "config.json", json.dumps(config, indent=2, default=str))
         self._rewrite()
         self._tb = None
         try:
             from tensorboardX import SummaryWriter
-            self._tb = SummaryWriter(str(self.out / "tb"), purge_step=resume_step)
         except ImportError:  # pragma: no cover - tensorboardx is a dependency
-            self._tb = None
+            return
+        with writing("TensorBoard events", self.out / "tb"):
+            self._tb = SummaryWriter(str(self.out / "tb"), purge_step=resume_step)
 
     # -- files ---------------------------------------------------------------
     def _rewrite(self) -> None:
-        write_atomic(self.out / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in self.rows))
+        with writing("metrics.jsonl", self.out / "metrics.jsonl"):
+            write_atomic(self.out / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in self.rows))
         for kind in ("train", "eval"):
             rows = [r for r in self.rows if r["kind"] == kind]
             path = self.out / f"{kind}.csv"
@@ -126,6 +133,10 @@ class RunLog:
         return flat
 
     def _write_csv(self, path: Path, rows: list[dict], mode: str) -> None:
+        with writing(path.name, path):
+            self._write_csv_rows(path, rows, mode)
+
+    def _write_csv_rows(self, path: Path, rows: list[dict], mode: str) -> None:
         flat = [self._flat(r) for r in rows]
         fields = list(dict.fromkeys(k for r in flat for k in r))
         new = mode == "w" or not path.exists()
@@ -133,7 +144,8 @@ class RunLog:
             with open(path) as f:
                 header = next(csv.reader(f), [])
             if header != fields:  # a new column appeared: rewrite that file whole
-                return self._write_csv(path, [r for r in self.rows if r["kind"] == rows[0]["kind"]], "w")
+                return self._write_csv_rows(
+                    path, [r for r in self.rows if r["kind"] == rows[0]["kind"]], "w")
         with open(path, mode if not new else "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=fields)
             if new:
@@ -145,16 +157,19 @@ class RunLog:
         row = {k: ([_clean(x) for x in v] if isinstance(v, (list, tuple)) else _clean(v))
                for k, v in row.items()}
         self.rows.append(row)
-        with open(self.out / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(row) + "\n")
+        with writing("metrics.jsonl", self.out / "metrics.jsonl"):
+            with open(self.out / "metrics.jsonl", "a") as f:
+                f.write(json.dumps(row) + "\n")
         self._write_csv(self.out / f"{row['kind']}.csv", [row], mode="a")
         if self._tb is not None:
-            for k, v in row.items():
-                if k not in ("kind", "step") and isinstance(v, (int, float)) and v is not None:
-                    self._tb.add_scalar(f"{row['kind']}/{k}", v, row["step"])
-            self._tb.flush()
+            with writing("TensorBoard events", self.out / "tb"):
+                for k, v in row.items():
+                    if k not in ("kind", "step") and isinstance(v, (int, float)) and v is not None:
+                        self._tb.add_scalar(f"{row['kind']}/{k}", v, row["step"])
+                self._tb.flush()
         if row["kind"] == "eval":
-            self.plot()
+            with writing("curve.png", self.out / "curve.png"):
+                self.plot()
 
     def plot(self) -> Optional[Path]:
         evals = [r for r in self.rows if r["kind"] == "eval"]
@@ -165,9 +180,18 @@ class RunLog:
         return plot_curves({self.label or "eval": (steps, per_seed)}, self.out / "curve.png",
                            title=self.title)
 
-    def close(self) -> None:
-        if self._tb is not None:
-            self._tb.close()
+    def close(self, quiet: bool = False) -> None:
+        """Closes the TensorBoard writer (its thread ends); ``quiet``: a fault
+        in doing so is dropped (another error is already on its way)."""
+        tb, self._tb = self._tb, None
+        if tb is None:
+            return
+        try:
+            with writing("TensorBoard events", self.out / "tb"):
+                tb.close()
+        except Exception:
+            if not quiet:
+                raise
 
 
 def plot_curves(curves: dict, path: str | os.PathLike, title: str = "",

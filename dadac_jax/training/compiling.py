@@ -68,7 +68,8 @@ class Programs(NamedTuple):
     stored: bool
 
 
-def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="default") -> Programs:
+def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="default",
+                     check_state=None) -> Programs:
     """Builds, traces and compiles everything a training run needs before its
     first update, as fast as a start can.
 
@@ -90,6 +91,9 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
       for the longest compile, not the sum, and no evaluation stalls the run
       to compile.
     * Every program compiles with :func:`compiler_options`.
+
+    ``check_state(state_shape)``, when given, runs beside the memory check,
+    before anything compiles (the trainer's disk-space check).
     """
     mesh = make_mesh(config, devices)
     store = _open_store(config, env, mesh, store_dir)
@@ -115,6 +119,8 @@ def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="def
         if meta is None:
             store.save_meta({"obs_size": c.learner.obs_size})
     check_memory(c, state_shape, mesh=mesh)  # shapes only: nothing allocated or compiled yet
+    if check_state is not None:
+        check_state(state_shape)
 
     compiled, traced = _compile_all(config, traced, state_shape, mesh, options)
     stored = (store is not None and meta is not None and traced.init.from_store

@@ -18,6 +18,7 @@ The trainer's parts, one concept a module:
 from __future__ import annotations
 
 import dataclasses
+import errno
 import os
 import time
 import warnings
@@ -34,7 +35,10 @@ from dadac_jax.core.errors import CheckpointError, ConfigError, NonFiniteError, 
 from dadac_jax.training.layout import make_mesh, shardings
 from dadac_jax.training.memory import check_memory, memory_estimate, total_memory_bytes
 from dadac_jax.training.programs import ChunkMetrics, Components, TrainState, build, example_transition, make_evaluate, make_train, transition_from_step
+from dadac_jax.runfiles import checkpoint as ckpt_lib
+from dadac_jax.runfiles import space
 from dadac_jax.runfiles.stop_signals import StopSignals
+from dadac_jax.runfiles.storage import StorageFault
 
 #: What this module's users import from it (the trainer's parts live in
 #: programs, layout, memory and compiling; they are re-exported here).
@@ -87,6 +91,10 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
       TrainingInterrupted: after SIGINT / SIGTERM, once the checkpoint is written.
       NonFiniteError: a seed's losses or parameters became NaN or infinite;
         the newest (finite) checkpoint is kept.
+      StorageError: a file of the run could not be written (a full, read-only
+        or vanished file system), or the first checkpoint would not fit; what
+        is on disk is intact and the message says how to go on. The final
+        checkpoint of a finished run is verified before ``train`` returns.
 
     Returns:
       make_policy: ``make_policy(params, deterministic=True) -> f(obs, key=None,
@@ -110,8 +118,12 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
         raise ConfigError("resume needs a run directory (out)")
     held = []  # process 0 alone holds the run directory; a refusal there is raised everywhere
     if out:
-        distributed.from_primary(lambda: held.append(
-            run_dir_lib.open_run_dir(out, resume=resume, overwrite=overwrite)))
+        try:
+            distributed.from_primary(lambda: held.append(
+                run_dir_lib.open_run_dir(out, resume=resume, overwrite=overwrite)))
+        except StorageFault as fault:
+            ckpt_dir = os.path.join(out, "checkpoints")
+            raise space.storage_error(fault, out, ckpt_dir, None) from None
     run = held[0] if held else None
     try:
         state, c, rows = _train_loop(config, env_obj, out, resume, progress, devices, log_fn,
@@ -175,8 +187,6 @@ def _wait_ready(tree, stop: Optional[StopSignals]) -> bool:
 def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, log_fn,
                 handle_signals):
     """The host side of :func:`train` once its run directory is held."""
-    from dadac_jax.runfiles.progress import Progress
-
     config_dict = config.to_dict()
     ckpt_dir = os.path.join(out, "checkpoints") if out else None
     processes = distributed.process_count()
@@ -185,10 +195,30 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
     if resume:  # verified by process 0 before anything compiles, the answer shared
         start_step = distributed.from_primary(
             lambda: _resume_step(config, config_dict, out, ckpt_dir, processes))
-    progs = compile_programs(config, env_obj, devices)
+    needed = []  # a checkpoint's bytes, from the state's shapes
+
+    def check_state(state_shape):
+        needed.append(ckpt_lib.checkpoint_bytes(state_shape))
+        if ckpt_dir and primary:
+            space.check_space(ckpt_dir, needed[0], out, resume)
+
+    progs = compile_programs(config, env_obj, devices, check_state=check_state)
+    try:
+        return _run(config, config_dict, progs, out, ckpt_dir, resume, start_step, progress,
+                    log_fn, handle_signals, processes, primary, needed[0])
+    except StorageFault as fault:
+        raise space.storage_error(fault, out, ckpt_dir, needed[0]) from None
+
+
+def _run(config, config_dict, progs, out, ckpt_dir, resume, start_step, progress, log_fn,
+         handle_signals, processes, primary, needed):
+    """The chunks of :func:`train`, from its compiled programs."""
+    from dadac_jax.runfiles.progress import Progress
+
     state = _first_state(progs, ckpt_dir, start_step) if resume else progs.init()
     host = _Host(config, config_dict, progs, out, ckpt_dir, resume, start_step, log_fn,
                  processes, primary)
+    watch = space.SpaceWatch(ckpt_dir if primary else None, needed)
     step = int(state.step)
     last_eval = next((r["return_mean"] for r in reversed(host.rows) if r["kind"] == "eval"), None)
     seeds_note = f" ({config.seeds} seeds)" if config.seeds > 1 else ""
@@ -221,6 +251,7 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
                 host.check_finite(losses, pending, new_step)
                 state, prev_step, step = pending, step, new_step
                 last_eval = host.evaluate_and_save(state, prev_step, step, last_eval)
+                watch.check(host.next_save(step))
                 now = "learning" if step >= config.warmup_steps else "warmup"
                 bar.update(step, which=now if config.warmup_steps else "",
                            steps_per_s=host.throughput.rate(now) or (config.steps_per_chunk / dt),
@@ -229,17 +260,19 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
             if signum is not None and step < config.total_steps:
                 bar.close()
                 host.interrupted(state, step, signum)
-        finally:
+            host.verify_final(step)
+        except BaseException:
             bar.close()
-            host.close()
+            host.close(quiet=True)  # the error in flight is the report
+            raise
+        bar.close()
+        host.close()
     return state, progs.components, host.rows
 
 
 def _resume_step(config: TrainConfig, config_dict: dict, out, ckpt_dir, processes: int) -> int:
     """The step of the newest intact checkpoint of ``out``, checked against
     ``config`` before anything compiles (a wrong directory fails at once)."""
-    from dadac_jax.runfiles import checkpoint as ckpt_lib
-
     step, record = ckpt_lib.newest_intact(ckpt_dir)
     if config.total_steps < step:
         raise ConfigError(f"the run in {out} is already at step {step}: "
@@ -252,8 +285,6 @@ def _resume_step(config: TrainConfig, config_dict: dict, out, ckpt_dir, processe
 
 def _first_state(progs: Programs, ckpt_dir, start_step) -> TrainState:
     """The state restored from the checkpoint at ``start_step``."""
-    from dadac_jax.runfiles import checkpoint as ckpt_lib
-
     try:
         return TrainState(*ckpt_lib.restore(ckpt_dir, start_step, progs.state_shape))
     except Exception as e:  # verified bytes that are not this run's state
@@ -295,10 +326,12 @@ class _Host:
 
     def save(self, completed: TrainState) -> None:
         """A checkpoint of ``completed`` (none without a run directory)."""
-        from dadac_jax.runfiles import checkpoint as ckpt_lib
-
         if self.ckpt_dir:
             t0 = time.perf_counter()
+            if self.saved_step is not None and self.primary and not os.path.isdir(self.ckpt_dir):
+                warnings.warn(f"the checkpoint folder {self.ckpt_dir} is gone (its checkpoint of "
+                              f"step {self.saved_step} with it): writing step {int(completed.step)} "
+                              "there anew", stacklevel=2)
             ckpt_lib.save(self.ckpt_dir, int(completed.step), completed,
                           {"config": self.config_dict, "processes": self.processes})
             self.saved_step = int(completed.step)
@@ -389,9 +422,28 @@ class _Host:
         raise TrainingInterrupted(message, signum=signum,
                                   step=step if ckpt_dir else None, run_dir=out)
 
-    def close(self) -> None:
+    def next_save(self, step: int) -> Optional[int]:
+        """The step of the next checkpoint after ``step`` (None: no more)."""
+        config = self.config
+        if not self.ckpt_dir or step >= config.total_steps:
+            return None
+        every = config.checkpoint_every
+        return min(config.total_steps, (step // every + 1) * every) if every else config.total_steps
+
+    def verify_final(self, step: int) -> None:
+        """Re-reads the final checkpoint of a finished run against its record:
+        a run whose last save did not land does not end as done."""
+        if not (self.ckpt_dir and self.primary and step >= self.config.total_steps):
+            return
+        try:
+            ckpt_lib.verify(self.ckpt_dir, step)
+        except ckpt_lib.DamagedCheckpoint as e:
+            raise StorageFault(f"the final checkpoint, step {step}", self.ckpt_dir,
+                               f"it does not read back as written ({e})", errno.EIO) from None
+
+    def close(self, quiet: bool = False) -> None:
         if self.log:
-            self.log.close()
+            self.log.close(quiet=quiet)
 
 
 def _delay_truth(env, config: TrainConfig):
