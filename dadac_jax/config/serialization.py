@@ -67,6 +67,12 @@ def config_from_dict(d: dict) -> TrainConfig:
     unknown = set(d) - fields
     if unknown:
         raise ValueError(f"config has unknown fields {sorted(unknown)}")
+    if version == FORMAT_VERSION:  # written whole: a missing field is a damaged file
+        missing = sorted((fields - set(d) - {"replay_capacity", "learner"})
+                         | {f"learner.{f.name}" for f in dataclasses.fields(LearnerConfig)
+                            if f.name not in learner})
+        if missing:
+            raise ValueError(f"config (format {version}) lacks the fields {missing}")
     d["obs_delay"] = _delay_spec(d.get("obs_delay"))
     d["action_delay"] = _delay_spec(d.get("action_delay"))
     d["assumed_delay"] = _delay_spec(d.get("assumed_delay"))

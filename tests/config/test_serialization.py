@@ -1,0 +1,57 @@
+"""A config on disk: its format version, what format 1 means, and what is refused."""
+
+import dataclasses
+import json
+
+import pytest
+
+from dadac_jax.config import presets, serialization
+from dadac_jax.config.train_config import FORMAT_VERSION
+from dadac_jax.core.errors import ConfigError
+from dadac_jax.runfiles import checkpoint
+
+
+def saved(**changes) -> dict:
+    d = json.loads(json.dumps(presets.make("fast", env="pendulum").to_dict()))
+    d.update(changes)
+    return d
+
+
+def test_a_config_round_trips_with_its_format():
+    config = dataclasses.replace(presets.make("fast", env="pendulum", algo="sac_vc"),
+                                 obs_delay="gamma", action_delay=(0.5, 0.5))
+    d = json.loads(json.dumps(config.to_dict()))
+    assert d["format"] == FORMAT_VERSION == 2
+    assert serialization.config_from_dict(d) == dataclasses.replace(
+        config, replay_capacity=config.replay_per_env)
+
+
+def test_format_1_reads_the_fields_it_lacks_as_what_they_meant():
+    d = saved()
+    del d["format"]
+    del d["learner"]["discount_mode"], d["layout"]
+    config = serialization.config_from_dict(d)
+    assert config.learner.discount_mode == serialization.ADDED_FIELDS["learner.discount_mode"] == "offset"
+    assert config.layout == "auto"
+
+
+def test_format_2_must_hold_every_field():
+    d = saved()
+    del d["learner"]["discount_mode"], d["seeds"]
+    with pytest.raises(ValueError, match=r"config \(format 2\) lacks the fields "
+                                         r"\['learner.discount_mode', 'seeds'\]"):
+        serialization.config_from_dict(d)
+
+
+@pytest.mark.parametrize("version", [3, 0, "2", True, None])
+def test_an_unknown_format_is_refused_naming_it(version):
+    with pytest.raises(ConfigError, match=rf"has format {version!r}, which this version of "
+                                          r"dadac-jax does not read \(it reads formats 1 and 2\)"):
+        serialization.config_from_dict(saved(format=version))
+
+
+def test_a_checkpoint_of_an_unknown_format_is_refused_by_the_resume_check():
+    current = presets.make("fast", env="pendulum").to_dict()
+    with pytest.raises(ConfigError, match="has format 7"):
+        checkpoint.check_compatible(saved(format=7), current)
+    checkpoint.check_compatible(saved(), current)  # its own format: no difference
