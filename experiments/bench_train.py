@@ -94,7 +94,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _config(args, variant: str, seeds: int, num_envs: int, layout: str = "auto"):
-    from dadac_jax.agent.learner import LearnerConfig
+    from dadac_jax.agent.learner_config import LearnerConfig
     from dadac_jax.training.trainer import TrainConfig
 
     algo, fields = parse_variant(variant)

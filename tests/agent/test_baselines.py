@@ -13,7 +13,8 @@ import pytest
 import dadac_envs as envs
 from dadac_jax.agent import baselines
 from dadac_jax.core import delays
-from dadac_jax.agent.learner import LearnerConfig, make_learner
+from dadac_jax.agent.learner import make_learner
+from dadac_jax.agent.learner_config import LearnerConfig
 from dadac_jax.training.trainer import TrainConfig, build, make_evaluate, train, transition_from_step
 from dadac_jax.core.types import Batch
 
@@ -202,6 +203,7 @@ def test_trainer_makes_the_env_with_the_history_and_refuses_a_wrong_one():
 
 
 # ------------------------------------------------------------------ learning
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["state_aug_mlp", "bpql"])
 def test_baseline_learns_the_delayed_point_task(algo):
     """Through the real trainer; the bound is out of reach of a random or untrained policy."""

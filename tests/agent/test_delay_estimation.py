@@ -12,15 +12,14 @@ import pytest
 import dadac_envs as envs
 from dadac_jax.agent import delay_estimation as est
 from dadac_jax.core import delays
-from dadac_jax.config import presets
 from dadac_jax.config import serialization
 from dadac_jax.training import trainer as train
 from dadac_jax.agent import learner as learner_lib
 from dadac_jax.config import LearnerConfig
 from dadac_jax.core.errors import ConfigError
 from tests.agent.test_learner_by_hand import ACT, DELAY, OBS, PMF, make_batch
-from tests.training.test_train import (TINY_FLAGS, assert_trees_equal, cli_refusal, load_state, run_cli,
-                              train_rows)
+from tests.support.runs import (TINY_FLAGS, assert_trees_equal, cli_refusal, load_state, run_cli,
+                                train_rows)
 
 N_ENVS = 8
 
@@ -156,7 +155,9 @@ def test_forgetting_tracks_a_switch_of_the_observation_delay():
 # ------------------------------------------------------------------ learner
 
 @pytest.mark.parametrize("algo", ["dadac", "sac_vc"])
-@pytest.mark.parametrize("estimator", [{}, {"offset_samples": 2}, {"segment_length": 2}])
+@pytest.mark.parametrize("estimator", [  # the cheap estimators: with the slow tests
+    {}, pytest.param({"offset_samples": 2}, marks=pytest.mark.slow),
+    pytest.param({"segment_length": 2}, marks=pytest.mark.slow)])
 def test_estimated_model_with_the_true_pmf_reproduces_known(algo, estimator):
     cfg = LearnerConfig(algo=algo, hidden_sizes=(16,), batch_size=8, **estimator)
     known = learner_lib.make_learner(cfg, OBS, ACT, DELAY)
@@ -210,6 +211,7 @@ def tiny(**changes):
     return dataclasses.replace(base, **changes)
 
 
+@pytest.mark.slow
 def test_trainer_estimates_inside_the_chunk_and_feeds_the_learner():
     config = tiny()
     init_fn, chunk_fn = train.make_train(config)
@@ -233,13 +235,24 @@ def test_trainer_estimates_inside_the_chunk_and_feeds_the_learner():
     assert tvs[-1] < 0.1 and tvs[-1] < tvs[0], tvs
 
 
-def test_cli_logs_the_estimate_and_resumes_it_exactly(tmp_path):
-    straight, split = tmp_path / "straight", tmp_path / "split"
-    flags = [*TINY_FLAGS, *ESTIMATED, "--delay-forgetting", "0.999", "--replay-size", "160",
+@pytest.fixture(scope="module")
+def drifting_runs(tmp_path_factory):
+    """From the command line, an estimated delay model over an observation
+    delay that switches from gamma to fixed:3 at step 300: 400 steps straight,
+    and 200 steps resumed in a fresh process to 400 (``(straight, split)``)."""
+    root = tmp_path_factory.mktemp("drifting")
+    straight, split = root / "straight", root / "split"
+    flags = [*TINY_FLAGS, *ESTIMATED, "--delay-forgetting", "0.999",
              "--obs-delay-switch", "300:fixed:3"]
     run_cli(*flags, "--steps", "400", "--out", str(straight))
     run_cli(*flags, "--steps", "200", "--out", str(split))
     run_cli("--resume", str(split), "--steps", "400", "--no-progress")
+    return straight, split
+
+
+@pytest.mark.slow
+def test_cli_logs_the_estimate_and_resumes_it_exactly(drifting_runs):
+    straight, split = drifting_runs
     config = serialization.config_from_dict(json.load(open(straight / "config.json")))
     assert config.learner.delay_model == "estimated" and config.delay_forgetting == 0.999
     s1, a = load_state(straight, config)
@@ -281,12 +294,6 @@ def test_cli_bad_delay_estimation_values_exit_2(args, message, capsys):
     assert message in cli_refusal(run.main, ["--env", "pendulum", *args, "--no-progress"], capsys)
 
 
-def test_cli_bad_value_exits_2_in_a_subprocess():
-    proc = run_cli(*TINY_FLAGS, "--delay-model", "estimated", "--max-delay", "4",
-                   "--delay-prior", "0", "--steps", "200", check=False)
-    assert proc.returncode == 2 and "prior" in proc.stderr and "Traceback" not in proc.stderr
-
-
 def test_wrong_and_assumed_delays_reach_the_learner():
     config = tiny(learner=LearnerConfig(algo="dadac", hidden_sizes=(32, 32), batch_size=16),
                   obs_delay="double_gaussian", assumed_delay="gamma")
@@ -317,6 +324,7 @@ def test_the_embedding_doc_snippet_runs():
     assert pmf[0] < pmf[2]  # counts arrived: no observation packet has delay 0, many 1-2 (+1)
 
 
+@pytest.mark.slow
 def test_trainer_forgets_per_env_step():
     """``delay_forgetting`` is per env step: with 2 envs a vector step weighs the
     old counts by F^2, so about 2 packets a step hold ``2 / (1 - F^2)`` counts."""
@@ -342,20 +350,20 @@ def test_evaluation_runs_under_the_delay_in_force_at_its_step():
     assert evaluation.episode_horizon(env) == env.episode_length + 4 + 2
 
 
-def test_a_drifting_run_evaluates_as_the_trainer_logged(tmp_path, capsys):
+@pytest.mark.slow
+def test_a_drifting_run_evaluates_as_the_trainer_logged(drifting_runs, capsys):
     """After the switch the trainer evaluates under the new delay, and
     ``experiments.evaluate`` of that checkpoint reproduces its return."""
     from experiments import evaluate
 
-    out = tmp_path / "drift"
-    run_cli(*TINY_FLAGS, "--obs-delay-switch", "200:fixed:9", "--steps", "400", "--out", str(out))
+    out = drifting_runs[0]
     logged = {r["step"]: r["return_mean"] for r in train_rows(out) if r["kind"] == "eval"}
     capsys.readouterr()
     assert evaluate.main([str(out), "--no-save"]) in (0, None)
     err = capsys.readouterr()
-    assert "fixed:9 (the delay at step 400" in err.err
+    assert "fixed:3 (the delay at step 400" in err.err
     assert "the trainer logged" in err.out + err.err
     assert f"{logged[400]:.1f}" in err.out
     config = serialization.config_from_dict(json.load(open(out / "config.json")))
-    env = config.make_env()  # 2 envs: env step 200 per seed is each env's 100th
-    assert env.obs_delay_switch[0] == 100 and env.obs_delay_at(100).name == "fixed:9"
+    env = config.make_env()  # 2 envs: env step 300 per seed is each env's 150th
+    assert env.obs_delay_switch[0] == 150 and env.obs_delay_at(150).name == "fixed:3"

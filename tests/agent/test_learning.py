@@ -29,7 +29,8 @@ import numpy as np
 import pytest
 
 from dadac_jax.core import delays
-from dadac_jax.agent.learner import LearnerConfig, make_learner
+from dadac_jax.agent.learner import make_learner
+from dadac_jax.agent.learner_config import LearnerConfig
 from dadac_jax.agent.replay import make_replay
 from dadac_jax.core.types import Transition
 
@@ -199,6 +200,7 @@ def test_test_env_conserves_reward_and_ends_episodes():
     np.testing.assert_allclose(total_agent, total_env, rtol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo, matmul_dtype", [
     ("dadac", "float32"), ("dsac", "float32"), ("sac_vc", "float32"), ("sac", "float32"),
     ("dadac", "bfloat16"),  # mixed precision learns too
@@ -240,6 +242,7 @@ def match_returns(algo, **estimator):
     return np.asarray(per_seed(ls.params)), np.asarray(per_seed(init_ls.params))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo, estimator", [
     ("dadac", dict(offset_samples=1)), ("dadac", dict(segment_length=8)),
     ("sac_vc", dict(offset_samples=1)),
@@ -253,6 +256,7 @@ def test_cheap_estimators_learn_when_the_reward_arrives_late(algo, estimator):
     assert np.all(returns > -3.0), (algo, estimator, returns)
 
 
+@pytest.mark.slow
 def test_value_correction_learns_when_the_reward_arrives_late():
     """On MATCH, DADAC and SAC + VC (every seed) reach a return that SAC, DSAC,
     the random and the frozen policies do not come near: the value correction

@@ -15,7 +15,8 @@ from dadac_jax.runfiles import checkpoint
 from dadac_jax.core import delays
 from dadac_jax.config import presets
 from dadac_jax.config import serialization
-from dadac_jax.agent.learner import LearnerConfig, make_learner
+from dadac_jax.agent.learner import make_learner
+from dadac_jax.agent.learner_config import LearnerConfig
 from dadac_jax.agent.networks import get_activation
 from dadac_jax.training.trainer import TrainConfig, make_train
 from dadac_jax.core.types import Batch
@@ -159,6 +160,7 @@ def test_critic_step_advances_step_so_b_and_omega_are_running_averages():
 
 # -- warm-up actions in the trainer ---------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("warmup_actions", ["policy", "uniform"])
 def test_warmup_actions_come_from_the_initial_policy_or_uniform(warmup_actions):
     learner = LearnerConfig(algo="sac", hidden_sizes=(8,), batch_size=8, log_std_min=-20.0,
@@ -189,6 +191,7 @@ def test_unknown_warmup_actions_is_refused():
         TrainConfig(env="point", warmup_actions="random")
 
 
+@pytest.mark.slow
 def test_twenty_envs_with_batch_256_sample_stratified():
     """The authors' 20 envs with batch 256: 4 groups of 5 rows, 64 samples each."""
     config = TrainConfig(env="point", num_envs=20, utd=0.05, total_steps=400, warmup_steps=0,
@@ -252,6 +255,7 @@ def test_config_saved_before_the_options_keeps_the_old_choices():
     assert back.learner == official.learner and back.warmup_actions == "policy"
 
 
+@pytest.mark.slow
 def test_target_actor_is_checkpointed_and_restored(tmp_path):
     config = TrainConfig(env="point", obs_delay="fixed:1", total_steps=100, warmup_steps=50,
                          replay_size=100, chunk_steps=100, eval_every=0, checkpoint_every=0,
@@ -266,6 +270,7 @@ def test_target_actor_is_checkpointed_and_restored(tmp_path):
     assert close(back, state, rtol=0, atol=0)
 
 
+@pytest.mark.slow
 def test_a_run_saved_before_the_options_existed_resumes_with_its_old_behaviour(tmp_path):
     """A run directory whose config.json and checkpoint record predate the new
     fields (simulated by deleting them) resumes, with the old choices."""

@@ -2,9 +2,12 @@
 
 import argparse
 
+import pytest
+
 from experiments import bench_all, bench_learner
 
 
+@pytest.mark.slow
 def test_learner_bench_runs_and_renders():
     p = argparse.ArgumentParser()
     bench_learner.add_arguments(p)

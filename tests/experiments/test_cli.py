@@ -161,34 +161,46 @@ print('done')
 """
 
 
-def _python(code_or_args, cwd) -> subprocess.CompletedProcess:
+def _start(code_or_args, cwd) -> subprocess.Popen:
+    """``python -W default -c CODE`` (or ``python -W default ARGS``) in ``cwd``, started."""
     args = ["-c", code_or_args] if isinstance(code_or_args, str) else code_or_args
     env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
-    return subprocess.run([sys.executable, "-W", "default", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.Popen([sys.executable, "-W", "default", *args], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+def _finish(proc: subprocess.Popen) -> subprocess.CompletedProcess:
+    out, err = proc.communicate(timeout=300)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+@pytest.mark.slow
 def test_startup_filter_drops_dependency_noise_and_keeps_our_warnings(tmp_path):
     setup = "from experiments import startup; startup.quiet_dependencies()"
-    quiet = _python(_SCRIPT.format(setup=setup), tmp_path)
+    (tmp_path / "quiet").mkdir()
+    (tmp_path / "loud").mkdir()
+    # both at once; the same without the filter: the noise is there (so the check means something)
+    started = _start(_SCRIPT.format(setup=setup), tmp_path / "quiet"), _start(
+        _SCRIPT.format(setup=""), tmp_path / "loud")
+    quiet, loud = map(_finish, started)
     assert quiet.returncode == 0, quiet.stderr
     both = quiet.stdout + quiet.stderr
     for noise in _NOISE:
         assert noise not in both, noise
     assert "UserWarning: our own warning" in quiet.stderr and quiet.stdout.strip() == "done"
-    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
-    # The same without the filter: the noise is there (so the check above means something).
-    loud = _python(_SCRIPT.format(setup=""), tmp_path)
+    assert not (tmp_path / "quiet" / "MUJOCO_LOG.TXT").exists()
     for noise in ("Failed to import warp", "not actively being maintained", "settotalmass"):
         assert noise in loud.stdout + loud.stderr, f"the dependencies no longer print {noise!r}"
 
 
-@pytest.mark.parametrize("module", ["experiments.run", "experiments.compare", "experiments.bench"])
-def test_every_entry_point_starts_with_its_own_output(module, tmp_path):
-    proc = _python(["-m", module, "--help"], tmp_path)
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.startswith("usage: python -m " + module), proc.stdout[:300]
-    assert proc.stderr == ""
+def test_every_entry_point_starts_with_its_own_output(tmp_path):
+    modules = ["experiments.run", "experiments.compare", "experiments.bench"]
+    started = {m: _start(["-m", m, "--help"], tmp_path) for m in modules}  # all three at once
+    for module, proc in started.items():
+        proc = _finish(proc)
+        assert proc.returncode == 0, (module, proc.stderr)
+        assert proc.stdout.startswith("usage: python -m " + module), proc.stdout[:300]
+        assert proc.stderr == "", module
 
 
 def _sample_value(option, paper):

@@ -15,6 +15,7 @@ FLAGS = ["--env", "point", "--delay", "uniform:0:2", "--preset", "fast", "--seed
          "--chunk-steps", "100", "--hidden", "16", "--batch-size", "16", "--no-progress"]
 
 
+@pytest.mark.slow
 def test_compare_writes_table_csv_figure_and_resumes(tmp_path, capsys):
     out = tmp_path / "cmp"
     # A stale folder from an interrupted save is not a checkpoint: sac starts afresh.
@@ -69,6 +70,7 @@ def test_compare_bad_values_exit_2(args, message, tmp_path, capsys):
     assert message in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_compare_variants_run_each_configuration_in_its_own_directory(tmp_path, capsys):
     out = tmp_path / "ablate"
     args = [*FLAGS, "--algos", "sac", "--out", str(out), "--variant", "base=",
@@ -125,6 +127,7 @@ def test_compare_refuses_a_variant_named_twice(tmp_path, capsys):
     assert e.value.code == 2 and "twice" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_estimator_variants_train_and_plot_as_panels(tmp_path, capsys):
     """The estimators through the whole command line: compare variants of
     dadac (drawn offsets, segments) train end to end, and experiments.plot

@@ -20,44 +20,16 @@ import numpy as np
 import pytest
 
 from dadac_jax.runfiles import checkpoint
-from dadac_jax.config import presets
 from dadac_jax.config import serialization
 from dadac_jax.training import trainer as train
-from tests.training.test_train import ROOT, TINY_FLAGS, assert_trees_equal, load_state, run_cli, train_rows
+from tests.support.runs import (ROOT, TINY_FLAGS, assert_trees_equal, copy_run, final_state,
+                                load_state, main, run_cli, start_cli, train_row_count, train_rows,
+                                wait_for_rows)
 
 STEPS = 2000
-FLAGS = [f for f in TINY_FLAGS]
-FLAGS[FLAGS.index("--checkpoint-every") + 1] = "100"
+FLAGS = TINY_FLAGS  # a checkpoint every 100 steps (2 chunks)
 NO_SAVES = [f for f in TINY_FLAGS]
 NO_SAVES[NO_SAVES.index("--checkpoint-every") + 1] = "0"
-
-
-def start_cli(*args) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "experiments.run", *map(str, args)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def train_row_count(out: Path) -> int:
-    try:
-        return sum('"kind": "train"' in line for line in open(out / "metrics.jsonl"))
-    except OSError:
-        return 0
-
-
-def wait_for_rows(out: Path, n: int, proc: subprocess.Popen, timeout: float = 300) -> None:
-    """Until the run in ``out`` has logged ``n`` chunks (fails if it ends first)."""
-    t0 = time.time()
-    while train_row_count(out) < n:
-        if proc.poll() is not None:
-            raise AssertionError(f"run ended (exit {proc.returncode}) before {n} chunks:\n"
-                                 f"{proc.stderr.read()[-3000:]}")
-        assert time.time() - t0 < timeout, "run made no progress"
-        time.sleep(0.005)
-
-
-def final_state(out: Path):
-    config = serialization.config_from_dict(json.load(open(out / "config.json")))
-    return load_state(out, config)
 
 
 @pytest.fixture(scope="module")
@@ -69,23 +41,9 @@ def finished(tmp_path_factory) -> Path:
     return out
 
 
-def copy_run(finished: Path, tmp_path: Path) -> Path:
-    out = tmp_path / "run"
-    shutil.copytree(finished, out)
-    return out
-
-
-def main(*args) -> int:
-    """``experiments.run.main`` in this process: its return code, or the parser's exit code."""
-    from experiments import run
-    try:
-        return run.main([*map(str, args)])
-    except SystemExit as e:
-        return e.code
-
-
 # -- kill -9 and signals ------------------------------------------------------
 
+@pytest.mark.slow
 def test_kill_9_at_a_random_chunk_then_resume_equals_uninterrupted(finished, tmp_path):
     out = tmp_path / "killed"
     chunk = random.randint(3, 25)  # of 40
@@ -104,6 +62,7 @@ def test_kill_9_at_a_random_chunk_then_resume_equals_uninterrupted(finished, tmp
     assert train_rows(out) == train_rows(finished)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signal_saves_the_last_completed_chunk_and_resumes(signum, code, tmp_path):
     """Chunks of 6000 steps (a second or more each): the signal lands while the
@@ -139,6 +98,7 @@ def snapshot(path: Path) -> dict:
     return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.slow
 def test_fresh_run_into_a_finished_run_is_refused_and_changes_nothing(finished, tmp_path, capsys):
     out = copy_run(finished, tmp_path)
     before = snapshot(out)
@@ -152,6 +112,7 @@ def test_fresh_run_into_a_finished_run_is_refused_and_changes_nothing(finished, 
     assert max(r["step"] for r in train_rows(out)) == 200
 
 
+@pytest.mark.slow
 def test_second_writer_is_refused_while_the_first_runs_undisturbed(tmp_path, capsys):
     out = tmp_path / "run"
     first = start_cli(*NO_SAVES, "--steps", 10**6, "--out", out)
@@ -214,6 +175,7 @@ def _missing(ckpt: Path):
     return "is missing"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", [_truncate, _flip, _garbage_record, _garbage_orbax_metadata,
                                     _missing])
 def test_damaged_newest_checkpoint_falls_back_to_the_older_intact_one(damage, finished, tmp_path,
@@ -235,6 +197,7 @@ def test_damaged_newest_checkpoint_falls_back_to_the_older_intact_one(damage, fi
     assert max(r["step"] for r in rows) == STEPS + 100
 
 
+@pytest.mark.slow
 def test_no_intact_checkpoint_is_exit_2_with_each_reason(finished, tmp_path, capsys):
     out = copy_run(finished, tmp_path)
     _flip(out / "checkpoints")
@@ -246,6 +209,7 @@ def test_no_intact_checkpoint_is_exit_2_with_each_reason(finished, tmp_path, cap
     assert "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_partial_log_lines_from_a_kill_are_dropped_on_resume(finished, tmp_path):
     out = copy_run(finished, tmp_path)
     shutil.rmtree(out / "checkpoints" / f"step_{STEPS}")  # resume from STEPS - 100
@@ -262,6 +226,7 @@ def test_partial_log_lines_from_a_kill_are_dropped_on_resume(finished, tmp_path)
     assert steps == [r["step"] for r in train_rows(finished) if r["kind"] == "train"]
 
 
+@pytest.mark.slow
 def test_damaged_config_json_names_the_file(finished, tmp_path, capsys):
     out = copy_run(finished, tmp_path)
     (out / "config.json").write_text('{"env": "pendulum", ')
@@ -271,6 +236,7 @@ def test_damaged_config_json_names_the_file(finished, tmp_path, capsys):
 
 # -- non-finite values ---------------------------------------------------------
 
+@pytest.mark.slow
 def test_nan_losses_stop_the_run_with_exit_3_keeping_the_finite_checkpoint(tmp_path, capsys):
     out = tmp_path / "run"
     code = main(*FLAGS, "--lr", "1e6", "--steps", 1000, "--checkpoint-every", 50, "--out", out)
@@ -348,15 +314,18 @@ def test_out_that_is_a_file_or_too_long_is_refused(tmp_path, capsys):
     assert "255" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_resume_below_the_step_reached_says_already_at_step(finished, tmp_path, capsys):
     out = copy_run(finished, tmp_path)
     assert main("--resume", out, "--steps", 500, "--no-progress") == 2
     assert f"already at step {STEPS}" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_resume_beyond_the_budget_says_the_replay_capacity_stays(tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(*FLAGS, "--steps", 200, "--out", out) == 0
+    # a replay sized by the budget (100 per env), not pinned by its size
+    assert main(*FLAGS, "--replay-size", 100_000, "--steps", 200, "--out", out) == 0
     capsys.readouterr()
     assert main("--resume", out, "--steps", 300, "--no-progress") == 0
     err = capsys.readouterr().err
@@ -364,6 +333,13 @@ def test_resume_beyond_the_budget_says_the_replay_capacity_stays(tmp_path, capsy
 
 
 # -- the caches run no code -----------------------------------------------------
+
+#: A run that compiles fast (SAC on the point task, 8 units, no evaluation):
+#: these starts compile twice, with caches of their own.
+CHEAP_FLAGS = ["--env", "point", "--algo", "sac", "--preset", "fast", "--hidden", "8",
+               "--batch-size", "8", "--num-envs", "1", "--warmup", "50", "--chunk-steps", "50",
+               "--eval-every", "0", "--no-progress"]
+
 
 class _Payload:
     def __init__(self, marker):
@@ -373,20 +349,21 @@ class _Payload:
         return (os.system, (f"touch {self.marker}",))
 
 
+@pytest.mark.slow
 def test_planted_pickle_payloads_in_every_cache_file_run_nothing(tmp_path):
     """Both caches (JAX's compilation cache and the program store) of a finished
     run get a pickle payload in every file; the next run executes none of them,
     rebuilds and finishes."""
     cache, marker = tmp_path / "cache", tmp_path / "PWNED"
     env = {"DADAC_JAX_CACHE_DIR": str(cache)}
-    run_cli(*FLAGS, "--steps", "200", "--out", str(tmp_path / "first"), env=env)
+    run_cli(*CHEAP_FLAGS, "--steps", "200", "--out", str(tmp_path / "first"), env=env)
     ours = [p for p in tmp_path.rglob("*") if p.parts[len(tmp_path.parts)].startswith("cache")]
     files = [p for p in ours if p.is_file()]  # the compile cache and the program store beside it
     assert len(files) > 3 and any(p.suffix == ".jaxexport" for p in files)
     payload = pickle.dumps(_Payload(marker))
     for p in files:
         p.write_bytes(payload)
-    proc = run_cli(*FLAGS, "--steps", "200", "--out", str(tmp_path / "second"), env=env)
+    proc = run_cli(*CHEAP_FLAGS, "--steps", "200", "--out", str(tmp_path / "second"), env=env)
     assert not marker.exists()
     assert "rebuilding" in proc.stderr
     assert checkpoint.latest(tmp_path / "second" / "checkpoints") == 200

@@ -1,12 +1,14 @@
-"""Training as several processes (JAX's multi-process runtime), the way a user
-starts it: ``experiments.launch`` in a subprocess, two processes of one CPU
-device each, gloo between them.
+"""Training over several devices and processes (JAX's multi-process runtime),
+the way a user starts it: ``experiments.launch`` in a subprocess, two
+processes of one CPU device each, gloo between them; and one process of two
+host devices.
 
 Two processes of one device run the same global program as one process of
 two host devices, so their logs and states are bitwise equal, for both
-layouts. A killed process stops the launch within a bound; the run resumes
-from its last complete checkpoint, and an interrupt to the launcher saves
-one; the resumed run equals the uninterrupted one. A resume by another
+layouts; one process of two host devices trains what one device trains (to
+float tolerance). A killed process stops the launch within a bound; the run
+resumes from its last complete checkpoint, and an interrupt to the launcher
+saves one; the resumed run equals the uninterrupted one. A resume by another
 process count is refused.
 """
 
@@ -20,28 +22,33 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import numpy as np
 import pytest
 
 from dadac_jax.runfiles import checkpoint
-from dadac_jax.config import presets
-from dadac_jax.config import serialization
-from tests.training.test_train import ROOT, TINY_FLAGS, assert_trees_equal, load_state, run_cli, train_rows
+from tests.support.runs import (ROOT, TINY_FLAGS, assert_trees_equal, cli_refusal, final_state,
+                                finish, start, start_cli, tiny_config, train_rows)
 
 STEPS = 400
 TWO_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
 
 
+def launch_argv(*args, launcher=()) -> list[str]:
+    return ["-m", "experiments.launch", "--processes", "2", *launcher, "--", *map(str, args)]
+
+
 def launch_command(*args, launcher=()) -> list[str]:
-    return [sys.executable, "-m", "experiments.launch", "--processes", "2", *launcher, "--",
-            *map(str, args)]
+    return [sys.executable, *launch_argv(*args, launcher=launcher)]
+
+
+def start_launch_run(*args) -> subprocess.Popen:
+    """``experiments.launch`` of 2 processes running ``experiments.run ARGS``, started."""
+    return start(*launch_argv(*args))
 
 
 def launch(*args, check=True) -> subprocess.CompletedProcess:
-    proc = subprocess.run(launch_command(*args), cwd=ROOT, capture_output=True, text=True,
-                          timeout=600)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"launch exit {proc.returncode}\nstderr:\n{proc.stderr[-4000:]}")
-    return proc
+    return finish(start_launch_run(*args), check=check)
 
 
 def start_launch(*args) -> tuple[subprocess.Popen, list[int]]:
@@ -79,23 +86,44 @@ def _rows(out: Path) -> list[dict]:
         return []
 
 
-def final_state(out: Path):
-    config = serialization.config_from_dict(json.load(open(out / "config.json")))
-    return load_state(out, config)
-
-
-# 2 envs: one per device (the env layout); a checkpoint every 2 chunks
-ENV_FLAGS = [*TINY_FLAGS, "--steps", str(STEPS), "--checkpoint-every", "100"]
+# 2 envs: one per device (the env layout); a checkpoint every 2 chunks. The
+# one-device run of these flags is the session's ``tiny_run``.
+ENV_FLAGS = [*TINY_FLAGS, "--steps", str(STEPS)]
 SEED_FLAGS = [*TINY_FLAGS, "--steps", "300", "--num-envs", "1", "--seeds", "2", "--layout", "seed"]
 
 
+def backend(proc) -> str:
+    """The devices a finished run says it ran on (its ``backend:`` line)."""
+    return re.search(r"^backend: (.*)$", proc.stderr, re.M).group(1)
+
+
 @pytest.fixture(scope="module")
-def env_runs(tmp_path_factory) -> dict:
-    """The env layout, uninterrupted: 2 processes x 1 device, and 1 process x 2 host devices."""
+def env_runs(tmp_path_factory, tiny_run) -> dict:
+    """The env layout, uninterrupted: 2 processes x 1 device, 1 process x 2
+    host devices, and 1 process x 1 device (``tiny_run``); and each one's
+    ``backend:`` line."""
     root = tmp_path_factory.mktemp("distributed")
-    launch(*ENV_FLAGS, "--out", root / "two_processes")
-    run_cli(*ENV_FLAGS, "--out", str(root / "one_process"), env=TWO_DEVICES)
-    return {"two_processes": root / "two_processes", "one_process": root / "one_process"}
+    started = (start_launch_run(*ENV_FLAGS, "--out", root / "two_processes"),
+               start_cli(*ENV_FLAGS, "--out", root / "one_process", env=TWO_DEVICES))
+    two, one = map(finish, started)  # both at once
+    return {"two_processes": root / "two_processes", "one_process": root / "one_process",
+            "one_device": tiny_run[0],
+            "backend": {"two_processes": backend(two), "one_process": backend(one),
+                        "one_device": backend(tiny_run[1])}}
+
+
+@pytest.fixture(scope="module")
+def seed_runs(tmp_path_factory) -> dict:
+    """The seed layout, uninterrupted, as :func:`env_runs` (its own one-device run)."""
+    root = tmp_path_factory.mktemp("seed_layout")
+    started = (start_launch_run(*SEED_FLAGS, "--out", root / "two_processes"),
+               start_cli(*SEED_FLAGS, "--out", root / "one_process", env=TWO_DEVICES),
+               start_cli(*SEED_FLAGS, "--out", root / "one_device"))
+    two, one, single = map(finish, started)  # all three at once
+    return {"two_processes": root / "two_processes", "one_process": root / "one_process",
+            "one_device": root / "one_device",
+            "backend": {"two_processes": backend(two), "one_process": backend(one),
+                        "one_device": backend(single)}}
 
 
 def assert_same_run(a: Path, b: Path) -> None:
@@ -107,6 +135,7 @@ def assert_same_run(a: Path, b: Path) -> None:
     assert_trees_equal(state_a, state_b, exact=True)
 
 
+@pytest.mark.slow
 def test_env_layout_two_processes_equal_one_process_of_two_devices(env_runs):
     two = env_runs["two_processes"]
     assert_same_run(two, env_runs["one_process"])
@@ -123,14 +152,30 @@ def test_env_layout_two_processes_equal_one_process_of_two_devices(env_runs):
         assert (two / name).is_file(), name
 
 
-def test_seed_layout_two_processes_equal_one_process_of_two_devices(tmp_path):
-    launch(*SEED_FLAGS, "--out", tmp_path / "two_processes")
-    run_cli(*SEED_FLAGS, "--out", str(tmp_path / "one_process"), env=TWO_DEVICES)
-    assert_same_run(tmp_path / "two_processes", tmp_path / "one_process")
-    evals = [r for r in train_rows(tmp_path / "two_processes") if r["kind"] == "eval"]
+@pytest.mark.slow
+def test_seed_layout_two_processes_equal_one_process_of_two_devices(seed_runs):
+    assert_same_run(seed_runs["two_processes"], seed_runs["one_process"])
+    evals = [r for r in train_rows(seed_runs["two_processes"]) if r["kind"] == "eval"]
     assert len(evals[-1]["returns"]) == 2  # both seeds' returns, each held by one process
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("layout", ["env", "seed"])
+def test_two_host_devices_match_one_device(layout, env_runs, seed_runs):
+    """One process of 2 host devices (the env layout: 1 env per device; the
+    seed layout: 1 seed per device) trains the parameters 1 device trains."""
+    runs = {"env": env_runs, "seed": seed_runs}[layout]
+    assert runs["backend"] == {"two_processes": "cpu, 2 devices over 2 processes",
+                               "one_process": "cpu, 2 devices", "one_device": "cpu, 1 device"}
+    (s1, one), (s2, two) = final_state(runs["one_device"]), final_state(runs["one_process"])
+    assert s1 == s2 and int(one.updates) > 0
+    a, b = jax.tree.leaves(one.learner.params), jax.tree.leaves(two.learner.params)
+    assert len(a) == len(b) > 0
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-4)
+
+
+@pytest.mark.slow
 def test_a_killed_process_ends_the_launch_and_the_run_resumes_equal(env_runs, tmp_path, capsys):
     from experiments import run
 
@@ -164,6 +209,7 @@ def test_a_killed_process_ends_the_launch_and_the_run_resumes_equal(env_runs, tm
     assert_same_run(out, env_runs["two_processes"])
 
 
+@pytest.mark.slow
 def test_a_resume_by_another_process_count_is_refused(env_runs, tmp_path, capsys):
     from experiments import run
 
@@ -237,17 +283,13 @@ def test_the_launcher_refuses_what_it_sets_itself(capsys):
 ])
 def test_bad_distributed_options_are_refused_by_name(argv, says, capsys):
     from experiments import run
-    from tests.training.test_train import cli_refusal
 
     assert says in cli_refusal(run.main, ["--env", "pendulum", *argv], capsys)
 
 
 def test_a_layout_that_does_not_divide_is_refused_with_the_figures():
-    import jax
-
     from dadac_jax.training import layout
     from dadac_jax.core.errors import ConfigError
-    from tests.training.test_train import tiny_config
 
     two = [jax.devices()[0]] * 2  # only the layout is inspected
     with pytest.raises(ConfigError, match=r"layout='env' splits num_envs over 2 devices: "

@@ -11,6 +11,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "embedding.md"
 
@@ -26,6 +27,7 @@ def test_snippet_is_short():
     assert len(code) <= 50, len(code)
 
 
+@pytest.mark.slow
 def test_embedded_loop_learns():
     ns: dict = {}
     exec(compile(snippet(), str(DOC), "exec"), ns)

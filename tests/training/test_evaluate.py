@@ -17,20 +17,19 @@ from dadac_jax.core import delays
 from dadac_jax.training import evaluation, trainer as train
 from dadac_jax import policy
 from dadac_jax.core.errors import CheckpointError, ConfigError
-from dadac_jax.agent.learner import LearnerConfig
+from dadac_jax.agent.learner_config import LearnerConfig
 from dadac_jax.runfiles.progress import Throughput
 from dadac_jax.runfiles.run_log import read_rows
 from experiments import evaluate as evaluate_cli
+from tests.support.runs import tiny_config
 
 
 def small_config(**changes) -> train.TrainConfig:
-    learner = LearnerConfig(algo=changes.pop("algo", "dadac"), hidden_sizes=(32, 32), batch_size=16,
-                            critic_lr=1e-3, actor_lr=1e-3, alpha_lr=1e-3)
-    base = train.TrainConfig(env="pendulum", obs_delay="gamma", learner=learner, num_envs=2,
-                             total_steps=600, warmup_steps=100, replay_size=2_000, chunk_steps=50,
-                             eval_every=300, eval_episodes=3, checkpoint_every=300, seeds=2,
-                             seed=7)
-    return dataclasses.replace(base, **changes)
+    """The tiny pendulum run with 2 seeds (PRNG seeds 7 and 8) for 600 steps,
+    evaluated over 3 episodes and saved every 300 (its chunk program is the
+    one of every 2-seed tiny run: ``tests/training/test_train.py`` runs it too)."""
+    return tiny_config(**{**dict(total_steps=600, eval_every=300, eval_episodes=3,
+                                 checkpoint_every=300, seeds=2, seed=7), **changes})
 
 
 @pytest.fixture(scope="module")
@@ -52,6 +51,7 @@ def episodes_of(pol, env, step, seeds, episodes):
         keys[pol.seed]))
 
 
+@pytest.mark.slow
 def test_load_policy_reproduces_the_final_logged_evaluation(pendulum_run):
     out, config = pendulum_run
     final = logged_evals(out)[config.total_steps]
@@ -66,6 +66,7 @@ def test_load_policy_reproduces_the_final_logged_evaluation(pendulum_run):
         np.testing.assert_allclose(returns.mean(), final["returns"][seed], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_policy_acts_on_single_and_batched_states_and_jits(pendulum_run):
     out, _ = pendulum_run
     pol = dadac_jax.load_policy(out, seed=1)
@@ -81,6 +82,7 @@ def test_policy_acts_on_single_and_batched_states_and_jits(pendulum_run):
     assert len(draws) == 4  # a sampling policy uses its key
 
 
+@pytest.mark.slow
 def test_load_policy_step_and_errors(pendulum_run, tmp_path):
     out, config = pendulum_run
     assert checkpoint.list_steps(out / "checkpoints") == [300, 600]
@@ -97,6 +99,7 @@ def test_load_policy_step_and_errors(pendulum_run, tmp_path):
         dadac_jax.load_policy(tmp_path)
 
 
+@pytest.mark.slow
 def test_restore_part_reads_the_learner_only_and_equals_a_full_restore(pendulum_run):
     out, config = pendulum_run
     init, _ = train.make_train(config)
@@ -108,18 +111,18 @@ def test_restore_part_reads_the_learner_only_and_equals_a_full_restore(pendulum_
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.slow
 def test_training_evaluates_the_untrained_policy_at_step_0(pendulum_run):
     out, config = pendulum_run
     evals = logged_evals(out)
     assert sorted(evals) == [0, 300, 600]
-    init, _ = train.make_train(config)
-    learner_states = init().learner  # what the run started from (same keys)
-    c = train.build(config)
-    returns = train.make_evaluate(config, c.env, c.learner)(
-        learner_states, jax.random.fold_in(jax.random.PRNGKey(config.seed), 0))
+    progs = train.compile_programs(config)  # the run's programs, read back from the caches
+    learner_states = progs.init().learner  # what the run started from (same keys)
+    returns = progs.evaluate(learner_states, jax.random.fold_in(jax.random.PRNGKey(config.seed), 0))
     np.testing.assert_allclose(np.asarray(returns).mean(axis=1), evals[0]["returns"], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_train_rows_say_their_phase_and_learning_rates(pendulum_run):
     out, config = pendulum_run
     rows = [r for r in read_rows(out) if r["kind"] == "train"]
@@ -156,6 +159,7 @@ def run_evaluate(capsys, *args):
     return code, captured.out, captured.err
 
 
+@pytest.mark.slow
 def test_evaluate_cli_reproduces_training_and_tests_other_delays(pendulum_run, capsys, tmp_path):
     out, config = pendulum_run
     final = logged_evals(out)[config.total_steps]
@@ -190,6 +194,7 @@ def test_evaluate_cli_reproduces_training_and_tests_other_delays(pendulum_run, c
     assert code == 0 and len(json.loads((out / "evaluate.json").read_text())["evaluations"]) == 2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args, message", [
     (["--seeds", "0,4"], "--seeds 0,4: the run has seeds 0 .. 1"),
     (["--obs-delay", "gama"], "--obs-delay 'gama': unknown delay 'gama'"),
@@ -241,6 +246,7 @@ def hopper_run_dir(tmp_path_factory):
     return out, config
 
 
+@pytest.mark.slow
 def test_evaluate_renders_an_mjx_episode_as_html(hopper_run_dir, capsys, tmp_path):
     out, config = hopper_run_dir
     page_path = tmp_path / "hopper.html"
@@ -262,6 +268,7 @@ def test_evaluate_renders_an_mjx_episode_as_html(hopper_run_dir, capsys, tmp_pat
     assert int(age.group(2)) == 2  # fixed:2: after the first steps every observation is 2 old
 
 
+@pytest.mark.slow
 def test_summary_reports_learning_rates_apart_and_no_spread_for_one_seed(pendulum_run):
     from experiments import run as run_cli
 

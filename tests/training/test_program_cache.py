@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from dadac_jax.training import compile_cache, program_cache, trainer as train
-from dadac_jax.agent.learner import LearnerConfig
+from dadac_jax.agent.learner_config import LearnerConfig
 
 
 def tiny(**changes):
@@ -43,6 +43,7 @@ def assert_same(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.slow
 def test_read_back_programs_equal_traced_ones_bitwise(tmp_path):
     config = tiny()
     plain = train.compile_programs(config, store_dir=None)
@@ -93,6 +94,7 @@ def test_damaged_entry_is_rebuilt_with_a_warning(tmp_path):
         h({"b": jnp.arange(3.0)})
 
 
+@pytest.mark.slow
 def test_store_not_used_for_an_env_object_or_without_a_directory(tmp_path):
     from dadac_envs import make
     config = tiny()
@@ -160,6 +162,7 @@ class Plant:
         return (open, (self.path, "w"))
 
 
+@pytest.mark.slow
 def test_planted_pickles_run_nothing(tmp_path, populated, reference):
     store_dir, entry = copy_of(populated, tmp_path)
     probe = tmp_path / "probe"
@@ -184,6 +187,7 @@ def test_planted_pickles_run_nothing(tmp_path, populated, reference):
     assert not marker.exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("suffixes, source, target, match", [
     ((".jaxexport",), "run_chunk", "init", r"init.jaxexport unreadable \(it is not the program"),
     ((".jaxexport", ".trees.json"), "evaluate", "run_chunk", "run_chunk.jaxexport does not match"),
@@ -216,6 +220,7 @@ def test_bad_meta_reads_as_absent_with_a_warning(tmp_path, text):
         assert store.meta(fields) is None
 
 
+@pytest.mark.slow
 def test_bad_meta_is_rebuilt_by_the_next_start(tmp_path, populated, reference):
     store_dir, entry = copy_of(populated, tmp_path)
     meta = entry / "meta.json"
@@ -233,6 +238,7 @@ def test_bad_meta_is_rebuilt_by_the_next_start(tmp_path, populated, reference):
     assert_same(outcome(progs), reference)
 
 
+@pytest.mark.slow
 def test_programs_that_do_not_compile_here_are_traced_again(tmp_path, populated, reference,
                                                             monkeypatch):
     store_dir, _ = copy_of(populated, tmp_path)
