@@ -245,7 +245,7 @@ def test_config_saved_before_the_options_keeps_the_old_choices():
     d = presets.make("paper", "pendulum", "dadac").to_dict()
     for k in ("log_std_min", "log_std_max", "target_policy", "target_policy_tau", "discount_mode"):
         del d["learner"][k]
-    del d["warmup_actions"]
+    del d["warmup_actions"], d["format"]  # written before formats were numbered: format 1
     c = serialization.config_from_dict(d)
     assert (c.learner.log_std_max, c.learner.target_policy, c.learner.discount_mode,
             c.warmup_actions) == (2.0, False, "offset", "uniform")
@@ -291,7 +291,7 @@ def test_a_run_saved_before_the_options_existed_resumes_with_its_old_behaviour(t
         c = d.get("config", d)
         for k in new:
             del c["learner"][k]
-        del c["warmup_actions"]
+        del c["warmup_actions"], c["format"]  # format 1: before formats were numbered
         path.write_text(json.dumps(d))
     parser = run_cli.build_parser()
     resumed = run_cli.config_from_args(parser.parse_args(["--resume", str(out), "--steps", "200"]),
