@@ -4,13 +4,16 @@ Registered names (:func:`names`): the Brax MJX tasks ``humanoid``, ``ant``,
 ``halfcheetah``, ``hopper``, ``walker2d``, ``reacher`` (``brax.envs``,
 ``backend='mjx'``), ``pendulum`` (pure JAX, Gymnasium Pendulum-v1, see
 :mod:`envs.pendulum`) and ``point`` (pure JAX, a 1-D reach task for tests and
-quick comparisons, :mod:`envs.point`). Each simulator is wrapped in Brax's ``EpisodeWrapper``
-for its time limit (truncation), then in :class:`envs.delay.DelayWrapper`.
+quick comparisons, :mod:`envs.point`), and MuJoCo Playground's DM Control
+Suite as ``playground:<Task>`` (``playground:CheetahRun``; the extra
+``[playground]``, see :mod:`envs.playground`). Each simulator is wrapped in
+Brax's ``EpisodeWrapper`` for its time limit (truncation), then in
+:class:`envs.delay.DelayWrapper`.
 
 Defaults: ``episode_length=None`` means the env's own default (1000 for the
-Brax tasks, 200 for pendulum, 25 for point). ``sim_reset=None`` means ``"fresh"`` for
+Brax and Playground tasks, 200 for pendulum, 25 for point). ``sim_reset=None`` means ``"fresh"`` for
 the pure-JAX envs (a new random initial state each episode, cheap) and ``"cached"`` for
-the MJX tasks (Brax's approach: each env restores the initial state of its
+the MJX and Playground tasks (Brax's approach: each env restores the initial state of its
 last explicit ``reset``; recomputing an MJX reset every step under ``vmap``
 would cost about as much as the step itself).
 """
@@ -21,11 +24,12 @@ import functools
 from typing import Callable, Dict, NamedTuple, Optional
 
 from dadac_jax.core.validation import check_int
+from . import playground
 from .delay import SIM_RESET_MODES, STEP_INFO_KEYS, DelayState, DelayWrapper, canonicalize, resolve_switch
 from .pendulum import Pendulum
 from .point import PointReach
 
-__all__ = ["make", "make_simulator", "names", "describe", "EnvInfo", "DelayWrapper", "DelayState",
+__all__ = ["make", "make_simulator", "names", "canonical_name", "describe", "EnvInfo", "DelayWrapper", "DelayState",
            "Pendulum", "PointReach", "canonicalize", "STEP_INFO_KEYS", "BRAX_ENVS", "BRAX_SIZES",
            "DEFAULT_EPISODE_LENGTH"]
 
@@ -77,8 +81,19 @@ _REGISTRY: Dict[str, Callable] = {"pendulum": _pure_jax(Pendulum), "point": _pur
 
 
 def names() -> list[str]:
-    """The env names :func:`make` accepts."""
-    return sorted(_REGISTRY)
+    """The env names :func:`make` accepts (the Playground tasks whether or
+    not Playground is installed)."""
+    return sorted(_REGISTRY) + playground.names()
+
+
+def canonical_name(name) -> str:
+    """The registered spelling of ``name`` (matched case-insensitively); a
+    ``ValueError`` naming it when it is not registered."""
+    if playground.is_playground(name):
+        return playground.canonical_name(name)
+    if not isinstance(name, str) or name.strip().lower() not in _REGISTRY:
+        raise ValueError(f"unknown env {name!r}; valid: {', '.join(names())}")
+    return name.strip().lower()
 
 
 def _episode_wrapper():
@@ -89,22 +104,21 @@ def _episode_wrapper():
     return EpisodeWrapper
 
 
-def _check_name(name) -> str:
-    if not isinstance(name, str) or name.strip().lower() not in _REGISTRY:
-        raise ValueError(f"unknown env {name!r}; valid: {', '.join(names())}")
-    return name.strip().lower()
-
-
 def make_simulator(name: str, episode_length: Optional[int] = None, **kwargs):
     """The undelayed simulator: the raw env in Brax's ``EpisodeWrapper``.
 
     Returns ``(env, default_sim_reset)``. ``kwargs`` go to the env constructor
-    (``brax.envs.get_environment`` for the MJX tasks).
+    (``brax.envs.get_environment`` for the MJX tasks, the task's config
+    overrides for a Playground task).
     """
-    key = _check_name(name)
+    key = canonical_name(name)
     if episode_length is not None:
         episode_length = check_int("episode_length", episode_length)
-    raw, default_length, default_reset = _REGISTRY[key](**kwargs)
+    if playground.is_playground(key):
+        raw, default_length = playground.make(key, **kwargs)
+        default_reset = "cached"
+    else:
+        raw, default_length, default_reset = _REGISTRY[key](**kwargs)
     length = default_length if episode_length is None else episode_length
     return _episode_wrapper()(raw, length, 1), default_reset
 
@@ -116,30 +130,33 @@ class EnvInfo(NamedTuple):
     obs_size: int  #: length of the (undelayed) observation vector
     action_size: int
     episode_length: int  #: the default time limit, in env steps
-    kind: str  #: ``"mjx"`` (a Brax MJX task) or ``"pure-jax"``
+    kind: str  #: ``"mjx"`` (a Brax MJX task), ``"playground"`` or ``"pure-jax"``
 
 
 @functools.lru_cache(maxsize=None)
 def describe(name: str, build: bool = False) -> EnvInfo:
     """Sizes and defaults of the env ``name``, without running it.
 
-    An MJX task's sizes are :data:`BRAX_SIZES` (building its model takes
-    seconds); ``build=True``, and every pure-JAX env, take the observation
-    size from ``jax.eval_shape`` of the simulator's ``reset`` (shapes only:
-    nothing is compiled or run).
+    An MJX or Playground task's sizes are :data:`BRAX_SIZES` or
+    :data:`envs.playground.DM_CONTROL_SIZES` (building its model takes
+    seconds; Playground need not be installed); ``build=True``, and every
+    pure-JAX env, take the observation size from ``jax.eval_shape`` of the
+    simulator's ``reset`` (shapes only: nothing is compiled or run).
     """
     import jax
 
-    key = _check_name(name)
-    if key in BRAX_SIZES and not build:
-        obs_size, action_size = BRAX_SIZES[key]
-        return EnvInfo(name=key, obs_size=obs_size, action_size=action_size,
-                       episode_length=DEFAULT_EPISODE_LENGTH, kind="mjx")
+    key = canonical_name(name)
+    kind = ("mjx" if key in BRAX_ENVS else "playground" if playground.is_playground(key)
+            else "pure-jax")
+    known = BRAX_SIZES.get(key) or (playground.sizes(key) if kind == "playground" else None)
+    if known and not build:
+        length = playground.DEFAULT_EPISODE_LENGTH if kind == "playground" else DEFAULT_EPISODE_LENGTH
+        return EnvInfo(name=key, obs_size=known[0], action_size=known[1], episode_length=length,
+                       kind=kind)
     sim, _ = make_simulator(key)
     state = jax.eval_shape(sim.reset, jax.random.PRNGKey(0))
     return EnvInfo(name=key, obs_size=int(state.obs.shape[-1]), action_size=int(sim.action_size),
-                   episode_length=int(sim.episode_length),
-                   kind="mjx" if key in BRAX_ENVS else "pure-jax")
+                   episode_length=int(sim.episode_length), kind=kind)
 
 
 def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[int] = None,
@@ -148,12 +165,12 @@ def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[
     """A delayed env (unbatched; ``jax.vmap`` its ``reset``/``step``).
 
     Args:
-      name: one of :func:`names`.
+      name: one of :func:`names` (matched case-insensitively).
       obs_delay, action_delay: None (no delay), a name (``"gamma"``,
         ``"double_gaussian"``, ``"uniform"``, ``"fixed:3"``, ``"uniform:1:4"``),
         a PMF list (index = delay) or a ``DelayDistribution``.
       episode_length: the time limit in env steps; None = the env's default
-        (1000 for Brax tasks, 200 for pendulum, 25 for point).
+        (1000 for Brax and Playground tasks, 200 for pendulum, 25 for point).
       action_history: H >= 0, puts the last H actions sent in
         ``info['action_history']``.
       auto_reset: Brax-style reset in the step where the agent's episode ends.
@@ -166,7 +183,7 @@ def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[
         from ``delay`` (:class:`envs.delay.DelayWrapper`, "Drift").
       **kwargs: passed to the env constructor.
     """
-    key = _check_name(name)
+    key = canonical_name(name)
     if episode_length is not None:
         episode_length = check_int("episode_length", episode_length)
     action_history = check_int("action_history", action_history, minimum=0)

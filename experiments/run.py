@@ -11,7 +11,8 @@ stays DSAC-T's), ``--preset fast`` a small configuration for the cheap
 
 The run directory (``--out``, default ``runs/<env>-<algo>-<delay>``) gets
 config.json, train.csv / eval.csv / metrics.jsonl, TensorBoard events in
-tb/, curve.png (refreshed at each evaluation), checkpoints/ and summary.md.
+tb/, curve.png (redrawn at most every 30 s of evaluations, and at the end),
+checkpoints/ and summary.md.
 ``--resume DIR`` continues a run from its newest intact checkpoint, exactly.
 A run directory holds one run: a fresh run into one that holds a run is
 refused (``--resume`` it, or ``--overwrite`` it), and a second process on the
@@ -85,8 +86,13 @@ def _has_real_default(action: argparse.Action) -> bool:
     return bool(action.option_strings) or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE)
 
 
-def _lower(name: str) -> str:
-    return name.strip().lower()
+def _env_name(name: str) -> str:
+    import dadac_envs as envs
+
+    try:
+        return envs.canonical_name(name)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _short(value) -> str:
@@ -247,9 +253,10 @@ def list_lines():
     from dadac_jax.agent.algorithms import ALGO_DESCRIPTIONS, ALGOS
 
     yield "environments (--env): observation size, action size, default episode length, simulator"
+    width = max(map(len, envs.names()))
     for name in envs.names():
         info = envs.describe(name)
-        yield (f"  {name:<12} obs {info.obs_size:<4} action {info.action_size:<3} "
+        yield (f"  {name:<{width}} obs {info.obs_size:<4} action {info.action_size:<3} "
                f"episode {info.episode_length:<5} {info.kind}")
     yield ("delays (--delay, --obs-delay, --action-delay), in agent steps: support min..max, "
            "mean")
@@ -330,8 +337,11 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
     from dadac_jax.core import delays
     from dadac_jax.config import presets
 
-    p.add_argument("--env", default="humanoid", choices=envs.names(), type=_lower,
-                   help="environment (experiments.run --list gives their sizes)")
+    builtin = [n for n in envs.names() if not envs.playground.is_playground(n)]
+    p.add_argument("--env", default="humanoid", type=_env_name,
+                   help=f"environment: {', '.join(builtin)}, or playground:<Task> for a MuJoCo "
+                        f"Playground DM Control Suite task (experiments.run --list names them "
+                        f"all, with their sizes)")
     default_delay = presets.make("paper").delays.obs.name
     p.add_argument("--delay", default=None,
                    help="observation delay (short for --obs-delay; give one of the two): "

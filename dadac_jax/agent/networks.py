@@ -30,7 +30,6 @@ from __future__ import annotations
 import math
 from typing import Callable, NamedTuple, Optional, Sequence, Tuple
 
-import distrax
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -146,7 +145,8 @@ def action_from_noise(mean: jax.Array, log_std: jax.Array,
     u = mean + jnp.exp(log_std) * noise
     # log N(u; mean, std) from the noise directly (same value, fewer ops).
     base_log_prob = jnp.sum(-0.5 * noise ** 2 - log_std - _HALF_LOG_2PI, axis=-1)
-    action, log_det = distrax.Tanh().forward_and_log_det(u)
+    action = jnp.tanh(u)
+    log_det = 2 * (jnp.log(2) - u - jax.nn.softplus(-2 * u))  # log(1 - tanh(u)^2), stable
     return action, base_log_prob - jnp.sum(log_det, axis=-1)
 
 

@@ -124,8 +124,7 @@ class TrainConfig:
     def __post_init__(self):
         import dadac_envs as envs_lib  # the registry's names (the env itself is built by make_env)
 
-        if not isinstance(self.env, str) or self.env not in envs_lib.names():
-            raise ValueError(f"unknown env {self.env!r}; valid: {', '.join(envs_lib.names())}")
+        object.__setattr__(self, "env", envs_lib.canonical_name(self.env))  # or a ValueError naming it
         for name in ("obs_delay", "action_delay", "assumed_delay"):
             value = getattr(self, name)
             if isinstance(value, list):

@@ -33,6 +33,7 @@ import os
 import re
 import shutil
 import sys
+import time
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Optional
@@ -234,9 +235,24 @@ def remove_unfinished(directory: str | os.PathLike, step: int) -> None:
     name = f"step_{int(step)}"
     for p in d.iterdir():
         if p.name.startswith(name + ".") and (".tmp" in p.name or "orbax-checkpoint-tmp" in p.name):
-            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+            _remove_settled(p)
     if (d / name).is_dir() and not (d / f"{name}.json").is_file():
-        shutil.rmtree(d / name, ignore_errors=True)
+        _remove_settled(d / name)
+
+
+def _remove_settled(path: Path, settle_s: float = 0.05, tries: int = 60) -> None:
+    """Removes ``path`` and waits until it stays removed: the storage threads
+    of a failed save (tensorstore's) may still be creating files in it for a
+    moment after the save has raised, and a removal they race leaves the
+    folder behind."""
+    for _ in range(tries):
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+        time.sleep(settle_s)
+        if not os.path.lexists(path):
+            return
 
 
 def checkpoint_bytes(state: Any) -> int:

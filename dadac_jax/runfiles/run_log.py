@@ -26,6 +26,7 @@ import csv
 import json
 import math
 import os
+import time
 import warnings
 from pathlib import Path
 from typing import Optional
@@ -85,10 +86,18 @@ def write_atomic(path: str | os.PathLike, text: str) -> None:
 
 
 class RunLog:
-    """Appends rows to the files of one run directory."""
+    """Appends rows to the files of one run directory.
+
+    ``curve.png`` is redrawn at an evaluation once ``plot_every_s`` seconds
+    have passed since it was last drawn (or since the log was opened), and
+    at :meth:`close` when an evaluation came after it: a short run draws it
+    once, a long one keeps it current without paying for a figure at every
+    evaluation."""
 
     def __init__(self, out: str | os.PathLike, config: dict, resume_step: Optional[int] = None,
-                 title: str = "", label: str = ""):
+                 title: str = "", label: str = "", plot_every_s: float = 30.0):
+        self.plot_every_s = plot_every_s
+        self._plotted_at, self._stale = time.monotonic(), False
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
         self.title, self.label = title, label
@@ -168,8 +177,14 @@ class RunLog:
                         self._tb.add_scalar(f"{row['kind']}/{k}", v, row["step"])
                 self._tb.flush()
         if row["kind"] == "eval":
-            with writing("curve.png", self.out / "curve.png"):
-                self.plot()
+            self._stale = True
+            if time.monotonic() - self._plotted_at >= self.plot_every_s:
+                self._draw()
+
+    def _draw(self) -> None:
+        with writing("curve.png", self.out / "curve.png"):
+            self.plot()
+        self._plotted_at, self._stale = time.monotonic(), False
 
     def plot(self) -> Optional[Path]:
         evals = [r for r in self.rows if r["kind"] == "eval"]
@@ -181,14 +196,16 @@ class RunLog:
                            title=self.title)
 
     def close(self, quiet: bool = False) -> None:
-        """Closes the TensorBoard writer (its thread ends); ``quiet``: a fault
-        in doing so is dropped (another error is already on its way)."""
+        """Draws ``curve.png`` if an evaluation came after it was drawn and
+        closes the TensorBoard writer (its thread ends); ``quiet``: a fault in
+        doing so is dropped (another error is already on its way)."""
         tb, self._tb = self._tb, None
-        if tb is None:
-            return
         try:
-            with writing("TensorBoard events", self.out / "tb"):
-                tb.close()
+            if self._stale:
+                self._draw()
+            if tb is not None:
+                with writing("TensorBoard events", self.out / "tb"):
+                    tb.close()
         except Exception:
             if not quiet:
                 raise

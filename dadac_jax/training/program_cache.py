@@ -55,14 +55,14 @@ __all__ = ["ProgramStore", "StoredFunction", "program_key", "source_digest", "sa
            "encode_tree", "decode_tree"]
 
 #: Distributions whose code ends up inside the programs.
-LIBRARIES = ("jax", "jaxlib", "flax", "optax", "distrax", "chex", "brax", "mujoco", "mujoco-mjx",
-             "numpy", "ml_dtypes")
+LIBRARIES = ("jax", "jaxlib", "flax", "optax", "chex", "brax", "mujoco", "mujoco-mjx",
+             "playground", "numpy", "ml_dtypes")
 #: JAX flags that change what a traced program computes.
 JAX_FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_rank_promotion",
              "jax_default_prng_impl", "jax_threefry_partitionable", "jax_use_shardy_partitioner")
 #: Packages whose classes may be named as pytree node types in a stored structure.
-TRUSTED_MODULES = ("dadac_jax", "dadac_envs", "brax", "mujoco", "flax", "optax", "jax", "jaxlib",
-                   "distrax", "chex", "collections", "builtins")
+TRUSTED_MODULES = ("dadac_jax", "dadac_envs", "brax", "mujoco", "mujoco_playground", "flax", "optax",
+                   "jax", "jaxlib", "chex", "collections", "builtins")
 #: Classes that node data may hold, built from one numpy array (kept as ``.array``):
 #: MJX keeps its models' static arrays so.
 ARRAY_WRAPPERS = ("mujoco.mjx._src.dataclasses:_NumPyArrayHashWrapper",)

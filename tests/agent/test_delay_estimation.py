@@ -3,6 +3,7 @@ and trainer with an estimated delay (delay_model="estimated")."""
 
 import dataclasses
 import json
+import re
 
 import jax
 import jax.numpy as jnp
@@ -18,8 +19,8 @@ from dadac_jax.agent import learner as learner_lib
 from dadac_jax.config import LearnerConfig
 from dadac_jax.core.errors import ConfigError
 from tests.agent.test_learner_by_hand import ACT, DELAY, OBS, PMF, make_batch
-from tests.support.runs import (TINY_FLAGS, assert_trees_equal, cli_refusal, load_state, run_cli,
-                                train_rows)
+from tests.support.runs import (TINY_FLAGS, assert_trees_equal, cli_refusal, finish, load_state,
+                                run_cli, start_cli, train_rows)
 
 N_ENVS = 8
 
@@ -244,8 +245,10 @@ def drifting_runs(tmp_path_factory):
     straight, split = root / "straight", root / "split"
     flags = [*TINY_FLAGS, *ESTIMATED, "--delay-forgetting", "0.999",
              "--obs-delay-switch", "300:fixed:3"]
-    run_cli(*flags, "--steps", "400", "--out", str(straight))
-    run_cli(*flags, "--steps", "200", "--out", str(split))
+    started = (start_cli(*flags, "--steps", "400", "--out", straight),
+               start_cli(*flags, "--steps", "200", "--out", split))
+    for proc in started:  # both at once
+        finish(proc)
     run_cli("--resume", str(split), "--steps", "400", "--no-progress")
     return straight, split
 
@@ -305,7 +308,6 @@ def test_wrong_and_assumed_delays_reach_the_learner():
 
 
 def test_the_embedding_doc_snippet_runs():
-    import re
     from pathlib import Path
 
     doc = (Path(__file__).resolve().parents[2] / "docs" / "embedding.md").read_text()
@@ -363,7 +365,9 @@ def test_a_drifting_run_evaluates_as_the_trainer_logged(drifting_runs, capsys):
     err = capsys.readouterr()
     assert "fixed:3 (the delay at step 400" in err.err
     assert "the trainer logged" in err.out + err.err
-    assert f"{logged[400]:.1f}" in err.out
+    # its own episodes' return (the line before the trainer's, which it quotes)
+    assert re.search(r"seed 0 \(PRNG seed 0\): return (-?\d+\.\d) ±", err.out).group(1) == \
+        f"{logged[400]:.1f}", err.out
     config = serialization.config_from_dict(json.load(open(out / "config.json")))
     env = config.make_env()  # 2 envs: env step 300 per seed is each env's 150th
     assert env.obs_delay_switch[0] == 150 and env.obs_delay_at(150).name == "fixed:3"

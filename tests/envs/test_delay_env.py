@@ -24,6 +24,10 @@ INT_INFO = {"obs_age", "action_age", "obs_arrivals", "action_arrivals"}
 # Different XLA programs may round the same float maths differently in the
 # last bit; bit-exact comparisons use one program or the integer test env.
 CLOSE = dict(rtol=1e-5, atol=1e-5)
+#: Two programs' trajectories over 100-200 steps: last-bit differences grow
+#: (to 1e-4 with XLA's legacy CPU emitters, the tests' setting); a wrong action
+#: or state is off by O(1).
+DRIFT = dict(rtol=1e-3, atol=1e-3)
 
 
 def _actions(seed, n, size=1):
@@ -186,12 +190,13 @@ def test_fixed_obs_delay_shifts_by_k(k):
     s0 = env0.reset(key)
     _, u = _scan(env0, s0, acts)
     _, d = _scan(envk, envk.reset(key), acts)
-    # Same simulator trajectory (the delay does not change physics here).
-    np.testing.assert_allclose(d.info["true_obs"], u.obs, **CLOSE)
-    np.testing.assert_allclose(d.obs[k:], u.obs[:-k], **CLOSE)
+    # Same simulator trajectory (the delay does not change physics here), by
+    # two XLA programs whose last-bit differences the dynamics amplify.
+    np.testing.assert_allclose(d.info["true_obs"], u.obs, **DRIFT)
+    np.testing.assert_allclose(d.obs[k:], u.obs[:-k], **DRIFT)
     np.testing.assert_array_equal(d.obs[k:], d.info["true_obs"][:-k])  # same program: exact
     np.testing.assert_array_equal(d.obs[:k], np.broadcast_to(s0.obs, (k, 3)))
-    np.testing.assert_allclose(d.reward[k:], u.reward[:-k], **CLOSE)
+    np.testing.assert_allclose(d.reward[k:], u.reward[:-k], **DRIFT)
     np.testing.assert_array_equal(d.reward[k:], d.info["env_reward"][:-k])
     np.testing.assert_array_equal(d.reward[:k], 0.0)
     t = np.arange(T)
@@ -448,9 +453,9 @@ def test_vmapped_envs_draw_independent_delays():
         assert d.max() <= dist.max_delay
     # Obs and action delays of one env are not the same draws.
     assert np.corrcoef(do.ravel(), da.ravel())[0, 1] < 0.05
-    # A vmapped env equals the same env run alone.
+    # A vmapped env equals the same env run alone (another program).
     _, single = _scan(env, env.reset(keys[5]), acts[:, 5])
-    np.testing.assert_allclose(np.asarray(obs)[:, 5], single.obs, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(obs)[:, 5], single.obs, **DRIFT)
     np.testing.assert_array_equal(do[:, 5], single.info["obs_delay_sample"])
 
 

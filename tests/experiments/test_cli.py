@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import os
 import re
 import subprocess
@@ -75,7 +76,8 @@ def test_help_names_every_env_algo_preset_and_delay_and_what_fast_sets():
     from dadac_jax.agent.algorithms import ALGOS
 
     text = " ".join(_parsers()["run"].format_help().split())
-    for name in [*envs.names(), *ALGOS, *presets.PRESETS, *delays.names()]:
+    named = [n for n in envs.names() if not n.startswith("playground:")]  # those: by the form
+    for name in [*named, "playground:<Task>", *ALGOS, *presets.PRESETS, *delays.names()]:
         assert re.search(rf"(?<![\w:]){re.escape(name)}(?![\w:])", text), name
     # The fast preset's description says every field it changes, by its flag, with its value.
     fast, paper = presets.make("fast"), presets.make("paper")
@@ -114,14 +116,15 @@ def test_list_prints_every_env_delay_and_algo_with_their_sizes(capsys):
     out, err = capsys.readouterr()
     assert "training" not in err and "training" not in out
 
-    env_rows = re.findall(r"^  (\S+) +obs (\d+) +action (\d+) +episode (\d+) +(mjx|pure-jax)$",
-                          out, re.M)
+    env_rows = re.findall(r"^  (\S+) +obs (\d+) +action (\d+) +episode (\d+) +"
+                          r"(mjx|playground|pure-jax)$", out, re.M)
     assert [r[0] for r in env_rows] == envs.names()  # one line each
     for name, obs, action, length, kind in env_rows:
         info = envs.describe(name)
         assert (int(obs), int(action), int(length), kind) == (
             info.obs_size, info.action_size, info.episode_length, info.kind)
-        assert kind == ("mjx" if name in envs.BRAX_ENVS else "pure-jax")
+        assert kind == ("mjx" if name in envs.BRAX_ENVS else "playground"
+                        if name.startswith("playground:") else "pure-jax")
         if kind == "pure-jax":  # against the env itself, run for real
             env = envs.make(name)
             state = env.reset(jax.random.PRNGKey(0))
@@ -189,7 +192,10 @@ def test_startup_filter_drops_dependency_noise_and_keeps_our_warnings(tmp_path):
         assert noise not in both, noise
     assert "UserWarning: our own warning" in quiet.stderr and quiet.stdout.strip() == "done"
     assert not (tmp_path / "quiet" / "MUJOCO_LOG.TXT").exists()
-    for noise in ("Failed to import warp", "not actively being maintained", "settotalmass"):
+    loud_noise = ["not actively being maintained", "settotalmass"]
+    if importlib.util.find_spec("warp") is None:  # installed (Playground's extra): MJX says nothing
+        loud_noise.append("Failed to import warp")
+    for noise in loud_noise:
         assert noise in loud.stdout + loud.stderr, f"the dependencies no longer print {noise!r}"
 
 

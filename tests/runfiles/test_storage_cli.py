@@ -56,23 +56,32 @@ def assert_nothing_lost(out: Path, line: str):
                     or (p.is_dir() and not (ckpt / f"{p.name}.json").exists())]
 
 
-@pytest.mark.parametrize("kib", [300, 500, 800, 1000])
+#: The disk size whose run is also resumed, refused while still full and
+#: finished once the disk grows (the resume path is the same at every size).
+RESUMED_KIB = 800
+
+
+@pytest.mark.parametrize("kib", [300, 500, RESUMED_KIB, 1000])
 def test_a_full_disk_stops_in_one_line_and_the_run_resumes_once_space_is_back(small_disk, kib):
     """Disks of several sizes fill at different writes (the start's check, a
     checkpoint's data, its record, the logs); each stops with the one line,
-    and the same run, resumed after the disk grows, ends with its final
-    checkpoint verified."""
+    nothing half-written left; the run on :data:`RESUMED_KIB`, resumed after
+    the disk grows, ends with its final checkpoint verified."""
     disk = small_disk(kib)
     out = disk.path / "run"
     proc = run_cli(*TINY_FLAGS, "--steps", STEPS, "--out", out, check=False)
     if proc.returncode == 0:  # it all fit
+        assert kib != RESUMED_KIB, "the resumed size must fill mid-run"
         assert checkpoint.verify(out / "checkpoints", STEPS)
         return
     line = assert_one_clear_line(proc, "free")
     assert re.search(r"needs \d+\.\d kB", line) or re.search(r"a checkpoint needs \d+\.\d kB", line)
     assert_nothing_lost(out, line)
     if "the run's first checkpoint needs" in line:  # refused at start: nothing was written
+        assert kib != RESUMED_KIB, "the resumed size must fill mid-run"
         assert not out.exists() or sorted(p.name for p in out.iterdir()) == []
+        return
+    if kib != RESUMED_KIB:
         return
     before = {p: p.read_bytes() for p in (out / "checkpoints").rglob("*") if p.is_file()}
     again = run_cli("--resume", out, "--no-progress", check=False)  # still full: refused

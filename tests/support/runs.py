@@ -53,6 +53,12 @@ def tiny_config(**changes) -> train.TrainConfig:
     return dataclasses.replace(config, **changes)
 
 
+def xla_flags(*flags) -> dict:
+    """The environment change (for :func:`start`'s ``env``) that gives a
+    process this one's ``XLA_FLAGS`` and ``flags``."""
+    return {"XLA_FLAGS": " ".join([os.environ.get("XLA_FLAGS", ""), *flags]).strip()}
+
+
 def start(*argv, env=None) -> subprocess.Popen:
     """``python ARGV`` in the repository root, started (``env``: added to this
     process's environment); its output is read by :func:`finish`."""

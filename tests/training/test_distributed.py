@@ -28,10 +28,10 @@ import pytest
 
 from dadac_jax.runfiles import checkpoint
 from tests.support.runs import (ROOT, TINY_FLAGS, assert_trees_equal, cli_refusal, final_state,
-                                finish, start, start_cli, tiny_config, train_rows)
+                                finish, start, start_cli, tiny_config, train_rows, xla_flags)
 
 STEPS = 400
-TWO_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+TWO_DEVICES = xla_flags("--xla_force_host_platform_device_count=2")
 
 
 def launch_argv(*args, launcher=()) -> list[str]:

@@ -70,7 +70,8 @@ def test_key_follows_config_flags_and_devices(monkeypatch):
     assert program_cache.program_key(tiny(chunk_steps=40).to_dict()) != k
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=true")
     assert program_cache.program_key(d) != k
-    monkeypatch.delenv("XLA_FLAGS")
+    monkeypatch.undo()  # this process's XLA_FLAGS again
+    assert program_cache.program_key(d) == k
     monkeypatch.setattr(program_cache, "source_digest", lambda: "edited source")
     assert program_cache.program_key(d) != k
     monkeypatch.undo()

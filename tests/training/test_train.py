@@ -14,8 +14,6 @@ from dadac_jax.training import trainer as train
 from tests.support.runs import (TINY_FLAGS, assert_trees_equal, cli_refusal, copy_run, load_state,
                                 main, run_cli, tiny_config, train_rows)
 
-__all__ = ["cli_refusal"]  # imported from here by tests/agent/test_estimators.py
-
 
 @pytest.mark.slow
 def test_cli_end_to_end_writes_run_directory(tiny_run):
