@@ -12,6 +12,12 @@ warning, ours included, still shows:
   imported, about an optional GPU backend this project does not use. Only
   the "No module named" form is dropped: a warp that is installed but fails
   to import is still reported.
+* Warp itself, when installed (MuJoCo Playground requires it): MJX imports
+  it with its kernels, seconds at every start, for an implementation no
+  task here runs (every env steps on MJX's JAX implementation). Unless
+  ``DADAC_WARP=1``, or warp is imported already, the entry points mark it
+  unavailable (``sys.modules["warp"] = None``), so MJX's import of it fails
+  at once and the line it prints about that is dropped too.
 * Brax's ``UserWarning`` "Brax System, piplines and environments are not
   actively being maintained..." (``brax.io.mjcf``, on each env built).
 * ``DeprecationWarning`` "JAXopt is no longer maintained" (``jaxopt``) and
@@ -35,6 +41,7 @@ from __future__ import annotations
 import contextlib
 import importlib.abc
 import io
+import os
 import re
 import sys
 import warnings
@@ -53,7 +60,8 @@ WARNING_FILTERS = (
 )
 
 #: Lines that ``import mujoco.mjx.warp`` prints and that are dropped.
-_WARP_LINE = re.compile(r"Failed to import (warp|mujoco_warp): No module named 'warp'\s*$")
+_WARP_LINE = re.compile(r"Failed to import (warp|mujoco_warp): (No module named 'warp'|"
+                        r"import of warp halted; None in sys.modules)\s*$")
 
 #: Start of the MuJoCo C warnings that are dropped.
 _MUJOCO_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
@@ -69,6 +77,8 @@ def quiet_dependencies() -> None:
     if _installed:
         return
     _installed = True
+    if os.environ.get("DADAC_WARP") != "1":
+        sys.modules.setdefault("warp", None)  # (an imported warp stays)
     hooks = {}
     if "mujoco" in sys.modules:  # too late for the hook: install the handler now
         _install_mujoco_warning_handler(sys.modules["mujoco"])

@@ -19,8 +19,12 @@ compile, the persistent compile cache, and the session fixtures of
 """
 
 import os
+import sys
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# As the entry points do (experiments.startup): no task runs on Warp, and importing it takes seconds.
+if os.environ.get("DADAC_WARP") != "1":
+    sys.modules.setdefault("warp", None)
 if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""),
                                         "--xla_backend_optimization_level=0",

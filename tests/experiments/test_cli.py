@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
+import importlib.metadata
 import os
 import re
 import subprocess
@@ -193,7 +193,9 @@ def test_startup_filter_drops_dependency_noise_and_keeps_our_warnings(tmp_path):
     assert "UserWarning: our own warning" in quiet.stderr and quiet.stdout.strip() == "done"
     assert not (tmp_path / "quiet" / "MUJOCO_LOG.TXT").exists()
     loud_noise = ["not actively being maintained", "settotalmass"]
-    if importlib.util.find_spec("warp") is None:  # installed (Playground's extra): MJX says nothing
+    try:  # installed (Playground's extra): MJX imports it and says nothing
+        importlib.metadata.version("warp-lang")
+    except importlib.metadata.PackageNotFoundError:
         loud_noise.append("Failed to import warp")
     for noise in loud_noise:
         assert noise in loud.stdout + loud.stderr, f"the dependencies no longer print {noise!r}"
