@@ -1,6 +1,6 @@
 """Random observation and action delays for Gymnasium envs, in plain Python.
 
-:class:`DelayedEnv` is the host-side counterpart of :class:`envs.delay.DelayWrapper`
+:class:`DelayedEnv` is the peer-side counterpart of :class:`envs.delay.DelayWrapper`
 (the jittable Brax transform) and follows the same delivery rules (docs/design.md
 section 3). Per agent step ``t`` (``t = 0, 1, ...`` within an episode):
 

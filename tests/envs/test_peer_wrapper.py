@@ -1,4 +1,4 @@
-"""The plain-Python Gymnasium delay wrapper (dadac_envs.gymnasium_delay):
+"""The plain-Python Gymnasium delay wrapper (experiments.peers.delay_wrapper):
 undelayed equivalence, fixed(k) shifts, reward conservation, episode ends,
 reseeding, validation, vector envs, and step-by-step agreement with the JAX
 transform (envs.delay.DelayWrapper) fed the same delay draws."""
@@ -10,7 +10,7 @@ import pytest
 
 import gymnasium as gym  # in the test extra: these tests run on every CI run
 
-from dadac_envs.gymnasium_delay import DelayedEnv, as_pmf
+from experiments.peers.delay_wrapper import DelayedEnv, as_pmf
 
 THRESHOLD = 15.0  # the counter env terminates once x >= THRESHOLD
 
