@@ -60,6 +60,7 @@ def names() -> list[str]:
 
 
 def is_playground(name) -> bool:
+    """Whether ``name`` is a ``playground:`` name (registered or not)."""
     return isinstance(name, str) and name.strip().lower().startswith(PREFIX)
 
 

@@ -77,8 +77,7 @@ def quiet_dependencies() -> None:
     if _installed:
         return
     _installed = True
-    if os.environ.get("DADAC_WARP") != "1":
-        sys.modules.setdefault("warp", None)  # (an imported warp stays)
+    skip_warp()
     hooks = {}
     if "mujoco" in sys.modules:  # too late for the hook: install the handler now
         _install_mujoco_warning_handler(sys.modules["mujoco"])
@@ -88,6 +87,14 @@ def quiet_dependencies() -> None:
         hooks["mujoco.mjx.warp"] = (_dropping_warp_lines, None)
     if hooks:
         sys.meta_path.insert(0, _ImportHook(hooks))
+
+
+def skip_warp() -> None:
+    """Marks Warp unavailable (``sys.modules["warp"] = None``) unless it is
+    imported already or ``DADAC_WARP=1``: no task here runs on it, and MJX
+    imports it with its kernels, seconds at every start."""
+    if os.environ.get("DADAC_WARP") != "1":
+        sys.modules.setdefault("warp", None)
 
 
 def _mujoco_warning(message: str) -> None:

@@ -19,12 +19,11 @@ compile, the persistent compile cache, and the session fixtures of
 """
 
 import os
-import sys
+
+from experiments import startup
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# As the entry points do (experiments.startup): no task runs on Warp, and importing it takes seconds.
-if os.environ.get("DADAC_WARP") != "1":
-    sys.modules.setdefault("warp", None)
+startup.skip_warp()  # as the entry points do
 if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""),
                                         "--xla_backend_optimization_level=0",
