@@ -12,6 +12,10 @@ compile, the persistent compile cache, and the session fixtures of
   ``XLA_FLAGS`` that sets the level itself is left as it is
   (``--xla_backend_optimization_level=2`` tests the code as a run
   compiles it).
+* ``-n auto`` (the default, ``pyproject.toml``) runs one xdist worker more
+  than the machine has cores (at most 4): about a third of the suite's time
+  is spent waiting on the processes the tests start (a launch, a kill, a
+  resume), and the extra worker keeps the cores busy meanwhile.
 * The compile cache is where ``DADAC_JAX_CACHE_DIR`` says, as for a run
   (``off``: none; a new empty directory: a start from a clean clone), and it
   keeps every program the tests compile, however small (an env step, one
@@ -37,3 +41,7 @@ if compile_cache.enable() is not None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 
 pytest_plugins = ["tests.support.fixtures"]
+
+
+def pytest_xdist_auto_num_workers(config):
+    return (os.cpu_count() or 1) + 1

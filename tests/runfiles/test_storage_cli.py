@@ -58,7 +58,7 @@ def assert_nothing_lost(out: Path, line: str):
 
 #: The disk size whose run is also resumed, refused while still full and
 #: finished once the disk grows (the resume path is the same at every size).
-RESUMED_KIB = 800
+RESUMED_KIB = 650
 
 
 @pytest.mark.parametrize("kib", [300, 500, RESUMED_KIB, 1000])
