@@ -24,7 +24,7 @@ from typing import Any, NamedTuple, Optional
 import jax
 
 from dadac_jax.runfiles import checkpoint as ckpt_lib
-from dadac_jax.training import evaluation
+from dadac_jax.training import evaluation, host_loop
 from dadac_jax.config import Delays
 from dadac_jax.core.errors import CheckpointError, ConfigError
 
@@ -85,6 +85,14 @@ class Policy:
     def __call__(self, state, key: Optional[jax.Array] = None) -> jax.Array:
         return evaluation.act_on_state(self.learner, self.params, state, key, self.deterministic)
 
+    def act(self, obs, info=None, key: Optional[jax.Array] = None) -> jax.Array:
+        """The action for an observation ``obs`` and its env ``info`` (a
+        Gymnasium env's ``(obs, info)`` from :meth:`make_env`, whose
+        ``action_history`` a baseline reads), unbatched or batched."""
+        return evaluation.act_on_obs(self.learner, self.params, jax.numpy.asarray(obs), info, key,
+                                     self.deterministic, missing_history="use the env of "
+                                     "Policy.make_env, which keeps them")
+
     def make_env(self, obs_delay=AS_TRAINED, action_delay=AS_TRAINED, **kwargs):
         """The delayed env the policy was trained on, or the same under other
         delays: :func:`make_env` for this policy's run."""
@@ -92,7 +100,9 @@ class Policy:
 
 
 def make_env(config, learner, obs_delay=AS_TRAINED, action_delay=AS_TRAINED, **kwargs):
-    """The delayed env (``envs.make``) a run of ``config`` trained on, under
+    """The delayed env (``envs.make``; for a Gymnasium run, one Gymnasium env
+    delayed on the host, :func:`dadac_envs.host.delayed_env`, to step with
+    :meth:`Policy.act`) a run of ``config`` trained on, under
     other delays when given (anything ``dadac_jax.core.delays.resolve`` accepts;
     None = no delay). The episode length, the env options and the action
     history ``learner`` acts on stay the trained ones (a State Augmentation
@@ -102,6 +112,12 @@ def make_env(config, learner, obs_delay=AS_TRAINED, action_delay=AS_TRAINED, **k
     override ``envs.make`` arguments."""
     import dadac_envs as envs_lib
 
+    if host_loop.is_host_env(config.env):  # one delayed Gymnasium env, on the host
+        from dadac_envs import host
+
+        return host.delayed_env(host_loop.maker(config), config.obs_delay if obs_delay is AS_TRAINED
+                                else obs_delay, config.action_delay if action_delay is AS_TRAINED
+                                else action_delay, action_history=learner.action_history)
     args = dict(config.env_kwargs)
     args.update(episode_length=config.episode_length, action_history=learner.action_history)
     if obs_delay is AS_TRAINED and config.obs_switch is not None:  # the drift it trained under
@@ -151,9 +167,13 @@ def load_run(run_dir: str | os.PathLike, step: Optional[int] = None) -> LoadedRu
     except (ValueError, TypeError, KeyError, AttributeError) as e:
         raise CheckpointError(f"checkpoint {ckpt_dir}/step_{step} records a config this "
                               f"version cannot read: {e}") from None
-    components = programs.build(config)
-    init, _ = programs.make_train_from(components)
-    state_shape = jax.eval_shape(init)  # shapes only: no env, replay or learner is allocated
+    if host_loop.is_host_env(config.env):  # a Gymnasium run: one env gives the shapes
+        described = host_loop.describe(config, host_loop.maker(config))
+        components, state_shape = described.components, described.state_shape
+    else:
+        components = programs.build(config)
+        init, _ = programs.make_train_from(components)
+        state_shape = jax.eval_shape(init)  # shapes only: no env, replay or learner is allocated
     try:
         learner_states = ckpt_lib.restore_part(ckpt_dir, step, state_shape, lambda s: s.learner)
     except Exception as e:  # verified bytes that are not this config's state

@@ -6,7 +6,7 @@ Needs the optional ``peers`` extra (gymnasium[mujoco], torch, stable-baselines3)
 without it the section prints why it was skipped and returns ``{"skipped": ...}``.
 
 rollout  env steps/s with random actions (uniform over the action space) of the
-         Gymnasium env wrapped in :class:`experiments.peers.delay_wrapper.DelayedEnv`:
+         Gymnasium env wrapped in :class:`dadac_envs.gymnasium_delay.DelayedEnv`:
          one env in a plain loop (and the same env unwrapped, for the wrapper's
          cost), then ``gymnasium.vector.SyncVectorEnv`` and ``AsyncVectorEnv``
          at each ``--vector-sizes``. Vector envs auto-reset on the next step
@@ -120,7 +120,7 @@ def make_env(env_id: str, obs_pmf, act_pmf, seed: int, wrap: bool = True):
     """Top-level (picklable through functools.partial) so AsyncVectorEnv can spawn it."""
     import gymnasium as gym
 
-    from experiments.peers.delay_wrapper import DelayedEnv
+    from dadac_envs.gymnasium_delay import DelayedEnv
     env = gym.make(env_id, disable_env_checker=True)
     if wrap:
         env = DelayedEnv(env, obs_delay=obs_pmf, action_delay=act_pmf, seed=seed)

@@ -232,7 +232,13 @@ def main(argv=None) -> int:
                 else _delay_arg(args.obs_delay, "--obs-delay", parser))
     action_spec = (config.action_delay if args.action_delay is None
                    else _delay_arg(args.action_delay, "--action-delay", parser))
+    from dadac_jax.training import host_loop
+
+    on_host = host_loop.is_host_env(config.env)
     if args.render is not None:
+        if on_host:
+            parser.error(f"--render {args.render!r}: {config.env} is a Gymnasium env; rendering "
+                         "its frames is not offered (evaluate it without --render)")
         want = render_kind(config.env)
         if not args.render.lower().endswith("." + want):
             parser.error(f"--render {args.render!r}: {config.env} renders to "
@@ -244,28 +250,45 @@ def main(argv=None) -> int:
 
     # as trained, a drifting delay is the one in force at the checkpoint's step
     as_trained = args.obs_delay is None and config.obs_switch is not None
-    env = policy.make_env(config, run.learner, obs_delay=policy.AS_TRAINED if as_trained
-                          else obs_spec, action_delay=action_spec)
-    clock = config.env_clock(run.step) if as_trained else None
-    if as_trained:
-        under = (f"{env.obs_delay_at(clock).name} (the delay at step {run.step} of "
-                 f"{config.obs_delay_switch!r})", under[1])
-    print(f"{config.learner.algo} on {config.env} trained under obs delay {trained[0]}, action "
-          f"delay {trained[1]}; checkpoint step {run.step}; {episodes} deterministic episode(s) "
-          f"per seed under obs delay {under[0]}, action delay {under[1]}", file=sys.stderr)
-
     learner = run.learner
-    act = lambda params, state, key: evaluation.act_on_state(learner, params, state, key)  # noqa: E731
     chosen = jax.tree.map(lambda x: x[np.asarray(seeds)], run.learner_states)
-    params = jax.vmap(learner.acting_params)(chosen)
     keys = evaluation.evaluation_keys(config.seed, run.step, config.seeds)[np.asarray(seeds)]
     record = args.render is not None  # one program: the recorded pass gives the returns too
-    t0 = time.perf_counter()
-    evaluate = jax.jit(jax.vmap(
-        lambda p, k: evaluation.run_episodes(env, act, p, k, episodes, record=record,
-                                             clock=clock)))
-    out = jax.device_get(evaluate(params, keys))
-    returns, trajectory = (out if record else (out, None))
+    if on_host:  # the trainer's own host evaluation (the same env seeds from the same keys)
+        from dadac_envs import host
+
+        print(f"{config.learner.algo} on {config.env} trained under obs delay {trained[0]}, "
+              f"action delay {trained[1]}; checkpoint step {run.step}; {episodes} deterministic "
+              f"episode(s) per seed under obs delay {under[0]}, action delay {under[1]}",
+              file=sys.stderr)
+        t0 = time.perf_counter()
+        envs = host.HostEnvs(host_loop.maker(config), len(seeds) * episodes, obs_spec, action_spec,
+                             name=config.env, action_history=learner.action_history)
+        try:
+            act = jax.jit(lambda states, view: host_loop.act_deterministic(learner, states, view))
+            returns = host_loop.evaluate_on_host(envs, act, chosen, keys, episodes)
+        finally:
+            envs.close()
+        trajectory = None
+    else:
+        env = policy.make_env(config, run.learner, obs_delay=policy.AS_TRAINED if as_trained
+                              else obs_spec, action_delay=action_spec)
+        clock = config.env_clock(run.step) if as_trained else None
+        if as_trained:
+            under = (f"{env.obs_delay_at(clock).name} (the delay at step {run.step} of "
+                     f"{config.obs_delay_switch!r})", under[1])
+        print(f"{config.learner.algo} on {config.env} trained under obs delay {trained[0]}, "
+              f"action delay {trained[1]}; checkpoint step {run.step}; {episodes} deterministic "
+              f"episode(s) per seed under obs delay {under[0]}, action delay {under[1]}",
+              file=sys.stderr)
+        act = lambda params, state, key: evaluation.act_on_state(learner, params, state, key)  # noqa: E731
+        params = jax.vmap(learner.acting_params)(chosen)
+        t0 = time.perf_counter()
+        evaluate = jax.jit(jax.vmap(
+            lambda p, k: evaluation.run_episodes(env, act, p, k, episodes, record=record,
+                                                 clock=clock)))
+        out = jax.device_get(evaluate(params, keys))
+        returns, trajectory = (out if record else (out, None))
     returns = np.asarray(returns)  # [seeds, episodes]
     seconds = time.perf_counter() - t0
 

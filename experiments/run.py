@@ -90,7 +90,10 @@ def _env_name(name: str) -> str:
     import dadac_envs as envs
 
     try:
-        return envs.canonical_name(name)
+        name = envs.canonical_name(name)
+        if envs.host.is_gym(name):  # registered with Gymnasium (and Gymnasium installed)
+            envs.host.check_registered(name)
+        return name
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
 
@@ -203,6 +206,9 @@ def start_distributed(args, parser) -> None:
         if given:
             parser.error(f"{', '.join(given)} apply to --distributed runs only")
         return
+    if isinstance(args.env, str) and args.env.startswith("gym:"):
+        parser.error(f"--env {args.env} steps on the host: --distributed runs take the compiled "
+                     "envs only (MJX, Playground, pendulum, point)")
     try:
         distributed.initialize(args.coordinator, args.num_processes, args.process_id,
                                local_device_ids=args.local_device_ids,
@@ -258,6 +264,7 @@ def list_lines():
         info = envs.describe(name)
         yield (f"  {name:<{width}} obs {info.obs_size:<4} action {info.action_size:<3} "
                f"episode {info.episode_length:<5} {info.kind}")
+    yield f"  {'gym:<id>':<{width}} any Gymnasium id (its own sizes and time limit), on the host"
     yield ("delays (--delay, --obs-delay, --action-delay), in agent steps: support min..max, "
            "mean")
     for name in delays.PRESETS:
@@ -339,9 +346,10 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
 
     builtin = [n for n in envs.names() if not envs.playground.is_playground(n)]
     p.add_argument("--env", default="humanoid", type=_env_name,
-                   help=f"environment: {', '.join(builtin)}, or playground:<Task> for a MuJoCo "
+                   help=f"environment: {', '.join(builtin)}; playground:<Task> for a MuJoCo "
                         f"Playground DM Control Suite task (experiments.run --list names them "
-                        f"all, with their sizes)")
+                        f"all, with their sizes); gym:<id> for a Gymnasium env, stepped on the "
+                        f"host (gym:Hopper-v4)")
     default_delay = presets.make("paper").delays.obs.name
     p.add_argument("--delay", default=None,
                    help="observation delay (short for --obs-delay; give one of the two): "

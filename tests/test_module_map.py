@@ -168,7 +168,7 @@ def test_the_walker_sees_function_level_and_relative_imports():
     nested = {t for line, t, _ in imports("dadac_jax.training.trainer")
               if line not in {n.lineno for n in top_level}}
     assert "dadac_jax.agent.delay_estimation" in nested, nested
-    assert ("dadac_envs.delay" in {t for _, t, _ in imports("dadac_envs")})
+    assert ("dadac_envs.delay" in {t for _, t, _ in imports("dadac_envs.registry")})
 
 
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z-]+")

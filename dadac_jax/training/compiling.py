@@ -56,7 +56,12 @@ class Programs(NamedTuple):
     (``eval_every > 0``; else it compiles at its first call). ``state_shape``
     is the state's pytree of ``jax.ShapeDtypeStruct`` with its shardings.
     ``stored`` says whether the traced programs came from the program store
-    (no tracing this start).
+    (no tracing this start). ``close()`` releases what the programs hold
+    (a host run's envs; nothing for compiled ones). ``on_host``: the env
+    steps on the host (:mod:`dadac_jax.training.host_loop`), and
+    ``run_chunk(state, stop)`` abandons the chunk, returning ``(None,
+    None)``, once ``stop`` (a :class:`~dadac_jax.runfiles.stop_signals.StopSignals`)
+    has a signal.
     """
 
     components: Components
@@ -66,6 +71,8 @@ class Programs(NamedTuple):
     run_chunk: Callable
     evaluate: Callable
     stored: bool
+    close: Callable = lambda: None
+    on_host: bool = False
 
 
 def compile_programs(config: TrainConfig, env=None, devices=None, store_dir="default",

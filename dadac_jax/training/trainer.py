@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dadac_jax.training import distributed, evaluation
+from dadac_jax.training import distributed, evaluation, host_loop
 from dadac_jax.training.compiling import Programs, compile_programs
 from dadac_jax.config import INT32_MAX, WARMUP_ACTIONS, TrainConfig
 from dadac_jax.core.errors import CheckpointError, ConfigError, NonFiniteError, TrainingInterrupted, option
@@ -56,8 +56,12 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
     """Trains and returns ``(make_policy, params, metrics)``.
 
     Args:
-      env: a registered env name, or an env object (the delayed env from
-        ``envs.make``); a name overrides ``config.env``.
+      env: a registered env name (``gym:<id>`` for a Gymnasium env, stepped
+        on the host, :mod:`dadac_jax.training.host_loop`), an env object (the
+        delayed env from ``dadac_envs.make``), or a Gymnasium env: a callable
+        making the undelayed env (called once per env), or an env object
+        with a registered spec (rebuilt from it); a name overrides
+        ``config.env``.
       config: a :class:`TrainConfig` (defaults: the paper's).
       out: run directory for config, metrics, curve and checkpoints; None
         keeps everything in memory (no checkpoints). One run per directory:
@@ -114,6 +118,8 @@ def train(env, config: Optional[TrainConfig] = None, *, out: Optional[str] = Non
             config = dataclasses.replace(config, env=env)
     elif env is not None:
         env_obj = env
+        if host_loop.is_host_env(env):  # a Gymnasium env, or a callable making one
+            config = dataclasses.replace(config, env=host_loop.host_env_name(env))
     if resume and not out:
         raise ConfigError("resume needs a run directory (out)")
     held = []  # process 0 alone holds the run directory; a refusal there is raised everywhere
@@ -202,12 +208,17 @@ def _train_loop(config: TrainConfig, env_obj, out, resume, progress, devices, lo
         if ckpt_dir and primary:
             space.check_space(ckpt_dir, needed[0], out, resume)
 
-    progs = compile_programs(config, env_obj, devices, check_state=check_state)
+    if host_loop.is_host_env(config.env if env_obj is None else env_obj):
+        progs = host_loop.compile_host_programs(config, env_obj, devices, check_state=check_state)
+    else:
+        progs = compile_programs(config, env_obj, devices, check_state=check_state)
     try:
         return _run(config, config_dict, progs, out, ckpt_dir, resume, start_step, progress,
                     log_fn, handle_signals, processes, primary, needed[0])
     except StorageFault as fault:
         raise space.storage_error(fault, out, ckpt_dir, needed[0]) from None
+    finally:
+        progs.close()
 
 
 def _run(config, config_dict, progs, out, ckpt_dir, resume, start_step, progress, log_fn,
@@ -238,10 +249,12 @@ def _run(config, config_dict, progs, out, ckpt_dir, resume, start_step, progress
                 last_eval = host.evaluate(state, 0)  # the untrained policy: where the curve starts
             while step < config.total_steps and not stop_requested():
                 t0 = time.perf_counter()
-                pending, m = progs.run_chunk(state)  # ``state``, the last completed chunk, stays valid
+                # ``state``, the last completed chunk, stays valid; a host chunk stops at a signal
+                pending, m = progs.run_chunk(state, stop) if progs.on_host else progs.run_chunk(state)
                 # One process stops waiting at a signal; several finish the chunk together
                 # (its collectives need them all) and stop after it, at the next agreement.
-                if not _wait_ready((pending.step, m), stop if processes == 1 else None):
+                if pending is None or not _wait_ready((pending.step, m),
+                                                      stop if processes == 1 else None):
                     break
                 m = distributed.fetch(m)
                 dt = time.perf_counter() - t0

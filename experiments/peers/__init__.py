@@ -1,7 +1,7 @@
 """Peer baselines for the throughput benchmark (``python -m experiments.bench peers``).
 
-:mod:`experiments.peers.delay_wrapper` delays Gymnasium envs in plain Python
-(numpy + gymnasium only, no JAX) with the delivery rules of
-:class:`envs.delay.DelayWrapper`. Nothing is imported here, so importing this
-package never needs the optional ``peers`` extra.
+Their delayed Gymnasium envs are the library's own host-side wrapper,
+:class:`dadac_envs.gymnasium_delay.DelayedEnv` (numpy + gymnasium only, no
+JAX). Nothing is imported here, so importing this package never needs the
+optional ``peers`` extra.
 """

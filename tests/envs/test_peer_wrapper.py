@@ -1,7 +1,8 @@
-"""The plain-Python Gymnasium delay wrapper (experiments.peers.delay_wrapper):
+"""The host-side Gymnasium delay wrapper (dadac_envs.gymnasium_delay):
 undelayed equivalence, fixed(k) shifts, reward conservation, episode ends,
-reseeding, validation, vector envs, and step-by-step agreement with the JAX
-transform (envs.delay.DelayWrapper) fed the same delay draws."""
+reseeding, validation, vector envs, and step-by-step agreement of every
+``info`` key with the JAX transform (dadac_envs.delay.DelayWrapper) fed the
+same delay draws."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import pytest
 
 import gymnasium as gym  # in the test extra: these tests run on every CI run
 
-from experiments.peers.delay_wrapper import DelayedEnv, as_pmf
+from dadac_envs.gymnasium_delay import DelayedEnv, as_pmf
 
 THRESHOLD = 15.0  # the counter env terminates once x >= THRESHOLD
 
@@ -256,7 +257,7 @@ def test_agrees_with_the_jax_transform_step_by_step():
     from brax.envs.wrappers.training import EpisodeWrapper
 
     from dadac_jax.core import delays
-    from dadac_envs.delay import DelayWrapper
+    from dadac_envs.delay import STEP_INFO_KEYS, DelayWrapper
 
     class CounterBrax(Env):
         def reset(self, rng):
@@ -283,40 +284,46 @@ def test_agrees_with_the_jax_transform_step_by_step():
         def backend(self):
             return "jax"
 
-    L, T = 20, 400
+    L, T, H = 20, 400, 3
     obs_d, act_d = delays.get("double_gaussian"), delays.get("gamma")
     jenv = DelayWrapper(EpisodeWrapper(CounterBrax(), L, 1), obs_delay=obs_d, action_delay=act_d,
-                        record_delays=True)
+                        record_delays=True, action_history=H)
     acts = _actions(6, T)
 
     def body(s, a):
         s = jenv.step(s, a)
-        return s, (s.info["next_obs"], s.obs, s.reward, s.done, s.info["terminated"],
-                   s.info["truncated"], s.info["obs_age"], s.info["action_age"],
-                   s.info["env_reward"], s.info["action_delay_sample"], s.info["obs_delay_sample"])
+        return s, (s.obs, s.reward, s.done, s.info)
 
     s0 = jenv.reset(jax.random.PRNGKey(3))
     _, out = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(s0, jnp.asarray(acts))
-    (j_obs, j_reset_obs, j_rew, j_done, j_term, j_trunc, j_oage, j_aage, j_env_rew, j_da,
-     j_do) = (np.asarray(x) for x in out)
+    j_obs, j_rew, j_done, j_info = jax.tree.map(np.asarray, out)
+    j_da, j_do = j_info["action_delay_sample"], j_info["obs_delay_sample"]
     assert len(set(j_do.tolist())) > 5 and len(set(j_da.tolist())) > 3
 
     draws = iter(zip(j_da.tolist(), j_do.tolist()))
     penv = DelayedEnv(CounterEnv(limit=L), obs_delay=obs_d.pmf, action_delay=act_d.pmf,
-                      delay_source=lambda: next(draws))
-    obs, _ = penv.reset()
+                      delay_source=lambda: next(draws), action_history=H, record_delays=True)
+    obs, info = penv.reset()
     np.testing.assert_array_equal(obs, np.asarray(s0.obs))
+    assert set(info) == set(s0.info)  # the same contract, key for key
+    for k, v in s0.info.items():
+        np.testing.assert_allclose(np.asarray(info[k], np.float64), np.asarray(v), err_msg=k)
     ends = 0
     for t in range(T):
         o, r, te, tr, info = penv.step(acts[t])
-        np.testing.assert_array_equal(o, j_obs[t], err_msg=f"step {t}")
+        np.testing.assert_array_equal(o, j_info["next_obs"][t], err_msg=f"step {t}")
         assert r == pytest.approx(float(j_rew[t]), abs=1e-4), t
-        assert (te, tr) == (bool(j_term[t]), bool(j_trunc[t])), t
+        assert (te, tr) == (bool(j_info["terminated"][t]), bool(j_info["truncated"][t])), t
         assert bool(j_done[t]) == (te or tr), t
-        assert info["env_reward"] == pytest.approx(float(j_env_rew[t]), abs=1e-4), t
+        step_info = info  # the step's own keys, before the reset
         if te or tr:
             ends += 1
             o, info = penv.reset()
-            np.testing.assert_array_equal(o, j_reset_obs[t])
-        assert (info["obs_age"], info["action_age"]) == (int(j_oage[t]), int(j_aage[t])), t
+        np.testing.assert_array_equal(o, j_obs[t])
+        # each key from where the transform's auto-reset takes it: a step key from the
+        # step, a state key from the state after it (the new episode's, after a reset)
+        for k in j_info:
+            got = step_info[k] if k in STEP_INFO_KEYS else info[k]
+            np.testing.assert_allclose(np.asarray(got, np.float64), j_info[k][t], atol=1e-4,
+                                       err_msg=f"{k} at step {t}")
     assert ends >= 8

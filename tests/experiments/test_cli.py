@@ -119,6 +119,7 @@ def test_list_prints_every_env_delay_and_algo_with_their_sizes(capsys):
     env_rows = re.findall(r"^  (\S+) +obs (\d+) +action (\d+) +episode (\d+) +"
                           r"(mjx|playground|pure-jax)$", out, re.M)
     assert [r[0] for r in env_rows] == envs.names()  # one line each
+    assert re.search(r"^  gym:<id> +any Gymnasium id .* on the host$", out, re.M)
     for name, obs, action, length, kind in env_rows:
         info = envs.describe(name)
         assert (int(obs), int(action), int(length), kind) == (

@@ -1,8 +1,11 @@
-"""Random observation and action delays for Gymnasium envs, in plain Python.
+"""Random observation and action delays for Gymnasium envs, on the host, in plain Python.
 
-:class:`DelayedEnv` is the peer-side counterpart of :class:`envs.delay.DelayWrapper`
-(the jittable Brax transform) and follows the same delivery rules (docs/design.md
-section 3). Per agent step ``t`` (``t = 0, 1, ...`` within an episode):
+:class:`DelayedEnv` is the host-side counterpart of :class:`dadac_envs.delay.DelayWrapper`
+(the jittable Brax transform): the same delivery rules (docs/design.md
+section 3) and the same ``info`` contract (:mod:`dadac_jax.core.env_info`).
+The trainer's host loop (:mod:`dadac_jax.training.host`) delays a Gymnasium
+env with it, and the throughput benchmark's peers step it. Per agent step
+``t`` (``t = 0, 1, ...`` within an episode):
 
 1. The agent's action ``a_t`` becomes a packet with delay ``d_a ~ P_a`` that
    reaches the simulator at step ``t + d_a``.
@@ -30,6 +33,18 @@ created at step -1; the zero action counts as sent at step -1), so
 ``obs_age`` / ``action_age`` in ``info`` follow the same conventions as the
 JAX transform. ``truncated`` is reported only when ``terminated`` is not (the
 convention of Brax's ``EpisodeWrapper``).
+
+``info`` holds the keys of :mod:`dadac_envs.delay_info` (the JAX
+transform's), as numpy values: ``obs_age``, ``action_age``, ``true_obs``,
+``env_reward``, ``env_terminated``, ``env_truncated``, ``env_stepped``,
+``terminated``, ``truncated``, ``next_obs``, ``next_true_obs``,
+``obs_arrivals`` / ``action_arrivals`` (per delay, the packets that arrived
+this step, dropped ones included), ``action_history`` /
+``next_action_history`` with ``action_history=H > 0`` and the two delays
+drawn with ``record_delays``. There is no auto-reset inside the wrapper
+(Gymnasium's caller resets, e.g. a vector env), so each ``next_*`` key
+equals its current counterpart; a vector env's ``final_info`` keeps them
+across its reset.
 
 Delays: each stream's PMF (index = delay in agent steps) comes from ``None``
 (no delay), an int ``k`` (fixed delay), a probability vector, or any object
@@ -91,6 +106,12 @@ def as_pmf(delay: Any) -> np.ndarray:
     return p[: nz[-1] + 1] / total
 
 
+def _delay_rng(seed: Optional[int]) -> np.random.Generator:
+    """The delay draws' generator of ``seed``: a stream of its own, not the
+    one Gymnasium seeds the inner env's ``np_random`` with from the same int."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0xDE1A,)))
+
+
 class _Stream:
     """One delayed stream: a PMF, its inverse-CDF table and its max delay."""
 
@@ -117,28 +138,30 @@ class DelayedEnv(gym.Wrapper):
       env: the simulator (with its own time limit, e.g. from ``gym.make``).
       obs_delay, action_delay: see :func:`as_pmf`.
       seed: seed of the delay ``numpy.random.Generator`` (``reset(seed=s)``
-        reseeds it with ``s``).
+        reseeds it from ``s``, apart from the inner env's own generator).
       delay_source: optional callable ``() -> (action_delay, obs_delay)``
         used instead of drawing; each value must lie in ``0..max_delay`` of
         its stream.
-      record_delays: also put the delays of each step into ``info``.
-
-    ``info`` after every step: ``obs_age``, ``action_age``, ``env_reward``
-    (the simulator's reward this step, 0 while frozen), ``true_obs`` (the
-    simulator's current observation), and with ``record_delays`` also
-    ``obs_delay_sample`` and ``action_delay_sample``.
+      action_history: H >= 0: ``info["action_history"]`` holds the last H
+        actions sent, oldest first (zeros before the first).
+      record_delays: also put the delays of each step into ``info``
+        (``obs_delay_sample``, ``action_delay_sample``).
     """
 
     def __init__(self, env: gym.Env, obs_delay=None, action_delay=None, *,
                  seed: Optional[int] = None,
                  delay_source: Optional[Callable[[], Tuple[int, int]]] = None,
-                 record_delays: bool = False):
+                 action_history: int = 0, record_delays: bool = False):
         super().__init__(env)
         self._obs = _Stream(obs_delay)
         self._act = _Stream(action_delay)
-        self._rng = np.random.default_rng(seed)
+        self._rng = _delay_rng(seed)
         self._delay_source = delay_source
         self.record_delays = bool(record_delays)
+        if isinstance(action_history, bool) or not isinstance(action_history, (int, np.integer)) \
+                or action_history < 0:
+            raise ValueError(f"action_history must be an int >= 0, got {action_history!r}")
+        self.action_history = int(action_history)
         space = env.action_space
         if not isinstance(space, gym.spaces.Box):
             raise TypeError(f"DelayedEnv needs a Box action space, got {space!r}")
@@ -159,6 +182,16 @@ class DelayedEnv(gym.Wrapper):
         """PMF of obs delay + action delay (the learner's target PMF)."""
         return np.convolve(self._obs.pmf, self._act.pmf)
 
+    @property
+    def obs_arrivals_size(self) -> int:
+        """Length of ``info["obs_arrivals"]``: the largest observation delay + 1."""
+        return self._obs.size
+
+    @property
+    def action_arrivals_size(self) -> int:
+        """Length of ``info["action_arrivals"]``: the largest action delay + 1."""
+        return self._act.size
+
     def __repr__(self) -> str:
         return (f"DelayedEnv({self.env!r}, obs_max_delay={self._obs.max_delay}, "
                 f"action_max_delay={self._act.max_delay})")
@@ -166,7 +199,7 @@ class DelayedEnv(gym.Wrapper):
     # --------------------------------------------------------------- reset
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         if seed is not None:
-            self._rng = np.random.default_rng(seed)
+            self._rng = _delay_rng(seed)
         obs, _ = self.env.reset(seed=seed, options=options)
         obs = np.array(obs, copy=True)
         ka, ko = self._act.size, self._obs.size
@@ -193,7 +226,9 @@ class DelayedEnv(gym.Wrapper):
         self._sim_term = False
         self._sim_trunc = False
         self._frozen = False
-        return obs, self._info(0.0, 0, 0)
+        self._history = np.zeros((self.action_history,) + self._zero_action.shape,
+                                 self._zero_action.dtype)
+        return obs, self._info(0.0, False, 0, 0, np.zeros(ko, np.int32), np.zeros(ka, np.int32))
 
     # ---------------------------------------------------------------- step
     def _draw(self) -> Tuple[int, int]:
@@ -205,6 +240,15 @@ class DelayedEnv(gym.Wrapper):
                                  f"0..{self._act.max_delay} and 0..{self._obs.max_delay}")
             return d_a, d_o
         return self._act.draw(self._rng), self._obs.draw(self._rng)
+
+    @staticmethod
+    def _arrivals(sent: list, arrive: list, t: int) -> np.ndarray:
+        """Per delay, the packets of a ring that arrive at step ``t`` (empty slots never count)."""
+        counts = np.zeros(len(sent), np.int32)
+        for s, a in zip(sent, arrive):
+            if s >= 0 and a == t:
+                counts[a - s] += 1
+        return counts
 
     def step(self, action):
         if self._t is None:
@@ -224,6 +268,7 @@ class DelayedEnv(gym.Wrapper):
             self._applied, self._applied_sent = self._act_buf[pick], best
 
         # 3. physics, frozen once the simulator is done.
+        stepped = not self._frozen
         if self._frozen:
             env_reward = 0.0
         else:
@@ -255,14 +300,27 @@ class DelayedEnv(gym.Wrapper):
             for j, s in enumerate(self._obs_sent):
                 if old < s <= best:
                     reward += self._obs_reward[j]
+        if self.action_history:
+            self._history = np.concatenate([self._history[1:], a[None]], axis=0)
         self._t = t + 1
-        return (self._held_obs, reward, self._held_term, self._held_trunc,
-                self._info(env_reward, d_o, d_a))
+        info = self._info(env_reward, stepped, d_o, d_a,
+                          self._arrivals(self._obs_sent, self._obs_arrive, t),
+                          self._arrivals(self._act_sent, self._act_arrive, t))
+        return self._held_obs, reward, self._held_term, self._held_trunc, info
 
-    def _info(self, env_reward: float, d_o: int, d_a: int) -> dict:
+    def _info(self, env_reward: float, stepped: bool, d_o: int, d_a: int, obs_arrivals,
+              action_arrivals) -> dict:
         t_now = self._t - 1  # index of the step just taken (-1 at reset)
         info = {"obs_age": t_now - self._held_sent, "action_age": t_now - self._applied_sent,
-                "env_reward": env_reward, "true_obs": self._sim_obs}
+                "true_obs": self._sim_obs, "env_reward": env_reward,
+                "env_terminated": float(self._sim_term), "env_truncated": float(self._sim_trunc),
+                "env_stepped": float(stepped),
+                "terminated": float(self._held_term), "truncated": float(self._held_trunc),
+                "next_obs": self._held_obs, "next_true_obs": self._sim_obs,
+                "obs_arrivals": obs_arrivals, "action_arrivals": action_arrivals}
+        if self.action_history:
+            info["action_history"] = self._history
+            info["next_action_history"] = self._history
         if self.record_delays:
             info["obs_delay_sample"] = d_o
             info["action_delay_sample"] = d_a
