@@ -184,6 +184,38 @@ def write_png(path: str, episode, title: str) -> int:
     return len(t)
 
 
+def _compiled_returns(env, learner, learner_states, keys, episodes: int, record: bool, clock):
+    """``(returns [seeds, episodes], the recorded trajectory or None)`` of a
+    compiled env: the trainer's :func:`~dadac_jax.training.evaluation.run_episodes`."""
+    import jax
+
+    from dadac_jax.training import evaluation
+
+    act = lambda params, state, key: evaluation.act_on_state(learner, params, state, key)  # noqa: E731
+    params = jax.vmap(learner.acting_params)(learner_states)
+    evaluate = jax.jit(jax.vmap(lambda p, k: evaluation.run_episodes(
+        env, act, p, k, episodes, record=record, clock=clock)))
+    out = jax.device_get(evaluate(params, keys))
+    return out if record else (out, None)
+
+
+def _host_returns(config, learner, learner_states, keys, episodes: int, obs_delay, action_delay):
+    """``returns [seeds, episodes]`` of a Gymnasium run: the trainer's host
+    evaluation (:func:`dadac_jax.training.host_loop.evaluate_on_host`)."""
+    import jax
+
+    from dadac_envs import host
+    from dadac_jax.training import host_loop
+
+    envs = host.HostEnvs(host_loop.maker(config), len(keys) * episodes, obs_delay, action_delay,
+                         name=config.env, action_history=learner.action_history)
+    try:
+        act = jax.jit(lambda states, view: host_loop.act_deterministic(learner, states, view))
+        return host_loop.evaluate_on_host(envs, act, learner_states, keys, episodes)
+    finally:
+        envs.close()
+
+
 def _save_entry(run_dir: str, entry: dict) -> str:
     """Adds ``entry`` to RUN_DIR/evaluate.json, replacing one of the same setting."""
     path = os.path.join(run_dir, "evaluate.json")
@@ -212,7 +244,7 @@ def main(argv=None) -> int:
 
     import jax
 
-    from dadac_jax.training import compile_cache, evaluation
+    from dadac_jax.training import compile_cache, evaluation, host_loop
     from dadac_jax.core import delays
     from dadac_jax import policy
     from dadac_jax.runfiles import run_log
@@ -232,8 +264,6 @@ def main(argv=None) -> int:
                 else _delay_arg(args.obs_delay, "--obs-delay", parser))
     action_spec = (config.action_delay if args.action_delay is None
                    else _delay_arg(args.action_delay, "--action-delay", parser))
-    from dadac_jax.training import host_loop
-
     on_host = host_loop.is_host_env(config.env)
     if args.render is not None:
         if on_host:
@@ -255,21 +285,8 @@ def main(argv=None) -> int:
     keys = evaluation.evaluation_keys(config.seed, run.step, config.seeds)[np.asarray(seeds)]
     record = args.render is not None  # one program: the recorded pass gives the returns too
     if on_host:  # the trainer's own host evaluation (the same env seeds from the same keys)
-        from dadac_envs import host
-
-        print(f"{config.learner.algo} on {config.env} trained under obs delay {trained[0]}, "
-              f"action delay {trained[1]}; checkpoint step {run.step}; {episodes} deterministic "
-              f"episode(s) per seed under obs delay {under[0]}, action delay {under[1]}",
-              file=sys.stderr)
-        t0 = time.perf_counter()
-        envs = host.HostEnvs(host_loop.maker(config), len(seeds) * episodes, obs_spec, action_spec,
-                             name=config.env, action_history=learner.action_history)
-        try:
-            act = jax.jit(lambda states, view: host_loop.act_deterministic(learner, states, view))
-            returns = host_loop.evaluate_on_host(envs, act, chosen, keys, episodes)
-        finally:
-            envs.close()
-        trajectory = None
+        run_them = lambda: (_host_returns(config, learner, chosen, keys, episodes, obs_spec,  # noqa: E731
+                                          action_spec), None)
     else:
         env = policy.make_env(config, run.learner, obs_delay=policy.AS_TRAINED if as_trained
                               else obs_spec, action_delay=action_spec)
@@ -277,18 +294,12 @@ def main(argv=None) -> int:
         if as_trained:
             under = (f"{env.obs_delay_at(clock).name} (the delay at step {run.step} of "
                      f"{config.obs_delay_switch!r})", under[1])
-        print(f"{config.learner.algo} on {config.env} trained under obs delay {trained[0]}, "
-              f"action delay {trained[1]}; checkpoint step {run.step}; {episodes} deterministic "
-              f"episode(s) per seed under obs delay {under[0]}, action delay {under[1]}",
-              file=sys.stderr)
-        act = lambda params, state, key: evaluation.act_on_state(learner, params, state, key)  # noqa: E731
-        params = jax.vmap(learner.acting_params)(chosen)
-        t0 = time.perf_counter()
-        evaluate = jax.jit(jax.vmap(
-            lambda p, k: evaluation.run_episodes(env, act, p, k, episodes, record=record,
-                                                 clock=clock)))
-        out = jax.device_get(evaluate(params, keys))
-        returns, trajectory = (out if record else (out, None))
+        run_them = lambda: _compiled_returns(env, learner, chosen, keys, episodes, record, clock)  # noqa: E731
+    print(f"{config.learner.algo} on {config.env} trained under obs delay {trained[0]}, action "
+          f"delay {trained[1]}; checkpoint step {run.step}; {episodes} deterministic episode(s) "
+          f"per seed under obs delay {under[0]}, action delay {under[1]}", file=sys.stderr)
+    t0 = time.perf_counter()
+    returns, trajectory = run_them()
     returns = np.asarray(returns)  # [seeds, episodes]
     seconds = time.perf_counter() - t0
 
