@@ -22,6 +22,8 @@ from tests.agent.test_learner_by_hand import ACT, DELAY, OBS, PMF, make_batch
 from tests.support.runs import (TINY_FLAGS, assert_trees_equal, cli_refusal, finish, load_state,
                                 run_cli, start_cli, train_rows)
 
+pytestmark = pytest.mark.xdist_group("test_delay_estimation")  # one xdist worker computes its module fixtures
+
 N_ENVS = 8
 
 

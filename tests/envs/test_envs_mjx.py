@@ -14,7 +14,8 @@ import pytest
 
 import dadac_envs as envs
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow,  # and one xdist worker computes its module fixtures
+              pytest.mark.xdist_group("test_envs_mjx")]
 
 N = 2          # batch
 LENGTH = 3     # a short time limit so an auto-reset happens within a few steps

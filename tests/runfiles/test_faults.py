@@ -26,6 +26,8 @@ from tests.support.runs import (ROOT, TINY_FLAGS, assert_trees_equal, copy_run, 
                                 load_state, main, run_cli, start_cli, train_row_count, train_rows,
                                 wait_for_rows)
 
+pytestmark = pytest.mark.xdist_group("test_faults")  # one xdist worker computes its module fixtures
+
 STEPS = 2000
 FLAGS = TINY_FLAGS  # a checkpoint every 100 steps (2 chunks)
 NO_SAVES = [f for f in TINY_FLAGS]

@@ -30,6 +30,8 @@ from dadac_jax.runfiles import checkpoint
 from tests.support.runs import (ROOT, TINY_FLAGS, assert_trees_equal, cli_refusal, final_state,
                                 finish, start, start_cli, tiny_config, train_rows, xla_flags)
 
+pytestmark = pytest.mark.xdist_group("tiny_run")  # one xdist worker computes the shared tiny run
+
 STEPS = 400
 TWO_DEVICES = xla_flags("--xla_force_host_platform_device_count=2")
 

@@ -23,6 +23,8 @@ from dadac_jax.runfiles.run_log import read_rows
 from experiments import evaluate as evaluate_cli
 from tests.support.runs import tiny_config
 
+pytestmark = pytest.mark.xdist_group("test_evaluate")  # one xdist worker computes its module fixtures
+
 
 def small_config(**changes) -> train.TrainConfig:
     """The tiny pendulum run with 2 seeds (PRNG seeds 7 and 8) for 600 steps,

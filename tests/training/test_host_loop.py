@@ -30,6 +30,8 @@ from dadac_jax.training import evaluation, host_loop
 from tests.support.runs import (TINY_FLAGS, assert_trees_equal, flags_config, main, start_cli,
                                 train_row_count, train_rows, wait_for_rows)
 
+pytestmark = pytest.mark.xdist_group("test_host_loop")  # one xdist worker computes its module fixtures
+
 FLAGS = [f if f != "pendulum" else "gym:Pendulum-v1" for f in TINY_FLAGS] + [
     "--eval-every", "300", "--checkpoint-every", "300"]  # the two newest kept: 300 and 600
 STEPS, HALF = 600, 300

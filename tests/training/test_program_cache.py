@@ -18,6 +18,8 @@ import pytest
 from dadac_jax.training import compile_cache, program_cache, trainer as train
 from dadac_jax.agent.learner_config import LearnerConfig
 
+pytestmark = pytest.mark.xdist_group("test_program_cache")  # one xdist worker computes its module fixtures
+
 
 def tiny(**changes):
     learner = LearnerConfig(hidden_sizes=(16, 16), batch_size=8)

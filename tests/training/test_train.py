@@ -14,6 +14,8 @@ from dadac_jax.training import trainer as train
 from tests.support.runs import (TINY_FLAGS, assert_trees_equal, cli_refusal, copy_run, load_state,
                                 main, run_cli, tiny_config, train_rows)
 
+pytestmark = pytest.mark.xdist_group("tiny_run")  # one xdist worker computes the shared tiny run
+
 
 @pytest.mark.slow
 def test_cli_end_to_end_writes_run_directory(tiny_run):
