@@ -11,6 +11,8 @@ The trainer's parts, one concept a module:
 * :mod:`dadac_jax.training.memory`: the memory estimate and the refusal of a run that
   cannot fit;
 * :mod:`dadac_jax.training.compiling`: ``compile_programs``, with the program store;
+* :mod:`dadac_jax.training.host_loop`: the same programs for a Gymnasium env,
+  which steps on the host (``compile_host_programs``);
 * this module: the host loop (chunks, evaluations, checkpoints, the
   NaN stop, interrupts). Its names above are re-exported here.
 """
