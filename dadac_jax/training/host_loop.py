@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import functools
 import warnings
-from typing import Any, Callable, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -137,7 +137,7 @@ def _host_envs(config: TrainConfig, make: Callable, count: int, history: int,
                          action_history=history, vectorization=vectorization)
 
 
-def check_host_config(config: TrainConfig, devices=None) -> None:
+def check_host_config(config: TrainConfig) -> None:
     """What a host env cannot do, refused by name before anything is built."""
     from dadac_jax.training import distributed
 
@@ -506,7 +506,7 @@ def compile_host_programs(config: TrainConfig, env=None, devices=None,
     """The :class:`Programs` of a host run (``env``: None for ``config.env``'s
     ``gym:<id>``, a callable making the undelayed env, or a registered env
     object); ``check_state(state_shape)`` as :func:`compile_programs` takes it."""
-    check_host_config(config, devices)
+    check_host_config(config)
     host = HostPrograms(config, maker(config, env), devices)
     if check_state is not None:
         check_state(host.state_shape)
