@@ -45,7 +45,8 @@ from dadac_jax.training.compiling import Programs
 from dadac_jax.training.layout import make_mesh
 from dadac_jax.training.memory import check_memory
 from dadac_jax.training.programs import (ChunkMetrics, ChunkPlan, Components, TrainState, build,
-                                         chunk_plan, transition_from_step, update_steps)
+                                         chunk_plan, measure_delays, transition_from_step,
+                                         update_steps, updates_when, zero_metric_sum)
 
 __all__ = ["EnvView", "HostStep", "HostPrograms", "Described", "describe", "evaluate_on_host",
            "episode_seeds", "act_deterministic", "compile_host_programs", "is_host_env", "host_env_name", "maker"]
@@ -218,22 +219,17 @@ def absorb_step(p: ChunkPlan, keys: _StateKeys, state: TrainState, action, step:
     warm-up). Returns ``(state, next actions, metric_sum)``; ``state.step``
     and ``state.updates`` are the host's to advance."""
     config, learner, replay = p.c.config, p.c.learner, p.c.replay
+    do_updates = functools.partial(update_steps, p)
 
     def one(ls, rs, view, key, estimate, msum, a, st):
         key, k_upd, k_act = jax.random.split(key, 3)
         transition = transition_from_step(learner, HostStep(view.obs, None, None, view.info), a, st)
         rs = replay.add(rs, transition)
-        if config.learner.estimated_delay:
-            estimate = delay_estimation.update_channels(
-                estimate, jnp.sum(st.info["obs_arrivals"], axis=0),
-                jnp.sum(st.info["action_arrivals"], axis=0), p.forgetting)
+        if config.learner.estimated_delay:  # one vector step's arrivals, as the compiled path's
+            estimate = measure_delays(p, estimate, (st.info["obs_arrivals"][None],
+                                                    st.info["action_arrivals"][None]))
             ls = ls._replace(pmf=delay_estimation.total_pmf(estimate.obs, estimate.action))
-        do_updates = lambda: update_steps(p, ls, rs, k_upd, updates)  # noqa: E731
-        metrics_shape = jax.eval_shape(do_updates)[1]
-        ls, metrics = jax.lax.cond(
-            learn_now, do_updates,
-            lambda: (ls, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), metrics_shape)))
-        msum = jax.tree.map(lambda acc, m: acc + jnp.where(learn_now, m, 0.0), msum, metrics)
+        ls, msum = updates_when(do_updates, learn_now, ls, rs, k_upd, updates, msum)
         new_view = EnvView(st.obs, {k: st.info[k] for k in keys.keys})
         next_action = _act(p, ls, new_view, k_act, next_learning)
         return ls, rs, new_view, key, estimate, msum, next_action
@@ -274,7 +270,7 @@ class HostPrograms:
         self._absorb = jax.jit(functools.partial(absorb_step, p, keys), donate_argnums=(0, 3))
         self._copy = jax.jit(lambda tree: jax.tree.map(jnp.copy, tree))
         self._act_eval = jax.jit(functools.partial(act_deterministic, p.c.learner))
-        self._msum0 = jax.jit(functools.partial(_zero_metrics, p))
+        self._msum0 = jax.jit(functools.partial(zero_metric_sum, functools.partial(update_steps, p)))
 
     def compile(self) -> None:
         """Compiles every program before the first step (side by side: XLA
@@ -399,14 +395,6 @@ class HostPrograms:
         self.envs.close()
         if self._eval_envs is not None:
             self._eval_envs.close()
-
-
-def _zero_metrics(p: ChunkPlan, state: TrainState) -> dict:
-    one_ls = jax.tree.map(lambda x: x[0], state.learner)
-    one_rs = jax.tree.map(lambda x: x[0], state.replay)
-    shape = jax.eval_shape(lambda: update_steps(p, one_ls, one_rs, jax.random.PRNGKey(0),
-                                                state.updates))[1]
-    return jax.tree.map(lambda m: jnp.zeros((p.c.config.seeds,) + m.shape, jnp.float32), shape)
 
 
 def _init_learning(p: ChunkPlan, view: EnvView) -> TrainState:

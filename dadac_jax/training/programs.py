@@ -306,6 +306,30 @@ def update_steps(p: ChunkPlan, learner_state, replay_state, key, updates):
     return ls, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
 
+def updates_when(do_updates, learning, learner_state, replay_state, key, updates, metric_sum):
+    """``do_updates(learner_state, replay_state, key, updates)`` when ``learning``
+    (a real branch, ``lax.cond``), else the state as it is; its metrics added
+    to ``metric_sum`` (nothing while not learning). Returns the learner
+    state and the sum."""
+    metrics_shape = jax.eval_shape(do_updates, learner_state, replay_state, key, updates)[1]
+    learner_state, metrics = jax.lax.cond(
+        learning,
+        lambda: do_updates(learner_state, replay_state, key, updates),
+        lambda: (learner_state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
+                                             metrics_shape)))
+    metric_sum = jax.tree.map(lambda a, m: a + jnp.where(learning, m, 0.0), metric_sum, metrics)
+    return learner_state, metric_sum
+
+
+def zero_metric_sum(do_updates, state: TrainState) -> dict:
+    """Zeros of every seed's summed ``do_updates`` metrics ``[S, ...]``, float32."""
+    one_ls = jax.tree.map(lambda x: x[0], state.learner)
+    one_rs = jax.tree.map(lambda x: x[0], state.replay)
+    mshape = jax.eval_shape(do_updates, one_ls, one_rs, jax.random.PRNGKey(0), state.updates)[1]
+    seeds = jax.tree.leaves(state.key)[0].shape[0]
+    return jax.tree.map(lambda m: jnp.zeros((seeds,) + m.shape, jnp.float32), mshape)
+
+
 def iteration(p: ChunkPlan, do_updates, seed: SeedState, learning, updates) -> SeedState:
     """One seed's iteration: ``env_repeats`` env steps, the delay estimate
     (when estimated) and, when ``learning``, ``do_updates`` (the jitted
@@ -322,14 +346,8 @@ def iteration(p: ChunkPlan, do_updates, seed: SeedState, learning, updates) -> S
         estimate = measure_delays(p, estimate, arrivals)
         learner_state = learner_state._replace(
             pmf=delay_estimation.total_pmf(estimate.obs, estimate.action))
-    metrics_shape = jax.eval_shape(do_updates, learner_state, replay_state, k_upd, updates)[1]
-    learner_state, metrics = jax.lax.cond(
-        learning,
-        lambda: do_updates(learner_state, replay_state, k_upd, updates),
-        lambda: (learner_state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
-                                             metrics_shape)))
-    metric_sum = jax.tree.map(lambda a, m: a + jnp.where(learning, m, 0.0), seed.metric_sum,
-                              metrics)
+    learner_state, metric_sum = updates_when(do_updates, learning, learner_state, replay_state,
+                                             k_upd, updates, seed.metric_sum)
     return SeedState(learner_state, replay_state, env_state, key, ep_return, ep_length, stats,
                      metric_sum, estimate)
 
@@ -340,10 +358,7 @@ def scan_chunk(p: ChunkPlan, do_updates, state: TrainState):
     config = p.c.config
     s = config.seeds
     stats0 = (jnp.zeros((s,), jnp.int32), jnp.zeros((s,), jnp.float32), jnp.zeros((s,), jnp.int32))
-    one_ls = jax.tree.map(lambda x: x[0], state.learner)
-    one_rs = jax.tree.map(lambda x: x[0], state.replay)
-    mshape = jax.eval_shape(do_updates, one_ls, one_rs, jax.random.PRNGKey(0), state.updates)[1]
-    msum0 = jax.tree.map(lambda m: jnp.zeros((s,) + m.shape, jnp.float32), mshape)
+    msum0 = zero_metric_sum(do_updates, state)
     per_seed = SeedState(state.learner, state.replay, state.env, state.key, state.ep_return,
                          state.ep_length, stats0, msum0, state.delay_estimate)
     one_iteration = functools.partial(iteration, p, do_updates)
