@@ -72,7 +72,7 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import Env, State
+from .interface import Env, State
 from flax import struct
 
 from dadac_jax.core import delays as delays_lib
@@ -131,7 +131,7 @@ class DelayWrapper(Env):
     Args:
       env: the simulator, an unbatched Brax ``Env`` whose ``done`` is its
         termination or time limit and whose ``info['truncation']`` (if present,
-        as with Brax's ``EpisodeWrapper``) marks the time limit.
+        as with :class:`dadac_envs.interface.EpisodeWrapper`) marks the time limit.
       obs_delay, action_delay: anything :func:`dadac_jax.core.delays.resolve`
         accepts (None = no delay, a name, a PMF vector, a distribution).
       action_history: H >= 0; with H > 0 ``info['action_history']`` holds the

@@ -1,4 +1,4 @@
-"""Gymnasium ``Pendulum-v1`` as a cheap pure-JAX Brax environment.
+"""Gymnasium ``Pendulum-v1`` as a cheap pure-JAX environment.
 
 Dynamics and reward follow Gymnasium's ``Pendulum-v1`` exactly (g = 10,
 m = 1, l = 1, dt = 0.05, max speed 8, max torque 2):
@@ -16,7 +16,7 @@ torque ``u`` corresponds to the action ``u / 2``.
 Reset draws ``th ~ U[-pi, pi]`` and ``thdot ~ U[-1, 1]``. The env never
 terminates (``done`` is always 0); episodes are ended by a time limit, 200 steps
 by default (:attr:`Pendulum.episode_length`), which :func:`envs.make` applies
-with Brax's ``EpisodeWrapper`` (truncation).
+with :class:`dadac_envs.interface.EpisodeWrapper` (truncation).
 
 ``pipeline_state`` is the float32 vector ``[th, thdot]``. ``reset`` and
 ``step`` return pytrees of identical structure, dtypes and (non-weak) types,
@@ -28,7 +28,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import Env, State
+from .interface import Env, State
 
 __all__ = ["Pendulum", "angle_normalize"]
 
@@ -41,7 +41,7 @@ def angle_normalize(x: jax.Array) -> jax.Array:
 
 
 class Pendulum(Env):
-    """Gymnasium Pendulum-v1 (swing-up) with Brax's ``Env`` interface."""
+    """Gymnasium Pendulum-v1 (swing-up) behind the env interface (:mod:`dadac_envs.interface`)."""
 
     #: Gymnasium's time limit for Pendulum-v1 (applied by ``envs.make``).
     episode_length = 200

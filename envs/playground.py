@@ -5,7 +5,7 @@
 the maintained MJX tasks. Its DM Control Suite (:data:`DM_CONTROL_SIZES`)
 ships its models inside the package; every task is built with MJX's JAX
 implementation (``impl="jax"``, which runs on CPU and GPU alike) and
-adapted to the Brax ``Env`` interface the delay transform wraps
+adapted to the env interface the delay transform wraps
 (:class:`PlaygroundEnv`), so it compiles end to end like the Brax tasks.
 
 * Observations: a flat vector. A task whose observation is a dict is
@@ -13,8 +13,8 @@ adapted to the Brax ``Env`` interface the delay transform wraps
   (row-major), concatenated. Image observations (``pixels/...`` keys, the
   vision variants) are refused.
 * Episodes: Playground's own time limit (``episode_length``, 1000 control
-  steps for every suite task; a control step is the task's ``ctrl_dt``), by
-  Brax's ``EpisodeWrapper`` like the Brax tasks; ``done`` from the task
+  steps for every suite task; a control step is the task's ``ctrl_dt``),
+  by :class:`dadac_envs.interface.EpisodeWrapper` like the Brax tasks; ``done`` from the task
   itself (a non-finite state) is a termination.
 * Refused: the locomotion and manipulation suites. Loading any of them
   fetches the ``mujoco_menagerie`` model repository at run time (a ``git
@@ -28,7 +28,7 @@ import math
 from typing import Dict, Optional
 
 import jax.numpy as jnp
-from brax.envs.base import Env, State
+from .interface import Env, State
 
 from dadac_jax.core.errors import ConfigError
 
@@ -115,7 +115,7 @@ def flatten_obs(obs, name: str = "the env"):
 
 
 def make(name: str, **config_overrides):
-    """The Playground task ``name`` (``playground:<Task>``) as a Brax ``Env``
+    """The Playground task ``name`` (``playground:<Task>``) as an ``Env``
     (unbatched, no time limit) and its episode length."""
     task = canonical_name(name)[len(PREFIX):]
     require(name)
@@ -126,7 +126,7 @@ def make(name: str, **config_overrides):
 
 
 class PlaygroundEnv(Env):
-    """A Playground ``MjxEnv`` behind Brax's ``Env`` interface: its
+    """A Playground ``MjxEnv`` behind the env interface (:mod:`dadac_envs.interface`): its
     ``mjx.Data`` is the state's ``pipeline_state``; ``obs``, ``reward``,
     ``done``, ``metrics`` and ``info`` carry over (the observation flattened
     by :func:`flatten_obs`; a suite task's ``step`` computes its observation

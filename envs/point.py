@@ -3,8 +3,8 @@
     x_0 ~ U[-1.5, 1.5],   x' = clip(x + 0.25 a, -2, 2),   reward = -|x'|,   obs = [x]
 
 Actions are in [-1, 1]; no termination; a 25-step time limit by default
-(:attr:`PointReach.episode_length`, applied by :func:`envs.make` with Brax's
-``EpisodeWrapper``). Under a delay ``d`` the delayed observation plus the
+(:attr:`PointReach.episode_length`, applied by :func:`envs.make` with
+:class:`dadac_envs.interface.EpisodeWrapper`). Under a delay ``d`` the delayed observation plus the
 last ``d`` actions determine the current position exactly (away from the
 walls), so it separates delay-aware learners from naive ones in seconds:
 the tests and quick comparisons use it. Per 25-step episode a uniform random
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State
+from .interface import Env, State
 
 __all__ = ["PointReach"]
 

@@ -7,7 +7,7 @@ Registered names (:func:`names`): the Brax MJX tasks ``humanoid``, ``ant``,
 quick comparisons, :mod:`dadac_envs.point`), and MuJoCo Playground's DM Control
 Suite as ``playground:<Task>`` (``playground:CheetahRun``; the extra
 ``[playground]``, see :mod:`dadac_envs.playground`). Each simulator is wrapped in
-Brax's ``EpisodeWrapper`` for its time limit (truncation), then in
+:class:`dadac_envs.interface.EpisodeWrapper` for its time limit (truncation), then in
 :class:`dadac_envs.delay.DelayWrapper`.
 
 Defaults: ``episode_length=None`` means the env's own default (1000 for the
@@ -26,6 +26,7 @@ from typing import Callable, Dict, NamedTuple, Optional
 from dadac_jax.core.errors import ConfigError
 from dadac_jax.core.validation import check_int
 from . import host, playground
+from .interface import EpisodeWrapper
 from .delay import SIM_RESET_MODES, STEP_INFO_KEYS, DelayState, DelayWrapper, canonicalize, resolve_switch
 from .pendulum import Pendulum
 from .point import PointReach
@@ -109,16 +110,9 @@ def _refuse_host(name: str) -> None:
                           "and dadac_jax.train trains on them)")
 
 
-def _episode_wrapper():
-    try:
-        from brax.envs.wrappers.training import EpisodeWrapper
-    except ImportError:  # pragma: no cover - older/newer Brax layouts
-        from brax.envs.wrappers import EpisodeWrapper  # type: ignore
-    return EpisodeWrapper
-
-
 def make_simulator(name: str, episode_length: Optional[int] = None, **kwargs):
-    """The undelayed simulator: the raw env in Brax's ``EpisodeWrapper``.
+    """The undelayed simulator: the raw env in its time limit
+    (:class:`dadac_envs.interface.EpisodeWrapper`).
 
     Returns ``(env, default_sim_reset)``. ``kwargs`` go to the env constructor
     (``brax.envs.get_environment`` for the MJX tasks, the task's config
@@ -134,7 +128,7 @@ def make_simulator(name: str, episode_length: Optional[int] = None, **kwargs):
     else:
         raw, default_length, default_reset = _REGISTRY[key](**kwargs)
     length = default_length if episode_length is None else episode_length
-    return _episode_wrapper()(raw, length, 1), default_reset
+    return EpisodeWrapper(raw, length, 1), default_reset
 
 
 class EnvInfo(NamedTuple):

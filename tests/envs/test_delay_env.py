@@ -8,11 +8,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper
+from brax.envs.wrappers.training import AutoResetWrapper
+from brax.envs.wrappers.training import EpisodeWrapper as BraxEpisodeWrapper
 
 import dadac_envs as envs
 from dadac_jax.core import delays
 from dadac_envs.delay import PAYLOAD_FIELDS, DelayQueues, DelayWrapper, canonicalize
+from dadac_envs.interface import EpisodeWrapper
 from dadac_envs.pendulum import Pendulum
 
 BASE_INFO = {"obs_age", "action_age", "true_obs", "env_reward", "env_terminated", "env_truncated",
@@ -163,7 +165,7 @@ def test_fixed_zero_reproduces_undelayed_env():
     T, key = 450, jax.random.PRNGKey(7)
     env = envs.make("pendulum", obs_delay="fixed:0", action_delay=delays.fixed(0),
                     sim_reset="cached")
-    raw = AutoResetWrapper(EpisodeWrapper(Pendulum(), 200, 1))
+    raw = AutoResetWrapper(BraxEpisodeWrapper(Pendulum(), 200, 1))  # Brax's own stack
     acts = _actions(0, T)
     _, d = _scan(env, env.reset(key), acts)
     r0 = canonicalize(raw.reset(jax.random.split(key)[0]))

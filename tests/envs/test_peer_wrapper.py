@@ -253,8 +253,7 @@ def test_vector_envs():
 def test_agrees_with_the_jax_transform_step_by_step():
     jax = pytest.importorskip("jax")
     jnp = jax.numpy
-    from brax.envs.base import Env, State
-    from brax.envs.wrappers.training import EpisodeWrapper
+    from dadac_envs.interface import Env, EpisodeWrapper, State
 
     from dadac_jax.core import delays
     from dadac_envs.delay import STEP_INFO_KEYS, DelayWrapper

@@ -19,11 +19,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from brax.envs.base import Env, State
-from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper
+from brax.envs.wrappers.training import AutoResetWrapper
+from brax.envs.wrappers.training import EpisodeWrapper as BraxEpisodeWrapper
 
 from dadac_jax.core import delays
 from dadac_envs.delay import DelayWrapper
+from dadac_envs.interface import Env, EpisodeWrapper, State
 
 TERM_ACTION = 7.0
 
@@ -234,7 +235,7 @@ def test_fixed_zero_is_the_undelayed_env_bitwise():
     env = _make("fixed:0", delays.fixed(0), L, "cached")
     actions = _actions(1, T)
     _, (obs, rew, done, info) = _rollout(env, key, actions)
-    raw = AutoResetWrapper(EpisodeWrapper(CounterEnv(), L, 1))
+    raw = AutoResetWrapper(BraxEpisodeWrapper(CounterEnv(), L, 1))
 
     def body(s, a):
         s = raw.step(s, a[None])
