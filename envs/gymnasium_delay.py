@@ -54,6 +54,16 @@ from one ``Generator.random()`` each (no draw for a deterministic stream).
 ``delay_source`` replaces the draws with a callable returning
 ``(action_delay, obs_delay)``: a way to replay a recorded delay sequence.
 
+Delayed by nature: an env that is itself delayed (a real device behind a
+network) reports its own transport in the ``info`` of ``reset`` and of every
+``step``: ``obs_arrivals`` and ``action_arrivals``, per delay in steps the
+packets that arrived (index = delay), and optionally ``obs_age`` /
+``action_age``. With ``reported_max_delay=K`` the wrapper adds no delay of
+its own (both delays must be none) and passes those reports on, folded into
+``K + 1`` bins (a delay above ``K`` counted at ``K``: the estimator's window);
+the ages the env reports, else 0. The observation, reward and flags are the
+env's own, as delivered.
+
 Only numpy and gymnasium are imported here: this module works without JAX.
 """
 
@@ -64,7 +74,7 @@ from typing import Any, Callable, Optional, Tuple
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["DelayedEnv", "as_pmf", "SUM_TOLERANCE"]
+__all__ = ["DelayedEnv", "as_pmf", "reports_delays", "REPORTED_KEYS", "SUM_TOLERANCE"]
 
 #: Tolerance on ``sum(pmf) == 1`` (the same as :mod:`dadac_jax.core.delays`).
 SUM_TOLERANCE = 1e-3
@@ -104,6 +114,35 @@ def as_pmf(delay: Any) -> np.ndarray:
         raise ValueError(f"delay PMF sums to {total}, not 1: {p.tolist()}")
     nz = np.nonzero(p > 0)[0]
     return p[: nz[-1] + 1] / total
+
+
+#: The ``info`` keys an env delayed by nature reports (module docstring).
+REPORTED_KEYS = ("obs_arrivals", "action_arrivals")
+
+
+def reports_delays(info: dict) -> bool:
+    """Whether an env's ``info`` (of its ``reset``) reports its own delays:
+    ``obs_arrivals`` and ``action_arrivals`` both (a ValueError naming the
+    missing one when only one is there)."""
+    have = [k for k in REPORTED_KEYS if k in info]
+    if len(have) == 1:
+        missing = next(k for k in REPORTED_KEYS if k not in info)
+        raise ValueError(f"the env reports {have[0]!r} in its info but not {missing!r}: an env "
+                         "delayed by nature reports the arrivals of both streams")
+    return bool(have)
+
+
+def _fold(counts, bins: int, key: str) -> np.ndarray:
+    """A reported arrival count vector folded into ``bins`` (longer delays in the last)."""
+    c = np.asarray(counts)
+    if c.ndim != 1 or c.size == 0 or not np.all(np.isfinite(c)) or np.any(c < 0):
+        raise ValueError(f"info[{key!r}] must be a non-empty vector of counts >= 0 (index = "
+                         f"delay in steps), got {counts!r}")
+    out = np.zeros(bins, np.int32)
+    n = min(c.size, bins)
+    out[:n] = c[:n]
+    out[-1] += int(np.sum(c[bins:]))
+    return out
 
 
 def _delay_rng(seed: Optional[int]) -> np.random.Generator:
@@ -146,15 +185,32 @@ class DelayedEnv(gym.Wrapper):
         actions sent, oldest first (zeros before the first).
       record_delays: also put the delays of each step into ``info``
         (``obs_delay_sample``, ``action_delay_sample``).
+      reported_max_delay: K: ``env`` is delayed by nature and reports its
+        own arrivals (module docstring), passed on in ``K + 1`` bins; the
+        wrapper's delays must then be none.
     """
 
     def __init__(self, env: gym.Env, obs_delay=None, action_delay=None, *,
                  seed: Optional[int] = None,
                  delay_source: Optional[Callable[[], Tuple[int, int]]] = None,
-                 action_history: int = 0, record_delays: bool = False):
+                 action_history: int = 0, record_delays: bool = False,
+                 reported_max_delay: Optional[int] = None):
         super().__init__(env)
         self._obs = _Stream(obs_delay)
         self._act = _Stream(action_delay)
+        if reported_max_delay is not None:
+            if isinstance(reported_max_delay, bool) or not isinstance(
+                    reported_max_delay, (int, np.integer)) or reported_max_delay < 0:
+                raise ValueError(f"reported_max_delay must be an int >= 0, got "
+                                 f"{reported_max_delay!r}")
+            if self._obs.max_delay or self._act.max_delay:
+                raise ValueError("an env delayed by nature reports its own delays: the wrapper "
+                                 "adds none (obs_delay and action_delay must be None), got "
+                                 f"obs max delay {self._obs.max_delay}, action max delay "
+                                 f"{self._act.max_delay}")
+            reported_max_delay = int(reported_max_delay)
+        self.reported_max_delay = reported_max_delay
+        self._inner_info: dict = {}
         self._rng = _delay_rng(seed)
         self._delay_source = delay_source
         self.record_delays = bool(record_delays)
@@ -184,13 +240,15 @@ class DelayedEnv(gym.Wrapper):
 
     @property
     def obs_arrivals_size(self) -> int:
-        """Length of ``info["obs_arrivals"]``: the largest observation delay + 1."""
-        return self._obs.size
+        """Length of ``info["obs_arrivals"]``: the largest observation delay + 1
+        (``reported_max_delay + 1`` for an env delayed by nature)."""
+        return self._obs.size if self.reported_max_delay is None else self.reported_max_delay + 1
 
     @property
     def action_arrivals_size(self) -> int:
-        """Length of ``info["action_arrivals"]``: the largest action delay + 1."""
-        return self._act.size
+        """Length of ``info["action_arrivals"]``: the largest action delay + 1
+        (``reported_max_delay + 1`` for an env delayed by nature)."""
+        return self._act.size if self.reported_max_delay is None else self.reported_max_delay + 1
 
     def __repr__(self) -> str:
         return (f"DelayedEnv({self.env!r}, obs_max_delay={self._obs.max_delay}, "
@@ -200,8 +258,11 @@ class DelayedEnv(gym.Wrapper):
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         if seed is not None:
             self._rng = _delay_rng(seed)
-        obs, _ = self.env.reset(seed=seed, options=options)
+        obs, self._inner_info = self.env.reset(seed=seed, options=options)
         obs = np.array(obs, copy=True)
+        if self.reported_max_delay is not None and not reports_delays(self._inner_info):
+            raise ValueError("the env was said to be delayed by nature (reported_max_delay) but "
+                             f"its reset info reports neither of {REPORTED_KEYS}")
         ka, ko = self._act.size, self._obs.size
         self._t = 0
         # action stream (ring buffer indexed by send step % size)
@@ -272,7 +333,7 @@ class DelayedEnv(gym.Wrapper):
         if self._frozen:
             env_reward = 0.0
         else:
-            obs, r, term, trunc, _ = self.env.step(self._applied)
+            obs, r, term, trunc, self._inner_info = self.env.step(self._applied)
             self._sim_obs = np.array(obs, copy=True)
             env_reward = float(r)
             self._sim_term = bool(term)
@@ -318,6 +379,8 @@ class DelayedEnv(gym.Wrapper):
                 "terminated": float(self._held_term), "truncated": float(self._held_trunc),
                 "next_obs": self._held_obs, "next_true_obs": self._sim_obs,
                 "obs_arrivals": obs_arrivals, "action_arrivals": action_arrivals}
+        if self.reported_max_delay is not None:
+            self._reported(info, stepped)
         if self.action_history:
             info["action_history"] = self._history
             info["next_action_history"] = self._history
@@ -325,3 +388,16 @@ class DelayedEnv(gym.Wrapper):
             info["obs_delay_sample"] = d_o
             info["action_delay_sample"] = d_a
         return info
+
+    def _reported(self, info: dict, stepped: bool) -> None:
+        """An env delayed by nature: its own arrivals (none reported while the
+        wrapper holds it frozen) and ages in ``info``."""
+        bins, inner = self.reported_max_delay + 1, self._inner_info
+        for key in REPORTED_KEYS:
+            if key not in inner:
+                raise ValueError(f"the env delayed by nature reports no {key!r} in its info "
+                                 "this step: it reports both streams' arrivals every step")
+            fresh = stepped or self._t == 0  # the step's (or the reset's) own report
+            info[key] = _fold(inner[key], bins, key) if fresh else np.zeros(bins, np.int32)
+        for key in ("obs_age", "action_age"):
+            info[key] = int(inner.get(key, 0))

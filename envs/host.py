@@ -15,6 +15,12 @@ episode, its observation and state keys are the new episode's, its reward,
 flags and ``next_*`` keys the step's. Everything is numpy, float32 and
 int32, shaped ``[count, ...]``.
 
+An env delayed by nature (a device that reports its own transport,
+:mod:`dadac_envs.gymnasium_delay`: ``obs_arrivals`` and ``action_arrivals``
+in its ``reset`` info) is found when the batch is built
+(:attr:`HostEnvs.reports_delays`); no delay is added to it and its reports
+are passed on in ``reported_max_delay + 1`` bins.
+
 What a learner cannot take is refused by name (:func:`check_spaces`): an
 action space that is not a bounded ``Box``, an observation that is not a
 flat ``Box`` vector (dicts, images).
@@ -134,7 +140,8 @@ def time_limit(env) -> Optional[int]:
     return getattr(getattr(env, "spec", None), "max_episode_steps", None)
 
 
-def _delayed(make: Callable, obs_delay, action_delay, action_history: int, record_delays: bool):
+def _delayed(make: Callable, obs_delay, action_delay, action_history: int, record_delays: bool,
+             reported_max_delay: Optional[int] = None):
     """One delayed env of ``make()`` (actions rescaled to [-1, 1])."""
     from gymnasium.wrappers import RescaleAction
 
@@ -142,23 +149,26 @@ def _delayed(make: Callable, obs_delay, action_delay, action_history: int, recor
 
     env = RescaleAction(make(), np.float32(-1.0), np.float32(1.0))
     return DelayedEnv(env, obs_delay=obs_delay, action_delay=action_delay,
-                      action_history=action_history, record_delays=record_delays)
+                      action_history=action_history, record_delays=record_delays,
+                      reported_max_delay=reported_max_delay)
 
 
 def delayed_env(make: Callable, obs_delay=None, action_delay=None, *, action_history: int = 0,
-                record_delays: bool = False):
+                record_delays: bool = False, reported_max_delay: Optional[int] = None):
     """One delayed Gymnasium env of ``make()``, as :class:`HostEnvs` builds each of its
     envs (actions rescaled to [-1, 1]; delays in any form
-    :func:`dadac_jax.core.delays.resolve` takes)."""
+    :func:`dadac_jax.core.delays.resolve` takes; ``reported_max_delay`` for
+    an env delayed by nature, :class:`dadac_envs.gymnasium_delay.DelayedEnv`)."""
     obs_d, act_d = delays_lib.resolve(obs_delay), delays_lib.resolve(action_delay)
-    return _delayed(make, obs_d.pmf, act_d.pmf, action_history, record_delays)
+    return _delayed(make, obs_d.pmf, act_d.pmf, action_history, record_delays, reported_max_delay)
 
 
 class _Maker:
     """A picklable ``() -> delayed env`` (async vector envs build each env in its process)."""
 
-    def __init__(self, make, obs_pmf, action_pmf, action_history, record_delays):
-        self.args = (make, obs_pmf, action_pmf, action_history, record_delays)
+    def __init__(self, make, obs_pmf, action_pmf, action_history, record_delays,
+                 reported_max_delay):
+        self.args = (make, obs_pmf, action_pmf, action_history, record_delays, reported_max_delay)
 
     def __call__(self):
         return _delayed(*self.args)
@@ -176,17 +186,24 @@ class HostEnvs:
       action_history: H >= 0 (``info["action_history"]``).
       record_delays: the delays drawn, in ``info``.
       vectorization: ``"sync"`` (this process) or ``"async"`` (a process per env).
+      reported_max_delay: K, the bins (``K + 1``) of the arrivals an env
+        delayed by nature reports; required for such an env (whose delays
+        must then be none), ignored for any other.
 
     The attributes the learner is built from are the JAX transform's:
     ``observation_size``, ``action_size``, ``obs_delay``, ``action_delay``,
     ``total_delay``, ``action_history``, ``obs_arrivals_size``,
-    ``action_arrivals_size``, ``episode_length``.
+    ``action_arrivals_size``, ``episode_length``; ``reports_delays`` says
+    whether the envs are delayed by nature (then ``total_delay`` is only
+    the delay added here, none, and the true one is unknown).
     """
 
     def __init__(self, make: Callable, count: int, obs_delay=None, action_delay=None, *,
                  name: str = "gym env", action_history: int = 0, record_delays: bool = False,
-                 vectorization: str = "sync"):
+                 vectorization: str = "sync", reported_max_delay: Optional[int] = None):
         gym = require()
+        from .gymnasium_delay import reports_delays as in_info
+
         if vectorization not in VECTORIZATION:
             raise ConfigError(f"vectorization must be one of {VECTORIZATION}, got {vectorization!r}")
         self.name, self.count = name, int(count)
@@ -197,14 +214,24 @@ class HostEnvs:
         try:
             self.observation_size, self.action_size = check_spaces(probe, name)
             self.episode_length = time_limit(probe)
+            try:
+                self.reports_delays = in_info(probe.reset(seed=0)[1])
+            except ValueError as e:
+                raise ConfigError(f"env {name!r}: {e}") from None
         finally:
             probe.close()
+        if self.reports_delays:
+            _check_delayed_by_nature(name, self.total_delay, reported_max_delay)
+        else:
+            reported_max_delay = None
         maker = _Maker(make, self.obs_delay.pmf, self.action_delay.pmf, self.action_history,
-                       record_delays)
+                       record_delays, reported_max_delay)
         vector = gym.vector.SyncVectorEnv if vectorization == "sync" else gym.vector.AsyncVectorEnv
         self.vector = vector([maker] * self.count, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-        self.obs_arrivals_size = len(self.obs_delay.pmf)
-        self.action_arrivals_size = len(self.action_delay.pmf)
+        self.obs_arrivals_size = len(self.obs_delay.pmf) if reported_max_delay is None else \
+            reported_max_delay + 1
+        self.action_arrivals_size = len(self.action_delay.pmf) if reported_max_delay is None else \
+            reported_max_delay + 1
 
     def __repr__(self) -> str:
         return (f"HostEnvs({self.name}, count={self.count}, obs_delay={self.obs_delay.name}, "
@@ -243,8 +270,23 @@ class HostEnvs:
                 out[k] = np.asarray(v, np.int32 if k in _INT_KEYS else np.float32)
         return out
 
+    def render(self):
+        """Every env's frame (``render_mode="rgb_array"`` envs), a tuple."""
+        return self.vector.render()
+
     def close(self) -> None:
         self.vector.close()
+
+
+def _check_delayed_by_nature(name: str, added, reported_max_delay) -> None:
+    if added.max_delay:
+        raise ConfigError(f"env {name!r} is delayed by nature (its info reports obs_arrivals and "
+                          "action_arrivals): no delay is simulated on top of it (the obs and "
+                          f"action delays must be none; their total here is {added.name})")
+    if reported_max_delay is None:
+        raise ConfigError(f"env {name!r} is delayed by nature (its info reports obs_arrivals and "
+                          "action_arrivals): give reported_max_delay, the largest delay its "
+                          "reports are counted up to")
 
 
 _INT_KEYS = frozenset({"obs_age", "action_age", "obs_arrivals", "action_arrivals",

@@ -13,6 +13,14 @@ rollout  env steps/s with random actions (uniform over the action space) of the
          (Gymnasium's default); those reset-only sub-steps are not counted.
          Each measurement runs ``--rollout-steps`` env steps after
          ``--rollout-warmup`` untimed vector steps.
+ours     this project's host loop (``--env gym:<id>``) on the same delayed env:
+         each of ``--our-algos`` (SAC and exact DADAC by default), 3 x 256
+         GELU nets, batch ``--batch-size``, one env, one update per env step.
+         Timed from the trainer's own train rows: the warm-up chunks (the
+         loop alone: acting, stepping, the wrapper, the transfers; no
+         update) and the learning chunks after the first; the loop's share
+         of a learning step is warm-up time per step over learning time per
+         step. ``--our-repeats`` runs each, alternating with the peers'.
 train    SB3 SAC on the delayed env at 1 gradient update per env step
          (train_freq=1, gradient_steps=1), batch ``--batch-size``, for each net
          in ``--nets`` (``gelu3x256``: net_arch [256, 256, 256] with
@@ -54,7 +62,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--delay", default="double_gaussian",
                         help="observation delay (a dadac_jax.core.delays name, fixed:K, uniform:LO:HI, none)")
     parser.add_argument("--action-delay", default=None, help="action delay (same forms)")
-    parser.add_argument("--parts", default="rollout,train", help="which parts: rollout, train")
+    parser.add_argument("--parts", default="rollout,ours,train",
+                        help="which parts: rollout, ours, train")
+    parser.add_argument("--our-algos", default="sac,dadac",
+                        help="this project's algorithms timed on the host loop")
+    parser.add_argument("--our-warmup", type=int, default=400,
+                        help="our warm-up env steps (the loop alone; timed)")
+    parser.add_argument("--our-steps", type=int, default=1200,
+                        help="our env steps after warm-up (= updates; the first chunk untimed)")
+    parser.add_argument("--our-chunk", type=int, default=200, help="our env steps per chunk")
+    parser.add_argument("--our-repeats", type=int, default=2, help="runs per algorithm (best kept)")
     parser.add_argument("--rollout-steps", type=int, default=3000,
                         help="timed env steps per rollout measurement")
     parser.add_argument("--rollout-warmup", type=int, default=20, help="untimed vector steps first")
@@ -226,6 +243,39 @@ def bench_rollout(args, env_id, obs_pmf, act_pmf) -> dict:
     return out
 
 
+def bench_ours(args, env_id, algo: str) -> dict:
+    """One host-loop run of ``algo`` on ``gym:<env_id>`` (the section's
+    ``ours`` part): learning and warm-up env steps/s from its train rows."""
+    from dadac_jax import LearnerConfig, TrainConfig, train
+
+    learner = LearnerConfig(algo=algo, hidden_sizes=(256, 256, 256), batch_size=args.batch_size)
+    total = args.our_warmup + args.our_steps
+    config = TrainConfig(env="gym:" + env_id, obs_delay=args.delay, action_delay=args.action_delay,
+                         learner=learner, num_envs=1, total_steps=total,
+                         warmup_steps=args.our_warmup, replay_size=total,
+                         chunk_steps=args.our_chunk, eval_every=0, checkpoint_every=0,
+                         seed=args.seed)
+    rows: list = []
+    t0 = time.perf_counter()
+    train(None, config, progress=False, log_fn=rows.append, handle_signals=False)
+    wall = time.perf_counter() - t0
+    chunks = [r for r in rows if r.get("kind") == "train"]
+    warm = [r for r in chunks if r["phase"] != "learning"]
+    learning = [r for r in chunks if r["phase"] == "learning"][1:]  # the first: caches warm
+    if not warm or not learning:
+        raise RuntimeError(f"{algo}: too few chunks to time (give larger --our-warmup and "
+                           f"--our-steps than --our-chunk)")
+    per_step = lambda rs: sum(r["seconds"] for r in rs) / (len(rs) * config.chunk_steps)  # noqa: E731
+    r = {"algo": algo, "steps_per_s": 1 / per_step(learning),
+         "warmup_steps_per_s": 1 / per_step(warm), "loop_share": per_step(warm) / per_step(learning),
+         "timed_steps": len(learning) * config.chunk_steps, "wall_s": wall,
+         "updates": chunks[-1]["updates"]}
+    print(f"  ours {algo}: {r['steps_per_s']:.1f} env steps/s learning (1 update each), "
+          f"{r['warmup_steps_per_s']:.0f}/s the loop alone: {100 * r['loop_share']:.1f}% of a "
+          "learning step", flush=True)
+    return r
+
+
 def bench_sac(args, env_id, obs_pmf, act_pmf, net: str, threads: int) -> dict:
     import torch
     torch.set_num_threads(threads)
@@ -320,6 +370,13 @@ def main(args) -> dict:
           flush=True)
     if "rollout" in parts:
         results["rollout"] = bench_rollout(args, env_id, obs_pmf, act_pmf)
+    if "ours" in parts:
+        algos = [a.strip() for a in args.our_algos.split(",") if a.strip()]
+        runs = {a: [] for a in algos}
+        for i in range(max(1, args.our_repeats)):
+            for a in (algos if i % 2 == 0 else algos[::-1]):
+                runs[a].append(bench_ours(args, env_id, a))
+        results["ours"] = {a: _best(rs) for a, rs in runs.items()}
     if "train" in parts:
         nets = [n.strip() for n in args.nets.split(",") if n.strip()]
         for n in nets:
@@ -344,9 +401,18 @@ def main(args) -> dict:
         print(f"| delayed, 1 env | {ro['single']['steps_per_s']:,.0f} |")
         for r in ro["vector"]:
             print(f"| delayed, {r['mode']} x{r['num_envs']} | {r['steps_per_s']:,.0f} |")
+    for a, r in results.get("ours", {}).items():
+        print(f"| ours {a}, host loop, gelu3x256, 1 update/step, batch {args.batch_size}, "
+              f"fastest of {args.our_repeats} (the loop alone: {100 * r['loop_share']:.1f}% of a "
+              f"step) | {r['steps_per_s']:,.1f} |")
     for n, best in results.get("train", {}).get("variants", {}).items():
         for th, v in best["by_threads"].items():
             mark = " (its best setting)" if th == best["torch_threads"] else ""
             print(f"| SB3 SAC {n}, 1 update/step, batch {args.batch_size}, {th} torch "
                   f"thread(s), fastest of {args.train_repeats}{mark} | {v:,.1f} |")
+    sb3 = results.get("train", {}).get("variants", {}).get("gelu3x256")
+    ours_sac = results.get("ours", {}).get("sac")
+    if sb3 and ours_sac:
+        results["sac_vs_sb3"] = ours_sac["steps_per_s"] / sb3["steps_per_s"]
+        print(f"\nours SAC / SB3 SAC (gelu3x256, each at its best): {results['sac_vs_sb3']:.2f}x")
     return results

@@ -19,12 +19,14 @@ uniform:LO:HI).
 Results are kept in ``RUN_DIR/evaluate.json``, one entry per setting
 (checkpoint step, delays, episodes, seeds; a repeat replaces its entry).
 
-``--render FILE`` records the first evaluated episode of the first seed:
-for the MJX tasks an interactive 3-D viewer (``FILE.html``, Brax's viewer,
-which loads three.js from a CDN when opened) with a panel of the
-observation's age at each step; for ``pendulum`` and ``point`` a plot of the
-trajectory (``FILE.png``): the true and the delayed observation, the
-actions and the ages of the observation and action in use.
+``--render FILE`` records the first evaluated episode of the first seed
+(:mod:`experiments.render`): for the MJX tasks an interactive 3-D viewer
+(``FILE.html``, Brax's viewer, which loads three.js from a CDN when opened)
+with a panel of the observation's age at each step; for ``pendulum`` and
+``point`` a plot of the trajectory (``FILE.png``): the true and the delayed
+observation, the actions and the ages of the observation and action in
+use; for a Gymnasium env a video of its frames (``FILE.gif``, or
+``FILE.mp4`` with ``imageio-ffmpeg`` installed) with both ages drawn on.
 
 Exit codes: 0 done; 2 a bad flag or value, or no intact checkpoint.
 """
@@ -32,7 +34,6 @@ Exit codes: 0 done; 2 a bad flag or value, or no intact checkpoint.
 from __future__ import annotations
 
 import argparse
-import html
 import json
 import os
 import sys
@@ -41,7 +42,7 @@ import time
 import numpy as np
 
 from dadac_jax.runfiles.run_log import write_atomic
-from experiments import startup
+from experiments import render, startup
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,8 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step", type=int, default=None,
                    help="the checkpoint of this env step [the newest intact one]")
     p.add_argument("--render", default=None, metavar="FILE",
-                   help="record one episode: FILE.html (MJX tasks, 3-D viewer) or FILE.png "
-                        "(pendulum, point: trajectory plot)")
+                   help="record one episode: FILE.html (MJX tasks, 3-D viewer), FILE.png "
+                        "(pendulum, point: trajectory plot) or FILE.gif / FILE.mp4 "
+                        "(Gymnasium envs: a video)")
     p.add_argument("--no-save", action="store_true", help="do not update RUN_DIR/evaluate.json")
     return p
 
@@ -95,93 +97,6 @@ def _mean_std(x) -> str:
 
     x = np.asarray(x, float)
     return format_mean_std(x.mean(), x.std(), x.size)
-
-
-def render_kind(env_name: str) -> str:
-    """``"html"`` for the MJX tasks (3-D viewer), ``"png"`` for the others."""
-    import dadac_envs as envs
-
-    return "html" if env_name in envs.BRAX_ENVS else "png"
-
-
-def _episode(trajectory, episode: int = 0):
-    """One episode of a recorded trajectory, up to its end, as numpy."""
-    import jax
-
-    traj = jax.tree.map(lambda x: np.asarray(x)[:, episode], trajectory)
-    alive = traj.alive
-    length = int(alive.sum())
-    return jax.tree.map(lambda x: x[:length], traj), length
-
-
-def _age_svg(ages: np.ndarray, width: int = 300, height: int = 120) -> str:
-    """A small step plot of the observation age over the episode."""
-    n, top = len(ages), max(1, int(ages.max()))
-    xs = np.linspace(0, width, max(n, 2))
-    ys = height - 12 - (height - 24) * ages / top
-    points = " ".join(f"{x:.1f},{y:.1f}" for x, y in zip(xs, ys))
-    return (f'<svg width="{width}" height="{height}" style="background:#fff">'
-            f'<polyline fill="none" stroke="#1f77b4" stroke-width="1" points="{points}"/>'
-            f'<text x="2" y="10" font-size="10">{top} steps</text>'
-            f'<text x="2" y="{height - 2}" font-size="10">0 (step 0 .. {n - 1})</text></svg>')
-
-
-def write_html(path: str, env, episode, title: str) -> int:
-    """Brax's 3-D viewer of ``episode`` (its ``frames``), with a side panel
-    that says what the agent saw: the age of the observation it acted on."""
-    from brax import base
-    from brax.io import html as brax_html
-
-    frames = episode.frames
-    states = [base.State(q=None, qd=None, x=base.Transform(pos=frames.pos[t], rot=frames.rot[t]),
-                         xd=None, contact=None) for t in range(len(episode.obs_age))]
-    page = brax_html.render(env.unwrapped.sys, states, height="100vh", colab=False)
-    ages = np.asarray(episode.obs_age, float)
-    panel = (
-        '<div style="position:absolute;top:8px;left:8px;z-index:10;padding:8px;'
-        'background:rgba(255,255,255,0.85);font:13px sans-serif;max-width:320px">'
-        f"<b>{html.escape(title).replace(chr(10), '<br>')}</b><br>"
-        f"age of the observation acted on: mean {ages.mean():.1f}, max {int(ages.max())} steps"
-        f"<br>{_age_svg(ages)}</div>")
-    page = page.replace("<title>Brax visualizer</title>", f"<title>{html.escape(title.replace(chr(10), ' '))}</title>", 1)
-    page = page.replace("<body>", "<body>\n" + panel, 1)
-    write_atomic(path, page)
-    return len(states)
-
-
-def write_png(path: str, episode, title: str) -> int:
-    """The trajectory of ``episode``: true vs delayed observation, actions,
-    and the ages of the observation and of the action in use."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    t = np.arange(len(episode.obs_age))
-    fig, axes = plt.subplots(3, 1, figsize=(7.5, 7.0), dpi=110, sharex=True)
-    for i in range(episode.obs.shape[1]):
-        line, = axes[0].plot(t, episode.true_obs[:, i], lw=1, label=f"true obs[{i}]")
-        axes[0].plot(t, episode.obs[:, i], lw=1, ls="--", color=line.get_color(),
-                     label=f"delayed obs[{i}] (acted on)")
-    axes[0].set_ylabel("observation")
-    axes[0].legend(fontsize=7, ncol=2, loc="best")
-    for i in range(episode.action.shape[1]):
-        axes[1].plot(t, episode.action[:, i], lw=1, label=f"action[{i}]")
-    axes[1].set_ylabel("action sent")
-    axes[1].legend(fontsize=7, loc="best")
-    axes[2].step(t, episode.obs_age, where="post", lw=1, label="observation age")
-    axes[2].step(t, episode.action_age, where="post", lw=1, label="action age")
-    axes[2].set_ylabel("age (steps)")
-    axes[2].set_xlabel("agent step")
-    axes[2].legend(fontsize=7, loc="best")
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return len(t)
 
 
 def _compiled_returns(env, learner, learner_states, keys, episodes: int, record: bool, clock):
@@ -238,9 +153,14 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.episodes is not None and args.episodes < 1:
         parser.error(f"--episodes must be a positive integer, got {args.episodes}")
-    if args.render is not None and not args.render.lower().endswith((".html", ".png")):
-        parser.error(f"--render {args.render!r}: give a file ending .html (MJX tasks) or .png "
-                     "(pendulum, point)")
+    if args.render is not None and not args.render.lower().endswith(
+            (".html", ".png") + tuple("." + k for k in render.VIDEO)):
+        parser.error(f"--render {args.render!r}: give a file ending .html (MJX tasks), .png "
+                     "(pendulum, point), or .gif / .mp4 (Gymnasium envs)")
+    if args.render is not None and args.render.lower().endswith(".mp4") \
+            and render.mp4_writer_missing():
+        parser.error(f"--render {args.render!r}: writing an MP4 needs imageio-ffmpeg (pip "
+                     "install imageio imageio-ffmpeg); a .gif needs nothing more")
 
     import jax
 
@@ -266,14 +186,12 @@ def main(argv=None) -> int:
                    else _delay_arg(args.action_delay, "--action-delay", parser))
     on_host = host_loop.is_host_env(config.env)
     if args.render is not None:
-        if on_host:
-            parser.error(f"--render {args.render!r}: {config.env} is a Gymnasium env; rendering "
-                         "its frames is not offered (evaluate it without --render)")
-        want = render_kind(config.env)
-        if not args.render.lower().endswith("." + want):
+        kinds = render.render_kinds(config.env)
+        if not args.render.lower().endswith(tuple("." + k for k in kinds)):
             parser.error(f"--render {args.render!r}: {config.env} renders to "
-                         + ("an HTML 3-D viewer (.html)" if want == "html"
-                            else "a trajectory plot (.png): it has no 3-D model"))
+                         + render.describe_kinds(kinds))
+        if on_host:
+            render.headless_gl()
     episodes = args.episodes or config.eval_episodes
     trained = (config.delays.obs.name, config.delays.action.name)
     under = (delays.resolve(obs_spec).name, delays.resolve(action_spec).name)
@@ -298,6 +216,14 @@ def main(argv=None) -> int:
     print(f"{config.learner.algo} on {config.env} trained under obs delay {trained[0]}, action "
           f"delay {trained[1]}; checkpoint step {run.step}; {episodes} deterministic episode(s) "
           f"per seed under obs delay {under[0]}, action delay {under[1]}", file=sys.stderr)
+    recording = None
+    if record and on_host:  # the first episode again, on an env that draws its frames
+        try:
+            recording = render.record_host_episode(config, learner, chosen, keys, obs_spec,
+                                                   action_spec)
+        except ConfigError as e:
+            print(f"error: --render {args.render!r}: {e}", file=sys.stderr)
+            return 2
     t0 = time.perf_counter()
     returns, trajectory = run_them()
     returns = np.asarray(returns)  # [seeds, episodes]
@@ -326,17 +252,21 @@ def main(argv=None) -> int:
              "mean": float(seed_means.mean()), "std": float(seed_means.std()),
              "logged_seed_means": logged, "seconds": round(seconds, 2)}
 
-    if record:
+    if recording is not None:
+        ret = recording.episode_return
+        frames = render.write_video(args.render, recording)
+    elif record:
         first = jax.tree.map(lambda x: x[0], trajectory)  # the first chosen seed
-        episode, length = _episode(first)
+        episode, length = render.episode_of(first)
         ret = returns[0, 0]
         title = (f"{config.learner.algo} on {config.env}, seed {seeds[0]}, step {run.step}\n"
                  f"obs delay {under[0]}, action delay {under[1]}: return {ret:.1f} "
                  f"over {length} steps")
-        if render_kind(config.env) == "html":
-            frames = write_html(args.render, env, episode, title)
+        if render.render_kinds(config.env) == ("html",):
+            frames = render.write_html(args.render, env, episode, title)
         else:
-            frames = write_png(args.render, episode, title)
+            frames = render.write_png(args.render, episode, title)
+    if record:
         entry["render"] = {"file": os.path.abspath(args.render), "seed": seeds[0], "episode": 0,
                            "frames": frames, "return": float(ret)}
         print(f"wrote {args.render}: episode 0 of seed {seeds[0]}, {frames} steps, return "

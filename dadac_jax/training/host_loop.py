@@ -45,8 +45,9 @@ from dadac_jax.training.compiling import Programs
 from dadac_jax.training.layout import make_mesh
 from dadac_jax.training.memory import check_memory
 from dadac_jax.training.programs import (ChunkMetrics, ChunkPlan, Components, TrainState, build,
-                                         chunk_plan, measure_delays, transition_from_step,
-                                         update_steps, updates_when, zero_metric_sum)
+                                         chunk_plan, init_state, measure_delays,
+                                         transition_from_step, update_steps, updates_when,
+                                         zero_metric_sum)
 
 __all__ = ["EnvView", "HostStep", "HostPrograms", "Described", "describe", "evaluate_on_host",
            "episode_seeds", "act_deterministic", "compile_host_programs", "is_host_env", "host_env_name", "maker"]
@@ -134,8 +135,11 @@ def _host_envs(config: TrainConfig, make: Callable, count: int, history: int,
                vectorization: str = "sync"):
     from dadac_envs import host
 
+    # an env delayed by nature reports its arrivals in the estimator's window
+    reported = config.learner.max_delay if config.learner.estimated_delay else 0
     return host.HostEnvs(make, count, config.obs_delay, config.action_delay, name=config.env,
-                         action_history=history, vectorization=vectorization)
+                         action_history=history, vectorization=vectorization,
+                         reported_max_delay=reported)
 
 
 def check_host_config(config: TrainConfig) -> None:
@@ -265,7 +269,7 @@ class HostPrograms:
         self._live_step = None  # the step the envs' episodes run at (None: not started)
         self._ep = None  # running agent returns and lengths [S, N] (numpy)
         p, keys = self.plan, self.keys
-        self._init = jax.jit(functools.partial(_init_learning, p))
+        self._init = jax.jit(lambda view: init_state(p, env_state=view))
         self._first = jax.jit(functools.partial(first_actions, p))
         self._absorb = jax.jit(functools.partial(absorb_step, p, keys), donate_argnums=(0, 3))
         self._copy = jax.jit(lambda tree: jax.tree.map(jnp.copy, tree))
@@ -397,26 +401,6 @@ class HostPrograms:
             self._eval_envs.close()
 
 
-def _init_learning(p: ChunkPlan, view: EnvView) -> TrainState:
-    """The state of all seeds at step 0 around the envs' first ``view``."""
-    c, config = p.c, p.c.config
-    keys = jnp.stack([jax.random.PRNGKey(config.seed + s) for s in range(config.seeds)])
-
-    def one(key):
-        k_learner, _, k_run = jax.random.split(key, 3)
-        return c.learner.init(k_learner), c.replay.init(c.example_transition), k_run
-
-    learner_state, replay_state, run_keys = jax.vmap(one)(keys)
-    estimate = None
-    if config.learner.estimated_delay:
-        estimate = jax.vmap(lambda _: delay_estimation.init_channels(
-            config.learner.max_delay, config.delay_prior))(keys)
-    shape = (config.seeds, config.num_envs)
-    return TrainState(learner_state, replay_state, view, run_keys, jnp.zeros(shape, jnp.float32),
-                      jnp.zeros(shape, jnp.int32), step=jnp.int32(0), updates=jnp.int32(0),
-                      delay_estimate=estimate)
-
-
 class Described(NamedTuple):
     """What a host run's state is made of, from one probe env (:func:`describe`)."""
 
@@ -446,7 +430,8 @@ def describe(config: TrainConfig, make: Callable) -> Described:
     components = _HostComponents(config, probe, c.learner, c.replay, example)
     shape = (config.seeds, config.num_envs)
     views = jax.tree.map(lambda x: jax.ShapeDtypeStruct(shape + x.shape, x.dtype), view)
-    state_shape = jax.eval_shape(functools.partial(_init_learning, chunk_plan(components)), views)
+    state_shape = jax.eval_shape(
+        lambda v: init_state(chunk_plan(components), env_state=v), views)
     return Described(components, keys, history, view, step, state_shape)
 
 
@@ -466,23 +451,31 @@ def episode_seeds(key, episodes: int) -> list[int]:
     return [int(x) for x in np.random.SeedSequence(entropy).generate_state(episodes)]
 
 
-def evaluate_on_host(envs, act, learner_states, seed_keys, episodes: int):
+def evaluate_on_host(envs, act, learner_states, seed_keys, episodes: int, watch=None):
     """Deterministic returns ``[S, episodes]`` of every seed's policy on
     ``envs`` (``S * episodes`` host envs, seed ``i``'s seeded from
     ``seed_keys[i]``), each episode run to its agent-side end (its time
     limit plus the longest delay bounds it). ``act(learner_states, view)
-    -> actions [S, episodes, A]`` (:func:`act_deterministic`)."""
+    -> actions [S, episodes, A]`` (:func:`act_deterministic`).
+    ``watch(info, action, reward, alive)``, when given, is called after the
+    reset (``action`` and ``reward`` None) and after each step, before
+    ``alive [S * episodes]`` drops the envs whose episode that step ended
+    (a recording's hook: ``envs.render()`` is the frame of that moment)."""
     keys = _StateKeys(envs.action_history)
     s = int(np.shape(seed_keys)[0])
     seeds = [x for k in seed_keys for x in episode_seeds(k, episodes)]
     obs, info = envs.reset(seeds)
     returns = np.zeros((s, episodes), np.float64)
     alive = np.ones((s, episodes), bool)
+    if watch is not None:
+        watch(info, None, None, alive.ravel())
     for _ in range(evaluation.episode_horizon(envs)):
         view = keys.view(obs, info, (s, episodes))
         action = np.asarray(act(learner_states, view)).reshape(s * episodes, -1)
         obs, reward, done, info = envs.step(action)
         returns += np.where(alive, reward.reshape(s, episodes), 0.0)
+        if watch is not None:
+            watch(info, action, reward, alive.ravel())
         alive &= done.reshape(s, episodes) <= 0
         if not alive.any():
             break

@@ -209,24 +209,29 @@ def chunk_plan(c: Components) -> ChunkPlan:
                      draws // groups, forgetting)
 
 
-def init_state(p: ChunkPlan, keys=None) -> TrainState:
+def init_state(p: ChunkPlan, keys=None, env_state=None) -> TrainState:
     """The state of all seeds (keys ``PRNGKey(config.seed + s)`` unless
-    ``keys [S, 2]`` are given)."""
+    ``keys [S, 2]`` are given). The envs' state is ``env_state`` when given
+    (``[S, n, ...]``: a host run's first view of its envs), else each seed's
+    ``n`` compiled envs reset with its env key."""
     c, config = p.c, p.c.config
 
     def init_one(key):
         k_learner, k_env, k_run = jax.random.split(key, 3)
-        env_state = jax.vmap(c.env.reset)(jax.random.split(k_env, p.n))
-        return (c.learner.init(k_learner), c.replay.init(c.example_transition), env_state, k_run,
-                jnp.zeros((p.n,), jnp.float32), jnp.zeros((p.n,), jnp.int32))
+        return c.learner.init(k_learner), c.replay.init(c.example_transition), k_env, k_run
 
     keys = _seed_keys(config) if keys is None else keys
-    parts = jax.vmap(init_one)(keys)
+    learner_state, replay_state, env_keys, run_keys = jax.vmap(init_one)(keys)
+    if env_state is None:
+        env_state = jax.vmap(lambda k: jax.vmap(c.env.reset)(jax.random.split(k, p.n)))(env_keys)
     estimate = None
     if config.learner.estimated_delay:
         estimate = jax.vmap(lambda _: delay_estimation.init_channels(
             config.learner.max_delay, config.delay_prior))(keys)
-    return TrainState(*parts, step=jnp.int32(0), updates=jnp.int32(0), delay_estimate=estimate)
+    shape = (keys.shape[0], p.n)
+    return TrainState(learner_state, replay_state, env_state, run_keys,
+                      jnp.zeros(shape, jnp.float32), jnp.zeros(shape, jnp.int32),
+                      step=jnp.int32(0), updates=jnp.int32(0), delay_estimate=estimate)
 
 
 def measure_delays(p: ChunkPlan, estimate, arrivals):

@@ -465,10 +465,11 @@ def _delay_truth(env, config: TrainConfig):
     """``step -> the env's true total-delay PMF over 0..max_delay`` (longer
     totals in the last offset) at env step ``step``, for the logs of an
     estimated delay; None without an estimate or for an env that does not
-    say its delays."""
+    say its delays (one delayed by nature reports arrivals, not its PMF)."""
     from dadac_jax.agent import delay_estimation
 
-    if not config.learner.estimated_delay or not hasattr(env, "total_delay"):
+    if not config.learner.estimated_delay or not hasattr(env, "total_delay") \
+            or getattr(env, "reports_delays", False):
         return None
     k = config.learner.max_delay
     folded = lambda d: np.asarray(delay_estimation.fold(np.asarray(d.pmf, np.float64), k))  # noqa: E731
@@ -479,12 +480,14 @@ def _delay_truth(env, config: TrainConfig):
 
 
 def _delay_row(estimates: np.ndarray, truth, step: int) -> dict:
-    """What a train row logs of the estimated total delay ``[S, K + 1]``: its
-    mean (over delays, then seeds) and, when the truth is known, the total
-    variation to it (``delay_tv``, mean over seeds) and the true mean."""
+    """What a train row logs of the estimated total delay ``[S, K + 1]``: the
+    PMF (``delay_pmf``, mean over seeds), its mean and, when the truth is
+    known, the total variation to it (``delay_tv``, mean over seeds) and the
+    true mean."""
     from dadac_jax.agent import delay_estimation
 
-    row = {"delay_mean": float(np.mean(delay_estimation.mean_delay(estimates)))}
+    row = {"delay_pmf": [float(p) for p in np.mean(estimates, axis=0)],
+           "delay_mean": float(np.mean(delay_estimation.mean_delay(estimates)))}
     if truth is not None:
         true = truth(step)
         row["delay_tv"] = float(np.mean(delay_estimation.total_variation(estimates, true)))

@@ -201,8 +201,9 @@ def test_evaluate_cli_reproduces_training_and_tests_other_delays(pendulum_run, c
     (["--seeds", "0,4"], "--seeds 0,4: the run has seeds 0 .. 1"),
     (["--obs-delay", "gama"], "--obs-delay 'gama': unknown delay 'gama'"),
     (["--episodes", "0"], "--episodes must be a positive integer"),
-    (["--render", "x.gif"], "give a file ending .html (MJX tasks) or .png"),
+    (["--render", "x.avi"], "give a file ending .html (MJX tasks), .png"),
     (["--render", "x.html"], "pendulum renders to a trajectory plot (.png)"),
+    (["--render", "x.gif"], "pendulum renders to a trajectory plot (.png)"),
     (["--step", "450"], "no checkpoint of step 450"),
 ])
 def test_evaluate_cli_bad_values_exit_2(pendulum_run, capsys, args, message):

@@ -211,4 +211,40 @@ def test_evaluate_and_load_policy_reproduce_the_trainers_evaluation(gym_runs, ca
     assert np.mean(returns) == pytest.approx(logged["returns"][0], rel=1e-4)
     with pytest.raises(SystemExit):
         evaluate.main([str(out), "--render", "x.png"])
-    assert "is a Gymnasium env; rendering its frames is not offered" in capsys.readouterr().err
+    assert "renders to a video of its frames (.gif" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_evaluate_renders_the_first_episode_as_a_gif_with_the_ages(gym_runs, capsys, tmp_path):
+    """``--render ep.gif`` plays the evaluation's first episode again on an
+    env that renders: the same return, one frame per step it was alive (the
+    reset's and each step's but the last), the ages drawn on each."""
+    from PIL import Image
+
+    from experiments import evaluate
+
+    out, gif = gym_runs["full"], tmp_path / "ep.gif"
+    assert evaluate.main([str(out), "--episodes", "1", "--seeds", "0", "--no-save",
+                          "--render", str(gif)]) == 0
+    stdout = capsys.readouterr().out
+    shown = float(re.search(r"seed 0 \(PRNG seed \d+\): return (-?\d+\.\d+)", stdout).group(1))
+    wrote = re.search(r"(\d+) steps, return (-?\d+\.\d)", stdout)
+    assert float(wrote.group(2)) == pytest.approx(shown, abs=0.06)
+    longest = 200 + gym_config().total_delay().max_delay  # the last packet's delay after 200 steps
+    with Image.open(gif) as img:
+        # one frame per agent step of the episode: the reset's, then each step's but the last
+        assert img.n_frames == int(wrote.group(1)) and 200 <= img.n_frames <= longest
+        assert max(img.size) <= 360
+        frames = []
+        for i in range(img.n_frames):
+            img.seek(i)
+            frames.append(np.asarray(img.convert("RGB")).astype(int))
+
+    def age_bar(frame):  # blue pixels in the observation age's row of the banner
+        band = frame[3:15, 90:]
+        return int(np.sum((band[..., 2] > 140) & (band[..., 0] < 90)))
+
+    bars = [age_bar(f) for f in frames]
+    assert bars[0] == 0  # at the reset the observation is fresh: age 0, no bar
+    assert max(bars) > 0  # under the run's delay the age grows: a bar
+    assert all((f[40:] != 255).any() for f in frames[:3])  # the scene below the banner
