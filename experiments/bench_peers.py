@@ -16,9 +16,9 @@ rollout  env steps/s with random actions (uniform over the action space) of the
 ours     this project's host loop (``--env gym:<id>``) on the same delayed env:
          each of ``--our-algos`` (SAC and exact DADAC by default), 3 x 256
          GELU nets, batch ``--batch-size``, one env, one update per env step.
-         Timed from the trainer's own train rows: the warm-up chunks (the
-         loop alone: acting, stepping, the wrapper, the transfers; no
-         update) and the learning chunks after the first; the loop's share
+         Timed from the trainer's own train rows, each phase's first chunk
+         left out: the warm-up chunks (the loop alone: acting, stepping, the
+         wrapper, the transfers; no update) and the learning chunks; the loop's share
          of a learning step is warm-up time per step over learning time per
          step. ``--our-repeats`` runs each, alternating with the peers'.
 train    SB3 SAC on the delayed env at 1 gradient update per env step
@@ -66,8 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="which parts: rollout, ours, train")
     parser.add_argument("--our-algos", default="sac,dadac",
                         help="this project's algorithms timed on the host loop")
-    parser.add_argument("--our-warmup", type=int, default=400,
-                        help="our warm-up env steps (the loop alone; timed)")
+    parser.add_argument("--our-warmup", type=int, default=600,
+                        help="our warm-up env steps (the loop alone; the first chunk untimed)")
     parser.add_argument("--our-steps", type=int, default=1200,
                         help="our env steps after warm-up (= updates; the first chunk untimed)")
     parser.add_argument("--our-chunk", type=int, default=200, help="our env steps per chunk")
@@ -260,8 +260,9 @@ def bench_ours(args, env_id, algo: str) -> dict:
     train(None, config, progress=False, log_fn=rows.append, handle_signals=False)
     wall = time.perf_counter() - t0
     chunks = [r for r in rows if r.get("kind") == "train"]
-    warm = [r for r in chunks if r["phase"] != "learning"]
-    learning = [r for r in chunks if r["phase"] == "learning"][1:]  # the first: caches warm
+    # each phase's first chunk untimed: its first calls warm caches and allocators
+    warm = [r for r in chunks if r["phase"] != "learning"][1:]
+    learning = [r for r in chunks if r["phase"] == "learning"][1:]
     if not warm or not learning:
         raise RuntimeError(f"{algo}: too few chunks to time (give larger --our-warmup and "
                            f"--our-steps than --our-chunk)")

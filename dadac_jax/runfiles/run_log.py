@@ -8,7 +8,7 @@ Layout of ``out/``::
   eval.csv         eval rows: mean, std and per-seed returns
   curve.png        eval return against env steps (step 0: the untrained policy),
                    a marker per evaluation, mean and band over seeds
-  tb/              TensorBoard events
+  tb/              TensorBoard events (dadac_jax.runfiles.tensorboard_events)
   checkpoints/     see dadac_jax.runfiles.checkpoint
   summary.md       the final summary table
 
@@ -34,6 +34,7 @@ from typing import Optional
 import numpy as np
 
 from dadac_jax.runfiles.storage import writing
+from dadac_jax.runfiles.tensorboard_events import EventWriter
 
 __all__ = ["RunLog", "plot_curves", "plot_panels", "read_rows", "write_atomic"]
 
@@ -111,12 +112,8 @@ class RunLog:
             write_atomic(self.out / "config.json", json.dumps(config, indent=2, default=str))
         self._rewrite()
         self._tb = None
-        try:
-            from tensorboardX import SummaryWriter
-        except ImportError:  # pragma: no cover - tensorboardx is a dependency
-            return
         with writing("TensorBoard events", self.out / "tb"):
-            self._tb = SummaryWriter(str(self.out / "tb"), purge_step=resume_step)
+            self._tb = EventWriter(self.out / "tb", purge_step=resume_step)
 
     # -- files ---------------------------------------------------------------
     def _rewrite(self) -> None:
@@ -197,7 +194,7 @@ class RunLog:
 
     def close(self, quiet: bool = False) -> None:
         """Draws ``curve.png`` if an evaluation came after it was drawn and
-        closes the TensorBoard writer (its thread ends); ``quiet``: a fault in
+        closes the TensorBoard event file; ``quiet``: a fault in
         doing so is dropped (another error is already on its way)."""
         tb, self._tb = self._tb, None
         try:
