@@ -10,7 +10,8 @@ import pytest
 
 from dadac_jax.runfiles.tensorboard_events import FILE_VERSION, EventWriter, crc32c, masked_crc32c
 
-from tensorboardX.proto import event_pb2  # the test extra's reference
+from tensorboardX.proto import event_pb2  # the test extra's references
+from tensorboardX.record_writer import masked_crc32c as reference_masked_crc32c
 
 
 def read_events(path):
@@ -19,10 +20,10 @@ def read_events(path):
     while at < len(data):
         header = data[at:at + 8]
         (length,) = struct.unpack("<Q", header)
-        assert struct.unpack("<I", data[at + 8:at + 12])[0] == masked_crc32c(header)
+        assert struct.unpack("<I", data[at + 8:at + 12])[0] == reference_masked_crc32c(header)
         body = data[at + 12:at + 12 + length]
         assert struct.unpack("<I", data[at + 12 + length:at + 16 + length])[0] == \
-            masked_crc32c(body)
+            reference_masked_crc32c(body)
         event = event_pb2.Event()
         event.ParseFromString(body)
         events.append(event)
@@ -33,6 +34,8 @@ def read_events(path):
 def test_crc32c_is_castagnolis():
     assert crc32c(b"123456789") == 0xE3069283  # the standard check value of CRC-32C
     assert crc32c(b"") == 0
+    for data in (b"", b"abc", bytes(range(256)) * 3):
+        assert masked_crc32c(data) == reference_masked_crc32c(data)
 
 
 def test_scalars_read_back_with_tensorboards_protos(tmp_path):
