@@ -54,7 +54,8 @@ QUICK = {
                 "--estimator-algos", "dadac", "--estimator-delays", "double_gaussian"],
     "train": ["--sections", "first", "--chunks", "2", "--chunk-steps", "32"],
     "peers": ["--rollout-steps", "1000", "--vector-sizes", "1,2,4", "--learning-starts", "100",
-              "--train-warmup", "20", "--train-steps", "200", "--rollout-repeats", "1"],
+              "--train-warmup", "20", "--train-steps", "200", "--rollout-repeats", "1",
+              "--our-repeats", "1", "--our-steps", "600"],
     "gpu_env": ["--num-envs", "1024,4096", "--steps", "50", "--repeats", "2"],
     "gpu_learner": ["--batch-size", "1024", "--algos", "sac,dadac", "--seconds", "2"],
 }

@@ -1,4 +1,4 @@
-"""Peer throughput: Gymnasium MuJoCo + plain-Python delays, and Stable-Baselines3 SAC.
+"""Peer throughput: Gymnasium MuJoCo + plain-Python delays, our host loop, SB3 SAC and sbx SAC.
 
 ``python -m experiments.bench peers --env-id Humanoid-v5 --delay double_gaussian``
 
@@ -21,6 +21,9 @@ ours     this project's host loop (``--env gym:<id>``) on the same delayed env:
          wrapper, the transfers; no update) and the learning chunks; the loop's share
          of a learning step is warm-up time per step over learning time per
          step. ``--our-repeats`` runs each, alternating with the peers'.
+sbx      SB3's JAX port (``sbx-rl``, when installed; it installs beside this
+         project's JAX) SAC with the same nets, batch and schedule as ``train``,
+         ``--train-repeats`` times, the fastest kept (XLA picks its threads).
 train    SB3 SAC on the delayed env at 1 gradient update per env step
          (train_freq=1, gradient_steps=1), batch ``--batch-size``, for each net
          in ``--nets`` (``gelu3x256``: net_arch [256, 256, 256] with
@@ -44,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import importlib.util
 import os
 import platform
 import time
@@ -62,8 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--delay", default="double_gaussian",
                         help="observation delay (a dadac_jax.core.delays name, fixed:K, uniform:LO:HI, none)")
     parser.add_argument("--action-delay", default=None, help="action delay (same forms)")
-    parser.add_argument("--parts", default="rollout,ours,train",
-                        help="which parts: rollout, ours, train")
+    parser.add_argument("--parts", default="rollout,ours,sbx,train",
+                        help="which parts: rollout, ours, sbx (when installed), train")
     parser.add_argument("--our-algos", default="sac,dadac",
                         help="this project's algorithms timed on the host loop")
     parser.add_argument("--our-warmup", type=int, default=600,
@@ -277,14 +281,29 @@ def bench_ours(args, env_id, algo: str) -> dict:
     return r
 
 
-def bench_sac(args, env_id, obs_pmf, act_pmf, net: str, threads: int) -> dict:
+def _sac_class(library: str, activation: str, threads: int):
+    """``(SAC class, activation function, torch threads in use, extra kwargs)``
+    of SB3 (torch, ``threads`` torch threads) or sbx (SB3's JAX port: flax
+    activations, XLA's own threads: None)."""
+    if library == "sbx":
+        import flax.linen as nn
+        import jax
+        from sbx import SAC
+
+        return SAC, {"gelu": nn.gelu, "relu": nn.relu}[activation], None, {}
     import torch
     torch.set_num_threads(threads)
     from stable_baselines3 import SAC
+
+    act_fn = {"gelu": torch.nn.GELU, "relu": torch.nn.ReLU}[activation]
+    return SAC, act_fn, torch.get_num_threads(), {"device": "cpu"}
+
+
+def bench_sac(args, env_id, obs_pmf, act_pmf, net: str, threads: int, library: str = "sb3") -> dict:
     from stable_baselines3.common.callbacks import BaseCallback
 
     spec = NETS[net]
-    act_fn = {"gelu": torch.nn.GELU, "relu": torch.nn.ReLU}[spec["activation"]]
+    SAC, act_fn, threads_used, extra = _sac_class(library, spec["activation"], threads)
     start = args.learning_starts + args.train_warmup
     total = start + args.train_steps
     if start < 1 or args.train_steps < 1:
@@ -302,28 +321,30 @@ def bench_sac(args, env_id, obs_pmf, act_pmf, net: str, threads: int) -> dict:
     model = SAC("MlpPolicy", env, learning_starts=args.learning_starts, train_freq=1,
                 gradient_steps=1, batch_size=args.batch_size, buffer_size=max(total + 10, 1000),
                 policy_kwargs=dict(net_arch=list(spec["net_arch"]), activation_fn=act_fn),
-                device="cpu", seed=args.seed, verbose=0)
+                seed=args.seed, verbose=0, **extra)
     t0 = time.perf_counter()
     model.learn(total_timesteps=total, callback=Timer())
     wall = time.perf_counter() - t0
     env.close()
     (t_s, u_s), (t_e, u_e) = marks[start], marks[total]
     # Updates made between the two marks: each env step is followed by one update.
-    r = {"net": net, "torch_threads": torch.get_num_threads(), "net_arch": spec["net_arch"],
+    r = {"library": library, "net": net, "torch_threads": threads_used, "net_arch": spec["net_arch"],
          "activation": spec["activation"],
          "steps_per_s": args.train_steps / (t_e - t_s), "updates_per_s": (u_e - u_s) / (t_e - t_s),
          "timed_steps": args.train_steps, "timed_updates": u_e - u_s, "total_updates": model._n_updates,
          "learn_wall_s": wall}
     if args.learning_starts in marks and args.learning_starts > 0:
         r["random_phase_steps_per_s"] = args.learning_starts / (marks[args.learning_starts][0] - t0)
-    print(f"  SB3 SAC {net}, {r['torch_threads']} torch thread(s): {r['steps_per_s']:.1f} env "
-          f"steps/s ({r['updates_per_s']:.1f} updates/s)", flush=True)
+    who = (f"sbx SAC {net}" if library == "sbx" else
+           f"SB3 SAC {net}, {r['torch_threads']} torch thread(s)")
+    print(f"  {who}: {r['steps_per_s']:.1f} env steps/s ({r['updates_per_s']:.1f} updates/s)",
+          flush=True)
     return r
 
 
 def _versions() -> dict:
     out = {"python": platform.python_version()}
-    for pkg in ("gymnasium", "mujoco", "torch", "stable-baselines3", "numpy"):
+    for pkg in ("gymnasium", "mujoco", "torch", "stable-baselines3", "sbx-rl", "jax", "numpy"):
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
@@ -378,6 +399,14 @@ def main(args) -> dict:
             for a in (algos if i % 2 == 0 else algos[::-1]):
                 runs[a].append(bench_ours(args, env_id, a))
         results["ours"] = {a: _best(rs) for a, rs in runs.items()}
+    if "sbx" in parts:
+        if importlib.util.find_spec("sbx") is None:
+            results["sbx"] = {"skipped": "sbx is not installed (pip install sbx-rl)"}
+            print(f"  sbx skipped: {results['sbx']['skipped']}", flush=True)
+        else:
+            runs = [bench_sac(args, env_id, obs_pmf, act_pmf, "gelu3x256", 0, library="sbx")
+                    for _ in range(max(1, args.train_repeats))]
+            results["sbx"] = _best(runs)
     if "train" in parts:
         nets = [n.strip() for n in args.nets.split(",") if n.strip()]
         for n in nets:
@@ -411,9 +440,16 @@ def main(args) -> dict:
             mark = " (its best setting)" if th == best["torch_threads"] else ""
             print(f"| SB3 SAC {n}, 1 update/step, batch {args.batch_size}, {th} torch "
                   f"thread(s), fastest of {args.train_repeats}{mark} | {v:,.1f} |")
+    sbx = results.get("sbx", {})
+    if "steps_per_s" in sbx:
+        print(f"| sbx SAC gelu3x256 (SB3's JAX port), 1 update/step, batch {args.batch_size}, "
+              f"fastest of {args.train_repeats} | {sbx['steps_per_s']:,.1f} |")
     sb3 = results.get("train", {}).get("variants", {}).get("gelu3x256")
     ours_sac = results.get("ours", {}).get("sac")
     if sb3 and ours_sac:
         results["sac_vs_sb3"] = ours_sac["steps_per_s"] / sb3["steps_per_s"]
         print(f"\nours SAC / SB3 SAC (gelu3x256, each at its best): {results['sac_vs_sb3']:.2f}x")
+    if "steps_per_s" in sbx and ours_sac:
+        results["sac_vs_sbx"] = ours_sac["steps_per_s"] / sbx["steps_per_s"]
+        print(f"ours SAC / sbx SAC (gelu3x256): {results['sac_vs_sbx']:.2f}x")
     return results
