@@ -123,7 +123,8 @@ def _host_returns(config, learner, learner_states, keys, episodes: int, obs_dela
     from dadac_jax.training import host_loop
 
     envs = host.HostEnvs(host_loop.maker(config), len(keys) * episodes, obs_delay, action_delay,
-                         name=config.env, action_history=learner.action_history)
+                         name=config.env, action_history=learner.action_history,
+                         reported_max_delay=host_loop.reported_max_delay(config))
     try:
         act = jax.jit(lambda states, view: host_loop.act_deterministic(learner, states, view))
         return host_loop.evaluate_on_host(envs, act, learner_states, keys, episodes)

@@ -166,7 +166,8 @@ def record_host_episode(config, learner, learner_states, keys, obs_delay, action
 
     make = functools.partial(host_loop.maker(config), render_mode="rgb_array")
     envs = host.HostEnvs(make, 1, obs_delay, action_delay, name=config.env,
-                         action_history=learner.action_history)
+                         action_history=learner.action_history,
+                         reported_max_delay=host_loop.reported_max_delay(config))
     try:
         envs.reset([0])
         envs.render()

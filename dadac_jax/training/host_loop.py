@@ -50,7 +50,8 @@ from dadac_jax.training.programs import (ChunkMetrics, ChunkPlan, Components, Tr
                                          zero_metric_sum)
 
 __all__ = ["EnvView", "HostStep", "HostPrograms", "Described", "describe", "evaluate_on_host",
-           "episode_seeds", "act_deterministic", "compile_host_programs", "is_host_env", "host_env_name", "maker"]
+           "episode_seeds", "act_deterministic", "compile_host_programs", "is_host_env",
+           "host_env_name", "maker", "reported_max_delay"]
 
 
 class EnvView(NamedTuple):
@@ -131,15 +132,19 @@ def maker(config: TrainConfig, env=None) -> Callable:
     return lambda: gym.wrappers.TimeLimit(env(), max_episode_steps=config.episode_length)
 
 
+def reported_max_delay(config: TrainConfig) -> int:
+    """The bins (``K + 1``) an env delayed by nature reports its arrivals in
+    for a run of ``config``: the estimator's window (0 without an estimate)."""
+    return config.learner.max_delay if config.learner.estimated_delay else 0
+
+
 def _host_envs(config: TrainConfig, make: Callable, count: int, history: int,
                vectorization: str = "sync"):
     from dadac_envs import host
 
-    # an env delayed by nature reports its arrivals in the estimator's window
-    reported = config.learner.max_delay if config.learner.estimated_delay else 0
     return host.HostEnvs(make, count, config.obs_delay, config.action_delay, name=config.env,
                          action_history=history, vectorization=vectorization,
-                         reported_max_delay=reported)
+                         reported_max_delay=reported_max_delay(config))
 
 
 def check_host_config(config: TrainConfig) -> None:
