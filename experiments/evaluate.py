@@ -119,12 +119,10 @@ def _host_returns(config, learner, learner_states, keys, episodes: int, obs_dela
     evaluation (:func:`dadac_jax.training.host_loop.evaluate_on_host`)."""
     import jax
 
-    from dadac_envs import host
     from dadac_jax.training import host_loop
 
-    envs = host.HostEnvs(host_loop.maker(config), len(keys) * episodes, obs_delay, action_delay,
-                         name=config.env, action_history=learner.action_history,
-                         reported_max_delay=host_loop.reported_max_delay(config))
+    envs = host_loop.host_envs(config, host_loop.maker(config), len(keys) * episodes,
+                               learner.action_history, obs_delay, action_delay)
     try:
         act = jax.jit(lambda states, view: host_loop.act_deterministic(learner, states, view))
         return host_loop.evaluate_on_host(envs, act, learner_states, keys, episodes)

@@ -160,14 +160,11 @@ def record_host_episode(config, learner, learner_states, keys, obs_delay, action
 
     import jax
 
-    from dadac_envs import host
     from dadac_jax.core.errors import ConfigError
     from dadac_jax.training import host_loop
 
     make = functools.partial(host_loop.maker(config), render_mode="rgb_array")
-    envs = host.HostEnvs(make, 1, obs_delay, action_delay, name=config.env,
-                         action_history=learner.action_history,
-                         reported_max_delay=host_loop.reported_max_delay(config))
+    envs = host_loop.host_envs(config, make, 1, learner.action_history, obs_delay, action_delay)
     try:
         envs.reset([0])
         envs.render()

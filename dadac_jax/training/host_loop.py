@@ -35,7 +35,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dadac_jax.agent import delay_estimation
 from dadac_jax.config import TrainConfig
 from dadac_jax.core import env_info
 from dadac_jax.core.errors import ConfigError, option
@@ -45,13 +44,13 @@ from dadac_jax.training.compiling import Programs
 from dadac_jax.training.layout import make_mesh
 from dadac_jax.training.memory import check_memory
 from dadac_jax.training.programs import (ChunkMetrics, ChunkPlan, Components, TrainState, build,
-                                         chunk_plan, init_state, measure_delays,
+                                         chunk_plan, estimated_pmfs, init_state, measure_delays,
                                          transition_from_step, update_steps, updates_when,
                                          zero_metric_sum)
 
 __all__ = ["EnvView", "HostStep", "HostPrograms", "Described", "describe", "evaluate_on_host",
            "episode_seeds", "act_deterministic", "compile_host_programs", "is_host_env",
-           "host_env_name", "maker", "reported_max_delay"]
+           "host_env_name", "maker", "host_envs"]
 
 
 class EnvView(NamedTuple):
@@ -132,19 +131,18 @@ def maker(config: TrainConfig, env=None) -> Callable:
     return lambda: gym.wrappers.TimeLimit(env(), max_episode_steps=config.episode_length)
 
 
-def reported_max_delay(config: TrainConfig) -> int:
-    """The bins (``K + 1``) an env delayed by nature reports its arrivals in
-    for a run of ``config``: the estimator's window (0 without an estimate)."""
-    return config.learner.max_delay if config.learner.estimated_delay else 0
-
-
-def _host_envs(config: TrainConfig, make: Callable, count: int, history: int,
-               vectorization: str = "sync"):
+def host_envs(config: TrainConfig, make: Callable, count: int, history: int, obs_delay,
+              action_delay, vectorization: str = "sync"):
+    """``count`` envs of ``make`` for a run of ``config``, delayed by
+    ``obs_delay`` and ``action_delay``, keeping ``history`` actions; an env
+    delayed by nature reports its arrivals in the estimator's window
+    (``K + 1`` bins; 1 without an estimate)."""
     from dadac_envs import host
 
-    return host.HostEnvs(make, count, config.obs_delay, config.action_delay, name=config.env,
+    reported = config.learner.max_delay if config.learner.estimated_delay else 0
+    return host.HostEnvs(make, count, obs_delay, action_delay, name=config.env,
                          action_history=history, vectorization=vectorization,
-                         reported_max_delay=reported_max_delay(config))
+                         reported_max_delay=reported)
 
 
 def check_host_config(config: TrainConfig) -> None:
@@ -235,9 +233,8 @@ def absorb_step(p: ChunkPlan, keys: _StateKeys, state: TrainState, action, step:
         transition = transition_from_step(learner, HostStep(view.obs, None, None, view.info), a, st)
         rs = replay.add(rs, transition)
         if config.learner.estimated_delay:  # one vector step's arrivals, as the compiled path's
-            estimate = measure_delays(p, estimate, (st.info["obs_arrivals"][None],
-                                                    st.info["action_arrivals"][None]))
-            ls = ls._replace(pmf=delay_estimation.total_pmf(estimate.obs, estimate.action))
+            estimate, ls = measure_delays(p, estimate, ls, (st.info["obs_arrivals"][None],
+                                                            st.info["action_arrivals"][None]))
         ls, msum = updates_when(do_updates, learn_now, ls, rs, k_upd, updates, msum)
         new_view = EnvView(st.obs, {k: st.info[k] for k in keys.keys})
         next_action = _act(p, ls, new_view, k_act, next_learning)
@@ -261,7 +258,8 @@ class HostPrograms:
         described = describe(config, make)
         self.history, self.keys = described.history, described.keys
         self.view_example, self.step_example = described.view, described.step
-        self.envs = _host_envs(config, make, s * n, self.history, vectorization)
+        self.envs = host_envs(config, make, s * n, self.history, config.obs_delay,
+                              config.action_delay, vectorization)
         self.components = _HostComponents(config, self.envs, described.components.learner,
                                           described.components.replay,
                                           described.components.example_transition)
@@ -382,8 +380,7 @@ class HostPrograms:
             episodes=jnp.asarray(stats[0], jnp.int32), return_sum=jnp.asarray(stats[1], jnp.float32),
             length_sum=jnp.asarray(stats[2], jnp.int32),
             learner=jax.tree.map(lambda m: m / max(learned, 1), msum),
-            delay_pmf=None if estimate is None else jax.vmap(delay_estimation.total_pmf)(
-                estimate.obs, estimate.action))
+            delay_pmf=estimated_pmfs(estimate))
         return state, metrics
 
     # -- evaluation ------------------------------------------------------------------
@@ -393,8 +390,9 @@ class HostPrograms:
         ``split(key, seeds)[i]``, as the compiled path splits it)."""
         config = self.config
         if self._eval_envs is None:
-            self._eval_envs = _host_envs(config, self.make, config.seeds * config.eval_episodes,
-                                         self.history, self.vectorization)
+            self._eval_envs = host_envs(config, self.make, config.seeds * config.eval_episodes,
+                                        self.history, config.obs_delay, config.action_delay,
+                                        self.vectorization)
         keys = jax.random.split(key, config.seeds)
         returns = evaluate_on_host(self._eval_envs, self._act_eval, learner_states, keys,
                                    config.eval_episodes)
@@ -423,7 +421,7 @@ def describe(config: TrainConfig, make: Callable) -> Described:
     is read back without building the run's envs)."""
     history = config.learner.action_history(config.learner_delay())
     keys = _StateKeys(history)
-    probe = _host_envs(config, make, 1, history)
+    probe = host_envs(config, make, 1, history, config.obs_delay, config.action_delay)
     try:
         if probe.episode_length is None:
             raise ConfigError(f"env {config.env!r} has no time limit: give one "

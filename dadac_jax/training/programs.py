@@ -234,13 +234,24 @@ def init_state(p: ChunkPlan, keys=None, env_state=None) -> TrainState:
                       step=jnp.int32(0), updates=jnp.int32(0), delay_estimate=estimate)
 
 
-def measure_delays(p: ChunkPlan, estimate, arrivals):
-    """The estimator after an iteration's vector steps (``arrivals``:
-    ``(obs, action)`` counts ``[env_repeats, n, K + 1]``, summed over envs)."""
+def measure_delays(p: ChunkPlan, estimate, learner_state, arrivals):
+    """``(estimate, learner_state)`` after an iteration's vector steps
+    (``arrivals``: ``(obs, action)`` counts ``[env_repeats, n, K + 1]``,
+    summed over envs): the estimator updated, and the learner's target PMF
+    set to the total delay it now estimates."""
     def one(est, arr):
         return delay_estimation.update_channels(est, *(jnp.sum(a, axis=0) for a in arr),
                                                 p.forgetting), None
-    return jax.lax.scan(one, estimate, arrivals)[0]
+    estimate = jax.lax.scan(one, estimate, arrivals)[0]
+    return estimate, learner_state._replace(
+        pmf=delay_estimation.total_pmf(estimate.obs, estimate.action))
+
+
+def estimated_pmfs(estimate):
+    """Every seed's estimated total-delay PMF ``[S, K + 1]`` (None without an estimate)."""
+    if estimate is None:
+        return None
+    return jax.vmap(delay_estimation.total_pmf)(estimate.obs, estimate.action)
 
 
 def sample_batch(p: ChunkPlan, replay_state, key):
@@ -348,9 +359,7 @@ def iteration(p: ChunkPlan, do_updates, seed: SeedState, learning, updates) -> S
     env_state, replay_state, ep_return, ep_length, stats = carry
     learner_state, estimate = seed.learner, seed.delay_estimate
     if p.c.config.learner.estimated_delay:  # the delays measured so far set the target's PMF
-        estimate = measure_delays(p, estimate, arrivals)
-        learner_state = learner_state._replace(
-            pmf=delay_estimation.total_pmf(estimate.obs, estimate.action))
+        estimate, learner_state = measure_delays(p, estimate, learner_state, arrivals)
     learner_state, metric_sum = updates_when(do_updates, learning, learner_state, replay_state,
                                              k_upd, updates, seed.metric_sum)
     return SeedState(learner_state, replay_state, env_state, key, ep_return, ep_length, stats,
@@ -383,8 +392,7 @@ def scan_chunk(p: ChunkPlan, do_updates, state: TrainState):
     estimate = per_seed.delay_estimate
     metrics = ChunkMetrics(episodes=episodes, return_sum=return_sum, length_sum=length_sum,
                            learner=jax.tree.map(lambda m: m / n_learn, per_seed.metric_sum),
-                           delay_pmf=None if estimate is None else jax.vmap(
-                               delay_estimation.total_pmf)(estimate.obs, estimate.action))
+                           delay_pmf=estimated_pmfs(estimate))
     new_state = TrainState(per_seed.learner, per_seed.replay, per_seed.env, per_seed.key,
                            per_seed.ep_return, per_seed.ep_length, step, updates, estimate)
     return new_state, metrics
