@@ -12,8 +12,10 @@ resumed run's writer then writes a ``SessionLog`` START at its resume step,
 which tells TensorBoard to drop the events of the earlier files at and past
 that step (they belong to the chunks the resume runs again); each scalar is
 an ``Event`` with ``wall_time``, ``step`` and a ``Summary`` of one
-``simple_value``. Each event is written when it is added, so a fault of the
-disk is raised at once to the caller (:mod:`dadac_jax.runfiles.storage`).
+``simple_value``. Events reach the file at :meth:`EventWriter.flush` (the
+run log flushes after each row) and at the writer's creation, so a fault of
+the disk is raised to the caller there (:mod:`dadac_jax.runfiles.storage`),
+not lost in a thread.
 
 Only the fields used here are encoded, by hand (field numbers of
 ``tensorboard/compat/proto/event.proto`` and ``summary.proto``).
@@ -119,16 +121,17 @@ class EventWriter:
         self._write(_event(0, now, file_version=FILE_VERSION))
         if purge_step is not None:
             self._write(_event(int(purge_step), now, session_start=True))
+        self.flush()
 
     def _write(self, event: bytes) -> None:
         self._file.write(_record(event))
-        self._file.flush()
 
     def add_scalar(self, tag: str, value: float, step: int) -> None:
         """One scalar ``value`` of ``tag`` at ``step``."""
         self._write(_event(int(step), time.time(), summary=_scalar_summary(tag, float(value))))
 
     def flush(self) -> None:
+        """Writes the events added so far to the file."""
         self._file.flush()
 
     def close(self) -> None:
