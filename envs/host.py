@@ -227,7 +227,10 @@ class HostEnvs:
         maker = _Maker(make, self.obs_delay.pmf, self.action_delay.pmf, self.action_history,
                        record_delays, reported_max_delay)
         vector = gym.vector.SyncVectorEnv if vectorization == "sync" else gym.vector.AsyncVectorEnv
-        self.vector = vector([maker] * self.count, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        # a process with JAX's threads must not fork: the workers start from a fresh server
+        options = {} if vectorization == "sync" else {"context": "forkserver"}
+        self.vector = vector([maker] * self.count, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+                             **options)
         self.obs_arrivals_size = len(self.obs_delay.pmf) if reported_max_delay is None else \
             reported_max_delay + 1
         self.action_arrivals_size = len(self.action_delay.pmf) if reported_max_delay is None else \

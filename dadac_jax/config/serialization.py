@@ -4,8 +4,10 @@
 ``config.json``. Files carry :data:`FORMAT_VERSION` under ``"format"``; a file
 without it was written before formats were numbered (format 1), and the
 fields it lacks mean their :data:`ADDED_FIELDS` values, the behaviour it was
-trained with. :data:`RESUMABLE_FIELDS` and :func:`config_differences` say
-which fields a resumed run may change.
+trained with. A file of format 2 holds every field but those of
+:data:`ADDED_AFTER_FORMAT_2`, which it reads as their values there.
+:data:`RESUMABLE_FIELDS` and :func:`config_differences` say which fields a
+resumed run may change.
 """
 
 from __future__ import annotations
@@ -19,16 +21,19 @@ from dadac_jax.config.train_config import FORMAT_VERSION, TrainConfig
 from dadac_jax.core import delays as delays_lib
 from dadac_jax.core.errors import ConfigError
 
-__all__ = ["FORMAT_VERSION", "check_format", "config_from_dict", "ADDED_FIELDS",
-           "RESUMABLE_FIELDS", "config_differences"]
+__all__ = ["FORMAT_VERSION", "FORMATS", "check_format", "config_from_dict", "ADDED_FIELDS",
+           "ADDED_AFTER_FORMAT_2", "RESUMABLE_FIELDS", "config_differences"]
+
+#: The formats this version reads.
+FORMATS = (1, 2, FORMAT_VERSION)
 
 
 def check_format(d: dict, what: str = "the saved config") -> int:
     """The format of the saved ``d`` (1 when it has none); a ConfigError names an unknown one."""
     version = d.get("format", 1)
-    if version not in (1, FORMAT_VERSION) or isinstance(version, bool):
+    if version not in FORMATS or isinstance(version, bool):
         raise ConfigError(f"{what} has format {version!r}, which this version of dadac-jax "
-                          f"does not read (it reads formats 1 and {FORMAT_VERSION})")
+                          f"does not read (it reads formats {FORMATS[0]} to {FORMATS[-1]})")
     return version
 
 
@@ -53,10 +58,11 @@ def config_from_dict(d: dict) -> TrainConfig:
     version = check_format(d)
     d.pop("format", None)
     learner = dict(d.pop("learner"))
-    if version == 1:  # written before a field existed: it means the behaviour trained with
-        for key, old in ADDED_FIELDS.items():
-            part, _, name = key.rpartition(".")
-            (learner if part == "learner" else d).setdefault(name, old)
+    # written before a field existed: it means the behaviour trained with
+    absent = {**(ADDED_FIELDS if version == 1 else {}), **(ADDED_AFTER_FORMAT_2 if version <= 2 else {})}
+    for key, old in absent.items():
+        part, _, name = key.rpartition(".")
+        (learner if part == "learner" else d).setdefault(name, old)
     for k, v in list(learner.items()):
         if isinstance(v, list):
             learner[k] = tuple(v)
@@ -67,7 +73,7 @@ def config_from_dict(d: dict) -> TrainConfig:
     unknown = set(d) - fields
     if unknown:
         raise ValueError(f"config has unknown fields {sorted(unknown)}")
-    if version == FORMAT_VERSION:  # written whole: a missing field is a damaged file
+    if version >= 2:  # written whole: a missing field is a damaged file
         missing = sorted((fields - set(d) - {"replay_capacity", "learner"})
                          | {f"learner.{f.name}" for f in dataclasses.fields(LearnerConfig)
                             if f.name not in learner})
@@ -84,7 +90,7 @@ def config_from_dict(d: dict) -> TrainConfig:
 #: (``replay_size`` and ``replay_capacity`` are compared through the derived
 #: ``replay_capacity_per_env``, the size the saved replay actually has.)
 RESUMABLE_FIELDS = frozenset({"total_steps", "eval_every", "eval_episodes", "checkpoint_every",
-                              "chunk_steps", "replay_size", "replay_capacity"})
+                              "chunk_steps", "replay_size", "replay_capacity", "vectorization"})
 
 #: Format 1's fields added after checkpoints were first written, or whose
 #: default changed since, with the value a config without the field means: the
@@ -96,6 +102,9 @@ ADDED_FIELDS = {"learner.matmul_dtype": "float32", "learner.log_std_min": -20.0,
                 "learner.segment_length": 1, "learner.delay_model": "known",
                 "learner.max_delay": None, "delay_forgetting": 1.0, "delay_prior": 1.0,
                 "obs_delay_switch": None, "assumed_delay": None, "layout": "auto"}
+
+#: Fields added after format 2, with the value a file without them means.
+ADDED_AFTER_FORMAT_2 = {"vectorization": "sync"}
 
 def _flatten(d: dict, prefix: str = "") -> dict:
     out = {}
@@ -117,7 +126,8 @@ def config_differences(saved: dict, current: dict) -> list[tuple[str, Any, Any]]
     check_format(saved)
     normal = lambda d: json.loads(json.dumps(d, default=str))  # noqa: E731  (tuples -> lists)
     a, b = _flatten(normal(saved)), _flatten(normal(current))
-    a, b = {**ADDED_FIELDS, **a}, {**ADDED_FIELDS, **b}
+    absent = {**ADDED_FIELDS, **ADDED_AFTER_FORMAT_2}
+    a, b = {**absent, **a}, {**absent, **b}
     a.pop("format", None), b.pop("format", None)  # each was read (check_format) as what it means
     return [(key, a.get(key, "<missing>"), b.get(key, "<missing>"))
             for key in sorted(set(a) | set(b))

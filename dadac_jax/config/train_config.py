@@ -13,13 +13,13 @@ from dadac_jax.core.config_fields import config_field
 from dadac_jax.core.errors import ConfigError, option
 from dadac_jax.core.validation import check_int, check_number
 
-__all__ = ["TrainConfig", "Delays", "WARMUP_ACTIONS", "LAYOUTS", "INT32_MAX", "parse_delay_switch",
+__all__ = ["TrainConfig", "Delays", "WARMUP_ACTIONS", "LAYOUTS", "VECTORIZATIONS", "INT32_MAX", "parse_delay_switch",
            "FORMAT_VERSION"]
 
 #: The format of a saved config (``config.json``, the checkpoint record) that
 #: :meth:`TrainConfig.to_dict` writes, under ``"format"``
 #: (:mod:`dadac_jax.config.serialization` reads it back).
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
 #: The largest value the trainer's int32 step and update counters hold.
 INT32_MAX = 2**31 - 1
@@ -27,6 +27,8 @@ INT32_MAX = 2**31 - 1
 WARMUP_ACTIONS = ("uniform", "policy")
 #: ``TrainConfig.layout`` values: how a run splits over devices (:mod:`dadac_jax.training.layout`).
 LAYOUTS = ("auto", "env", "seed")
+#: ``TrainConfig.vectorization`` values: how a Gymnasium run steps its envs.
+VECTORIZATIONS = ("sync", "async")
 
 
 class Delays(NamedTuple):
@@ -77,6 +79,10 @@ class TrainConfig:
         (``seeds`` a multiple; no gradient traffic), ``"auto"`` env where
         ``num_envs`` divides over the devices, else seed, else (one process
         only) the largest device count that divides (:mod:`dadac_jax.training.layout`).
+      vectorization: how a Gymnasium run (``gym:<id>``) steps its envs:
+        ``"sync"``, one after another in this process, or ``"async"``, a
+        process each, all at once (``gymnasium.vector``); the same episodes
+        either way.
       learner: the learner's config (algorithm, nets, hyperparameters).
       env_kwargs: extra keyword arguments for ``envs.make`` as (key, value) pairs.
     """
@@ -118,6 +124,9 @@ class TrainConfig:
         "auto", "how the run splits over devices: env (env and replay rows over every device, "
         "learner replicated, gradients all-reduced), seed (whole seeds per device, no gradient "
         "traffic), auto (env if num_envs divides over the devices, else seed)", choices=LAYOUTS)
+    vectorization: str = config_field(
+        "sync", "how a Gymnasium run's envs step: sync (one after another, in this process) or "
+        "async (a process each, all at once)", choices=VECTORIZATIONS)
     learner: LearnerConfig = config_field(LearnerConfig, "the learner", cli=False, factory=True)
     env_kwargs: tuple = config_field((), "extra envs.make arguments", cli=False)
 
@@ -151,9 +160,21 @@ class TrainConfig:
         if self.warmup_actions not in WARMUP_ACTIONS:
             raise ValueError(f"unknown warmup_actions {self.warmup_actions!r}; valid: "
                              f"{', '.join(WARMUP_ACTIONS)}")
+        self._check_vectorization()
         if self.replay_per_env < 2:
             raise ValueError(f"replay_size {self.replay_size} leaves under 2 transitions per env "
                              f"with num_envs={self.num_envs}")
+
+    def _check_vectorization(self) -> None:
+        from dadac_envs import host
+
+        if self.vectorization not in VECTORIZATIONS:
+            raise ValueError(f"unknown vectorization {self.vectorization!r}; valid: "
+                             f"{', '.join(VECTORIZATIONS)}")
+        if self.vectorization != "sync" and not host.is_gym(self.env):
+            raise ConfigError(f"{option('vectorization', repr(self.vectorization), self.vectorization)}"
+                              f" applies to Gymnasium envs (gym:<id>), which step on the host; env "
+                              f"{self.env!r} steps inside the compiled program")
 
     def _check_delay_estimation(self) -> None:
         """The estimator's settings, and the observation-delay switch."""

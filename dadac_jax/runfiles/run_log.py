@@ -222,14 +222,12 @@ def plot_panels(panels: list, path: str | os.PathLike,
     as :func:`plot_curves` draws one; written atomically. ``seed_labels``:
     the legend says how many seeds each band spans (off for curves that are
     already means)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # drawn by Agg, without pyplot's figure manager
 
     cols = min(2, len(panels))
     rows = -(-len(panels) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(6.4 * cols, 4.2 * rows), dpi=120,
-                             squeeze=False)
+    fig = Figure(figsize=(6.4 * cols, 4.2 * rows), dpi=120)
+    axes = fig.subplots(rows, cols, squeeze=False)
     for ax in axes.flat[len(panels):]:
         ax.remove()
     for ax, (title, curves) in zip(axes.flat, panels):
@@ -253,6 +251,5 @@ def plot_panels(panels: list, path: str | os.PathLike,
     fig.tight_layout()
     tmp = Path(str(path) + ".tmp.png")
     fig.savefig(tmp)
-    plt.close(fig)
     os.replace(tmp, path)
     return Path(path)

@@ -251,15 +251,14 @@ class HostPrograms:
     """``init``, ``run_chunk`` and ``evaluate`` of a host run (the fields of
     :class:`Programs`), over its :class:`~dadac_envs.host.HostEnvs`."""
 
-    def __init__(self, config: TrainConfig, make: Callable, devices=None,
-                 vectorization: str = "sync"):
-        self.config, self.make, self.vectorization = config, make, vectorization
+    def __init__(self, config: TrainConfig, make: Callable, devices=None):
+        self.config, self.make, self.vectorization = config, make, config.vectorization
         s, n = config.seeds, config.num_envs
         described = describe(config, make)
         self.history, self.keys = described.history, described.keys
         self.view_example, self.step_example = described.view, described.step
         self.envs = host_envs(config, make, s * n, self.history, config.obs_delay,
-                              config.action_delay, vectorization)
+                              config.action_delay, self.vectorization)
         self.components = _HostComponents(config, self.envs, described.components.learner,
                                           described.components.replay,
                                           described.components.example_transition)

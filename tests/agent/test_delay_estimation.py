@@ -247,11 +247,11 @@ def drifting_runs(tmp_path_factory):
     straight, split = root / "straight", root / "split"
     flags = [*TINY_FLAGS, *ESTIMATED, "--delay-forgetting", "0.999",
              "--obs-delay-switch", "300:fixed:3"]
+    run_cli(*flags, "--steps", "200", "--out", split)  # compiles the programs the others read
     started = (start_cli(*flags, "--steps", "400", "--out", straight),
-               start_cli(*flags, "--steps", "200", "--out", split))
+               start_cli("--resume", str(split), "--steps", "400", "--no-progress"))
     for proc in started:  # both at once
         finish(proc)
-    run_cli("--resume", str(split), "--steps", "400", "--no-progress")
     return straight, split
 
 

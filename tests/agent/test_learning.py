@@ -132,7 +132,33 @@ def evaluate(policy, key, task=POINT, episodes=64):
     return jnp.mean(ret), jnp.any(alive)
 
 
-def make_run(learner, replay, task=POINT, iterations=500, warmup=60, updates_per_step=4):
+def policy_returns(learner, params, key, task=POINT):
+    """:func:`evaluate` of the deterministic policy of each parameter set in
+    ``params`` (leaves stacked on a leading axis), in one program: its mean
+    returns and whether any episode was still running."""
+    def one(p):
+        return evaluate(lambda o, k: learner.act(p, o, k, deterministic=True), key, task)
+    returns, alive = jax.jit(jax.vmap(one))(params)
+    return np.asarray(returns), np.asarray(alive)
+
+
+_RANDOM_RETURNS = {}
+
+
+def random_return(key, task=POINT) -> float:
+    """:func:`evaluate` of the uniform random policy (computed once per task and key)."""
+    k = (id(task), tuple(np.asarray(jax.random.key_data(key)).tolist()))
+    if k not in _RANDOM_RETURNS:
+        _RANDOM_RETURNS[k] = float(evaluate(
+            lambda o, k: jax.random.uniform(k, o.shape, minval=-1.0, maxval=1.0), key, task)[0])
+    return _RANDOM_RETURNS[k]
+
+
+def stack(*trees):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def make_run(learner, replay, task=POINT, iterations=300, warmup=60, updates_per_step=4):
     """``run(key) -> (initial learner state, trained state, metrics)``: pure, so
     it can be jitted, or vmapped over seeds."""
     example = Transition(jnp.zeros((1,)), jnp.zeros((1,)), jnp.zeros(()), jnp.zeros((1,)),
@@ -212,14 +238,10 @@ def test_variant_learns(algo, matmul_dtype):
         assert np.all(np.isfinite(np.asarray(v))), name
 
     k_eval = jax.random.key(123)
-    learned, alive = evaluate(
-        lambda o, k: learner.act(ls.params, o, k, deterministic=True), k_eval)
-    assert not bool(alive)
-    random_ret, _ = evaluate(
-        lambda o, k: jax.random.uniform(k, o.shape, minval=-1.0, maxval=1.0), k_eval)
-    frozen_ret, _ = evaluate(
-        lambda o, k: learner.act(init_ls.params, o, k, deterministic=True), k_eval)
-    learned, random_ret, frozen_ret = float(learned), float(random_ret), float(frozen_ret)
+    (learned, frozen_ret), alive = policy_returns(learner, stack(ls.params, init_ls.params), k_eval)
+    assert not alive[0]
+    random_ret = random_return(k_eval)
+    learned, frozen_ret = float(learned), float(frozen_ret)
     print(f"{algo} ({matmul_dtype}): learned {learned:.2f}  random {random_ret:.2f}  frozen {frozen_ret:.2f}")
     bound = -6.0
     assert random_ret < bound and frozen_ret < bound  # the bound is out of their reach
@@ -237,9 +259,10 @@ def match_returns(algo, **estimator):
     run = jax.jit(jax.vmap(make_run(learner, replay, MATCH, iterations=300)))
     init_ls, ls, metrics = run(jax.random.split(jax.random.key(0), SEEDS))
     assert all(np.isfinite(np.asarray(v)).all() for v in metrics.values()), algo
-    per_seed = jax.vmap(lambda params: evaluate(
-        lambda o, k: learner.act(params, o, k, deterministic=True), k_eval, MATCH)[0])
-    return np.asarray(per_seed(ls.params)), np.asarray(per_seed(init_ls.params))
+    # the seeds' trained and initial parameters, [2 * SEEDS, ...], evaluated in one program
+    both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ls.params, init_ls.params)
+    returns, _ = policy_returns(learner, both, k_eval, MATCH)
+    return returns[:SEEDS], returns[SEEDS:]
 
 
 @pytest.mark.slow
@@ -267,8 +290,7 @@ def test_value_correction_learns_when_the_reward_arrives_late():
         returns[algo], untrained = match_returns(algo)
         if algo == "dadac":
             frozen = untrained
-    random_ret = float(evaluate(lambda o, k: jax.random.uniform(k, o.shape, minval=-1.0, maxval=1.0),
-                                k_eval, MATCH)[0])
+    random_ret = random_return(k_eval, MATCH)
     print({a: np.round(r, 2).tolist() for a, r in returns.items()}, "random", round(random_ret, 2),
           "frozen", np.round(frozen, 2).tolist())
     # -3 over 25 steps is a mean |a - x| of 0.12; random is about -17, frozen about -12

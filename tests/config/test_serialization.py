@@ -21,7 +21,7 @@ def test_a_config_round_trips_with_its_format():
     config = dataclasses.replace(presets.make("fast", env="pendulum", algo="sac_vc"),
                                  obs_delay="gamma", action_delay=(0.5, 0.5))
     d = json.loads(json.dumps(config.to_dict()))
-    assert d["format"] == FORMAT_VERSION == 2
+    assert d["format"] == FORMAT_VERSION == 3
     assert serialization.config_from_dict(d) == dataclasses.replace(
         config, replay_capacity=config.replay_per_env)
 
@@ -35,18 +35,27 @@ def test_format_1_reads_the_fields_it_lacks_as_what_they_meant():
     assert config.layout == "auto"
 
 
-def test_format_2_must_hold_every_field():
-    d = saved()
+def test_format_2_reads_the_fields_added_after_it_as_what_they_meant():
+    d = saved(format=2)
+    del d["vectorization"]
+    assert serialization.ADDED_AFTER_FORMAT_2 == {"vectorization": "sync"}
+    assert serialization.config_from_dict(d) == serialization.config_from_dict(saved())
+    assert not checkpoint.config_differences(d, saved())
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_formats_2_and_on_must_hold_every_field(version):
+    d = saved(format=version)
     del d["learner"]["discount_mode"], d["seeds"]
-    with pytest.raises(ValueError, match=r"config \(format 2\) lacks the fields "
+    with pytest.raises(ValueError, match=rf"config \(format {version}\) lacks the fields "
                                          r"\['learner.discount_mode', 'seeds'\]"):
         serialization.config_from_dict(d)
 
 
-@pytest.mark.parametrize("version", [3, 0, "2", True, None])
+@pytest.mark.parametrize("version", [4, 0, "2", True, None])
 def test_an_unknown_format_is_refused_naming_it(version):
     with pytest.raises(ConfigError, match=rf"has format {version!r}, which this version of "
-                                          r"dadac-jax does not read \(it reads formats 1 and 2\)"):
+                                          r"dadac-jax does not read \(it reads formats 1 to 3\)"):
         serialization.config_from_dict(saved(format=version))
 
 

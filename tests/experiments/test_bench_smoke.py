@@ -11,7 +11,7 @@ from experiments import bench_all, bench_learner
 def test_learner_bench_runs_and_renders():
     p = argparse.ArgumentParser()
     bench_learner.add_arguments(p)
-    args = p.parse_args(["--algos", "sac,dadac", "--obs-size", "8", "--action-size", "2",
+    args = p.parse_args(["--algos", "dadac", "--obs-size", "8", "--action-size", "2",
                          "--hidden", "16,16", "--batch-size", "16", "--seconds", "0.2",
                          "--block", "0.05", "--matmul-size", "128", "--k-values", "2",
                          "--k-algos", "dadac", "--offset-samples", "1", "--segment-lengths", "2",
@@ -19,13 +19,11 @@ def test_learner_bench_runs_and_renders():
                          "--estimated", "exact"])
     res = bench_learner.main(args)
     rows = {(r["algo"], r["matmul_dtype"]): r for r in res["variants"]}
-    assert set(rows) == {(a, d) for a in ("sac", "dadac") for d in ("float32", "bfloat16")}
+    assert set(rows) == {("dadac", d) for d in ("float32", "bfloat16")}
     for (algo, dtype), r in rows.items():
         assert r["metrics_finite"] and r["recompiles_while_timing"] == 0
         assert r["updates_per_s"] > 0 and r["gflop_per_update"] > 0
         assert ("update/no_ynn" in r) == (dtype == "float32")  # bfloat16 needs YNNPACK
-    # DADAC computes targets at every offset of its window: more FLOPs than SAC
-    assert rows["dadac", "float32"]["gflop_per_update"] > rows["sac", "float32"]["gflop_per_update"]
     assert set(res["k_scaling"]) == {"2"} and res["k_scaling"]["2"]["dadac"]["window"] == 3
     est = {(r["algo"], r["estimator"]): r for r in res["estimators"]["rows"]}
     assert set(est) == {("sac", "exact"), ("dadac", "exact"), ("dadac", "M=1"), ("dadac", "L=2"),
@@ -38,6 +36,8 @@ def test_learner_bench_runs_and_renders():
         assert r["metrics_finite"] and set(r["compilers"]) == {"default", "no_ynn"}
     assert res["estimators"]["recompiles_while_timing"] == 0
     assert est["dadac", "M=1"]["gflop_per_update"] < est["dadac", "exact"]["gflop_per_update"]
+    # DADAC computes targets at every offset of its window: more FLOPs than SAC
+    assert est["dadac", "exact"]["gflop_per_update"] > est["sac", "exact"]["gflop_per_update"]
     md = "\n".join(bench_all._md_learner({"learner": res}))
     assert "not rendered" not in md
-    assert md.count("| dadac | bfloat16 |") == 1 and md.count("| sac | float32 |") == 1
+    assert md.count("| dadac | bfloat16 |") == 1 and md.count("| dadac | float32 |") == 1

@@ -236,7 +236,8 @@ def _sample_value(option, paper):
 NEEDS = {"target_policy_tau": ["--target-policy"],
          "delay_model": ["--max-delay", "12"], "max_delay": ["--delay-model", "estimated"],
          "delay_forgetting": ["--delay-model", "estimated", "--max-delay", "12"],
-         "delay_prior": ["--delay-model", "estimated", "--max-delay", "12"]}
+         "delay_prior": ["--delay-model", "estimated", "--max-delay", "12"],
+         "vectorization": ["--env", "gym:Pendulum-v1"]}
 #: Sample values of string fields with a format of their own.
 SAMPLES = {"obs_delay_switch": "500:fixed:2"}
 

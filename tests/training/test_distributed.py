@@ -7,8 +7,9 @@ Two processes of one device run the same global program as one process of
 two host devices, so their logs and states are bitwise equal, for both
 layouts; one process of two host devices trains what one device trains (to
 float tolerance). A killed process stops the launch within a bound; the run
-resumes from its last complete checkpoint, and an interrupt to the launcher
-saves one; the resumed run equals the uninterrupted one. A resume by another
+resumes from its last complete checkpoint, and an interrupt to one process
+stops every process with one checkpoint; the twice-resumed launch is the one
+compared with one process of two devices, uninterrupted. A resume by another
 process count is refused.
 """
 
@@ -99,18 +100,57 @@ def backend(proc) -> str:
     return re.search(r"^backend: (.*)$", proc.stderr, re.M).group(1)
 
 
+def interrupted_launch(out: Path) -> dict:
+    """The env layout trained as 2 processes through every way a launch ends
+    early, each resumed: process 1 killed (SIGKILL) past the checkpoint at
+    100, the launch resumed and process 1 interrupted (SIGINT) past the next
+    checkpoint, resumed again to the end. What each part said and left
+    behind, for the tests to check."""
+    import contextlib
+    import io
+
+    from experiments import run
+
+    seen = {}
+    proc, pids = start_launch(*ENV_FLAGS, "--out", out)
+    wait_for_step(out, 150, proc)  # past the checkpoint at 100
+    # the run directory is held while the run lives: another process's run on it is refused
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        seen["second_writer"] = (run.main(["--resume", str(out), "--no-progress"]), err.getvalue(),
+                                 pids[0])
+    os.kill(pids[1], signal.SIGKILL)
+    t0 = time.time()
+    _, err = proc.communicate(timeout=120)
+    seen["killed"] = dict(pids=pids, returncode=proc.returncode, waited=time.time() - t0, err=err,
+                          kept=checkpoint.list_steps(out / "checkpoints"))
+
+    # resumed as 2 processes; a SIGINT to process 1 alone stops both after the same chunk
+    proc, pids = start_launch("--resume", out, "--no-progress")
+    wait_for_checkpoint(out, seen["killed"]["kept"][-1], proc)  # (the old log has rows past it)
+    os.kill(pids[1], signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    seen["interrupted"] = dict(pids=pids, returncode=proc.returncode, err=err,
+                               saved=checkpoint.list_steps(out / "checkpoints")[-1])
+    seen["resumed"] = launch("--resume", out, "--no-progress")
+    return seen
+
+
 @pytest.fixture(scope="module")
 def env_runs(tmp_path_factory, tiny_run) -> dict:
-    """The env layout, uninterrupted: 2 processes x 1 device, 1 process x 2
-    host devices, and 1 process x 1 device (``tiny_run``); and each one's
-    ``backend:`` line."""
+    """The env layout: 2 processes x 1 device (interrupted twice and resumed,
+    :func:`interrupted_launch`), 1 process x 2 host devices, and 1 process x 1
+    device (``tiny_run``), uninterrupted; each one's ``backend:`` line. One
+    launch serves the tests of the layout and of its interruptions: a resumed
+    run equals an uninterrupted one (``test_faults``, ``test_train``), so the
+    resumed launch stands for the uninterrupted one beside one process."""
     root = tmp_path_factory.mktemp("distributed")
-    started = (start_launch_run(*ENV_FLAGS, "--out", root / "two_processes"),
-               start_cli(*ENV_FLAGS, "--out", root / "one_process", env=TWO_DEVICES))
-    two, one = map(finish, started)  # both at once
+    one = start_cli(*ENV_FLAGS, "--out", root / "one_process", env=TWO_DEVICES)  # meanwhile
+    seen = interrupted_launch(root / "two_processes")
+    one = finish(one)
     return {"two_processes": root / "two_processes", "one_process": root / "one_process",
-            "one_device": tiny_run[0],
-            "backend": {"two_processes": backend(two), "one_process": backend(one),
+            "one_device": tiny_run[0], "interruptions": seen,
+            "backend": {"two_processes": backend(seen["resumed"]), "one_process": backend(one),
                         "one_device": backend(tiny_run[1])}}
 
 
@@ -178,37 +218,25 @@ def test_two_host_devices_match_one_device(layout, env_runs, seed_runs):
 
 
 @pytest.mark.slow
-def test_a_killed_process_ends_the_launch_and_the_run_resumes_equal(env_runs, tmp_path, capsys):
-    from experiments import run
-
-    out = tmp_path / "run"
-    proc, pids = start_launch(*ENV_FLAGS, "--out", out)
-    wait_for_step(out, 150, proc)  # past the checkpoint at 100
-    # the run directory is held while the run lives: another process's run on it is refused
-    assert run.main(["--resume", str(out), "--no-progress"]) == 2
-    assert f"in use by process {pids[0]}" in capsys.readouterr().err
-    os.kill(pids[1], signal.SIGKILL)
-    t0 = time.time()
-    _, err = proc.communicate(timeout=120)
-    waited = time.time() - t0
-    assert proc.returncode != 0 and waited < 60, (proc.returncode, waited, err[-3000:])
-    assert f"process 1 (pid {pids[1]}) was killed by SIGKILL" in err
-    kept = checkpoint.list_steps(out / "checkpoints")
+def test_a_killed_process_ends_the_launch_and_an_interrupt_stops_every_process(env_runs):
+    seen = env_runs["interruptions"]
+    code, err, holder = seen["second_writer"]
+    assert code == 2 and f"in use by process {holder}" in err
+    killed = seen["killed"]
+    assert killed["returncode"] != 0 and killed["waited"] < 60, (
+        killed["returncode"], killed["waited"], killed["err"][-3000:])
+    assert f"process 1 (pid {killed['pids'][1]}) was killed by SIGKILL" in killed["err"]
+    kept = killed["kept"]
     assert kept and kept[-1] < STEPS
-
-    # resumed as 2 processes; a SIGINT to process 1 alone stops both after the same chunk,
-    # with one checkpoint (process 0's record over both processes' shards); resumed again
-    proc, pids = start_launch("--resume", out, "--no-progress")
-    wait_for_checkpoint(out, kept[-1], proc)  # (the old log has rows past it already)
-    os.kill(pids[1], signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err[-3000:]
-    assert f"process 1 (pid {pids[1]}) was interrupted (exit 130" in err
-    assert f"process 0 (pid {pids[0]}) was interrupted (exit 130" in err
-    saved = checkpoint.list_steps(out / "checkpoints")[-1]
-    assert kept[-1] < saved < STEPS and f"checkpoint saved at step {saved}" in err
-    launch("--resume", out, "--no-progress")
-    assert_same_run(out, env_runs["two_processes"])
+    # one checkpoint at the chunk both stopped after: process 0's record over both's shards
+    stopped = seen["interrupted"]
+    assert stopped["returncode"] == 130, stopped["err"][-3000:]
+    for i in (1, 0):
+        assert f"process {i} (pid {stopped['pids'][i]}) was interrupted (exit 130" in stopped["err"]
+    saved = stopped["saved"]
+    assert kept[-1] < saved < STEPS and f"checkpoint saved at step {saved}" in stopped["err"]
+    # and the run resumed from it to the end equals one process of two devices
+    # (test_env_layout_two_processes_equal_one_process_of_two_devices)
 
 
 @pytest.mark.slow

@@ -51,16 +51,18 @@ def restored(out, step):
 @pytest.fixture(scope="module")
 def gym_runs(tmp_path_factory):
     """``full``: 600 steps from the command line; ``half``: its first 300
-    from Python; ``resumed``: two copies of ``half``, each resumed to 600."""
+    from Python; ``resumed``: two copies of ``half``, each resumed to 600, the
+    second with its envs stepped in processes of their own (``async``)."""
     root = tmp_path_factory.mktemp("gym")
     assert main(*FLAGS, "--steps", STEPS, "--out", root / "full") == 0
     dadac_jax.train(None, gym_config(HALF), out=str(root / "half"), progress=False)
     resumed = []
-    for name in ("again_a", "again_b"):
+    for name, vectorization in (("again_a", "sync"), ("again_b", "async")):
         shutil.copytree(root / "half", root / name)
+        config = dataclasses.replace(gym_config(), vectorization=vectorization)
         with pytest.warns(UserWarning, match="its state is not saved: the resumed run starts "
                                              "fresh episodes at step 300"):
-            _, params, _ = dadac_jax.train(None, gym_config(), out=str(root / name), resume=True,
+            _, params, _ = dadac_jax.train(None, config, out=str(root / name), resume=True,
                                            progress=False)
         resumed.append((root / name, params))
     return {"full": root / "full", "half": root / "half", "resumed": resumed}
@@ -92,7 +94,8 @@ def test_the_same_seed_gives_the_same_run_and_a_resume_restores_it_exactly(gym_r
     assert train_rows(half) == [r for r in train_rows(full) if r["step"] <= HALF]
     assert_trees_equal(restored(half, HALF), restored(full, HALF))
     (a, params_a), (b, params_b) = gym_runs["resumed"]
-    # fresh episodes from the step resumed at: the same at every resume, not the uninterrupted ones
+    # fresh episodes from the step resumed at: the same at every resume (its envs stepped in
+    # this process or each in its own), not the uninterrupted ones
     assert train_rows(a) == train_rows(b)
     assert_trees_equal(params_a, params_b)
     assert_trees_equal(restored(a, STEPS), restored(b, STEPS))

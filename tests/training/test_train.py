@@ -76,6 +76,9 @@ def test_resume_refuses_other_config(tiny_run, tmp_path, capsys):
     (["--lr", "0"], "critic_lr"),
     (["--algo", "bpql", "--bpql-delay", "-2"], "bpql_delay"),
     (["--matmul-dtype", "float16"], "float16"),
+    (["--vectorization", "threads"], "threads"),
+    (["--vectorization", "async"], "--vectorization async applies to Gymnasium envs (gym:<id>), "
+                                   "which step on the host; env 'pendulum' steps inside"),
 ])
 def test_cli_bad_values_exit_2_with_message(args, message, capsys):
     from experiments import run
