@@ -24,6 +24,19 @@ ours     this project's host loop (``--env gym:<id>``) on the same delayed env:
 sbx      SB3's JAX port (``sbx-rl``, when installed; it installs beside this
          project's JAX) SAC with the same nets, batch and schedule as ``train``,
          ``--train-repeats`` times, the fastest kept (XLA picks its threads).
+authors  the authors' DADAC code (``--authors-code DIR``: a checkout of
+         github.com/yuzhuoru/code11 at bc645c5, whose ``dadac_main.py`` trains
+         DADAC with its own delay wrapper; it is not vendored here) run by its own
+         entry point in the Python running this bench
+         (:mod:`experiments.peers.authors_compat` gives it the two names of
+         Gymnasium 0.29 and NumPy 1 it imports), on the same env and delay
+         (its ``DoubleGaussian`` and ``gama`` are our ``double_gaussian`` and
+         ``gamma``, the PMFs checked equal), its 3 x 256 GELU nets and batch
+         256, one env step and one update per iteration (``--sample_batch_size
+         1``). Each thread count runs twice, for ``--authors-iterations`` N and
+         2N iterations; its rate is N over the difference of the two wall
+         times, which cancels what both runs do once (start-up, the warm-up
+         buffer, the evaluation and save at iteration 0).
 train    SB3 SAC on the delayed env at 1 gradient update per env step
          (train_freq=1, gradient_steps=1), batch ``--batch-size``, for each net
          in ``--nets`` (``gelu3x256``: net_arch [256, 256, 256] with
@@ -67,7 +80,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="observation delay (a dadac_jax.core.delays name, fixed:K, uniform:LO:HI, none)")
     parser.add_argument("--action-delay", default=None, help="action delay (same forms)")
     parser.add_argument("--parts", default="rollout,ours,sbx,train",
-                        help="which parts: rollout, ours, sbx (when installed), train")
+                        help="which parts: rollout, ours, sbx (when installed), authors (with "
+                             "--authors-code), train")
+    parser.add_argument("--authors-code", default=None,
+                        help="a checkout of the authors' DADAC code (github.com/yuzhuoru/code11 "
+                             "at bc645c5) for the authors part")
+    parser.add_argument("--authors-iterations", type=int, default=300,
+                        help="the authors part's shorter run, in iterations (1 env step and 1 "
+                             "update each); the longer runs twice as many")
+    parser.add_argument("--authors-warmup", type=int, default=1000,
+                        help="the authors' buffer_warm_size: env steps before their first update")
     parser.add_argument("--our-algos", default="sac,dadac",
                         help="this project's algorithms timed on the host loop")
     parser.add_argument("--our-warmup", type=int, default=600,
@@ -342,6 +364,90 @@ def bench_sac(args, env_id, obs_pmf, act_pmf, net: str, threads: int, library: s
     return r
 
 
+#: Our delay names and the authors' (``--obs_delay_dis``) for the same PMF.
+AUTHORS_DELAYS = {"double_gaussian": "DoubleGaussian", "gamma": "gama"}
+
+
+def authors_delay(code: str, delay: str) -> str:
+    """The authors' name of our observation delay ``delay``, its PMF checked
+    equal to theirs (``utils/delay_distribution.py`` of the checkout ``code``)."""
+    import importlib.util as util
+
+    import numpy as np
+
+    from dadac_jax.core import delays
+
+    if delay not in AUTHORS_DELAYS:
+        raise ValueError(f"the authors' code has no delay {delay!r}; it has "
+                         f"{', '.join(AUTHORS_DELAYS)}")
+    spec = util.spec_from_file_location("authors_delays",
+                                        os.path.join(code, "utils", "delay_distribution.py"))
+    module = util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    name = AUTHORS_DELAYS[delay]
+    classes = {"DoubleGaussian": "DoubleGaussianDistribution", "gama": "GamaDistribution"}
+    theirs = getattr(module, classes[name])().dis_probability()
+    ours = delays.get(delay).pmf
+    if len(theirs) != len(ours) or not np.allclose(theirs, ours, atol=1e-6):
+        raise ValueError(f"the authors' {name} PMF {list(theirs)} is not our {delay} {list(ours)}")
+    return name
+
+
+def check_authors_code(code, delay: str) -> None:
+    """Refuses, naming it, a ``--authors-code`` that is not a checkout of the
+    authors' DADAC or a delay their code does not have."""
+    if not code or not os.path.isfile(os.path.join(code, "dadac_main.py")):
+        raise ValueError(f"the authors part needs --authors-code DIR holding dadac_main.py "
+                         f"(a checkout of github.com/yuzhuoru/code11 at bc645c5), got {code!r}")
+    authors_delay(code, delay)
+
+
+def _authors_run(args, env_id, threads: int, iterations: int, workdir) -> float:
+    """Wall seconds of one run of the authors' ``dadac_main.py`` (a process of its own)."""
+    import subprocess
+    import sys
+
+    script = os.path.join(os.path.abspath(args.authors_code), "dadac_main.py")
+    argv = [sys.executable, "-m", "experiments.peers.authors_compat", script, "--env_id", env_id, "--delay_mode", "obs",
+            "--obs_delay_dis", authors_delay(args.authors_code, args.delay), "--seed", str(args.seed + 1),
+            "--sample_batch_size", "1", "--replay_batch_size", str(args.batch_size),
+            "--buffer_warm_size", str(args.authors_warmup),
+            "--max_iteration", str(iterations), "--eval_interval", str(10**9),
+            "--apprfunc_save_interval", str(10**9), "--log_save_interval", str(10**9),
+            "--save_folder", os.path.join(str(workdir), f"t{threads}-i{iterations}")]
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads),
+               CUDA_VISIBLE_DEVICES="")
+    t0 = time.perf_counter()
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # this repository
+    env["PYTHONPATH"] = os.pathsep.join([root, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    proc = subprocess.run(argv, cwd=str(workdir), env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"the authors' dadac_main.py exited {proc.returncode}:\n"
+                           f"{proc.stderr[-3000:]}")
+    return wall
+
+
+def bench_authors(args, env_id, threads: int) -> dict:
+    """The authors' DADAC at ``threads`` torch threads: env steps (= updates) per
+    second from a run of N and one of 2N iterations (the module doc)."""
+    import tempfile
+
+    n = args.authors_iterations
+    with tempfile.TemporaryDirectory(prefix="authors-dadac-") as workdir:
+        short = _authors_run(args, env_id, threads, n, workdir)
+        long = _authors_run(args, env_id, threads, 2 * n, workdir)
+    if long <= short:
+        raise RuntimeError(f"the authors' run of {2 * n} iterations took {long:.1f} s, not more "
+                           f"than the run of {n} ({short:.1f} s): give more --authors-iterations")
+    r = {"torch_threads": threads, "steps_per_s": n / (long - short), "short_s": short,
+         "long_s": long, "iterations": [n, 2 * n]}
+    print(f"  authors' DADAC, {threads} torch thread(s): {r['steps_per_s']:.1f} env steps/s "
+          f"({n} iterations in {long - short:.1f} s, the difference of {long:.1f} and "
+          f"{short:.1f} s)", flush=True)
+    return r
+
+
 def _versions() -> dict:
     out = {"python": platform.python_version()}
     for pkg in ("gymnasium", "mujoco", "torch", "stable-baselines3", "sbx-rl", "jax", "numpy"):
@@ -407,6 +513,12 @@ def main(args) -> dict:
             runs = [bench_sac(args, env_id, obs_pmf, act_pmf, "gelu3x256", 0, library="sbx")
                     for _ in range(max(1, args.train_repeats))]
             results["sbx"] = _best(runs)
+    if "authors" in parts:
+        check_authors_code(args.authors_code, args.delay)
+        results["authors"] = best_setting([bench_authors(args, env_id, th)
+                                           for th in thread_order(threads, 1)])
+        print(f"  authors' DADAC: best setting {results['authors']['torch_threads']} torch "
+              f"thread(s), {results['authors']['steps_per_s']:.1f} env steps/s", flush=True)
     if "train" in parts:
         nets = [n.strip() for n in args.nets.split(",") if n.strip()]
         for n in nets:
@@ -440,6 +552,12 @@ def main(args) -> dict:
             mark = " (its best setting)" if th == best["torch_threads"] else ""
             print(f"| SB3 SAC {n}, 1 update/step, batch {args.batch_size}, {th} torch "
                   f"thread(s), fastest of {args.train_repeats}{mark} | {v:,.1f} |")
+    authors = results.get("authors")
+    if authors:
+        for th, v in authors["by_threads"].items():
+            mark = " (its best setting)" if th == authors["torch_threads"] else ""
+            print(f"| the authors' DADAC (exact, K = 10), gelu3x256, 1 update/step, batch "
+                  f"{args.batch_size}, {th} torch thread(s){mark} | {v:,.1f} |")
     sbx = results.get("sbx", {})
     if "steps_per_s" in sbx:
         print(f"| sbx SAC gelu3x256 (SB3's JAX port), 1 update/step, batch {args.batch_size}, "
@@ -449,6 +567,11 @@ def main(args) -> dict:
     if sb3 and ours_sac:
         results["sac_vs_sb3"] = ours_sac["steps_per_s"] / sb3["steps_per_s"]
         print(f"\nours SAC / SB3 SAC (gelu3x256, each at its best): {results['sac_vs_sb3']:.2f}x")
+    ours_dadac = results.get("ours", {}).get("dadac")
+    if authors and ours_dadac:
+        results["dadac_vs_authors"] = ours_dadac["steps_per_s"] / authors["steps_per_s"]
+        print(f"ours DADAC / the authors' DADAC (each at its best): "
+              f"{results['dadac_vs_authors']:.2f}x")
     if "steps_per_s" in sbx and ours_sac:
         results["sac_vs_sbx"] = ours_sac["steps_per_s"] / sbx["steps_per_s"]
         print(f"ours SAC / sbx SAC (gelu3x256): {results['sac_vs_sbx']:.2f}x")

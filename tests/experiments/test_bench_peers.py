@@ -1,0 +1,58 @@
+"""``bench peers``' authors part, short of running the authors' code (it is not
+vendored, and torch is not in the test extra): what it refuses, the delay
+names it maps, and the names its compatibility runner provides."""
+
+import subprocess
+import sys
+
+import pytest
+
+from experiments import bench_peers
+from tests.support.runs import ROOT
+
+DOUBLE_GAUSSIAN = [0, 0.03982, 0.12356, 0.15381, 0.13144, 0.10588, 0.13168, 0.15682, 0.11015,
+                   0.04098, 0.00586]
+
+
+def checkout(tmp_path, pmf=DOUBLE_GAUSSIAN):
+    """A stand-in for the authors' checkout: the two files the bench reads."""
+    (tmp_path / "utils").mkdir()
+    (tmp_path / "dadac_main.py").write_text("print('stand-in')\n")
+    (tmp_path / "utils" / "delay_distribution.py").write_text(
+        "import numpy as np\n"
+        "class DoubleGaussianDistribution:\n"
+        f"    def dis_probability(self): return np.array({pmf})\n"
+        "class GamaDistribution:\n"
+        "    def dis_probability(self): return np.array([0, 1.0])\n")
+    return str(tmp_path)
+
+
+def test_the_delay_is_mapped_to_the_authors_name_and_checked_against_their_pmf(tmp_path):
+    code = checkout(tmp_path)
+    assert bench_peers.authors_delay(code, "double_gaussian") == "DoubleGaussian"
+    bench_peers.check_authors_code(code, "double_gaussian")
+    with pytest.raises(ValueError, match=r"the authors' gama PMF \[.*\] is not our gamma"):
+        bench_peers.authors_delay(code, "gamma")
+    with pytest.raises(ValueError, match="the authors' code has no delay 'uniform'"):
+        bench_peers.authors_delay(code, "uniform")
+
+
+def test_a_directory_without_their_entry_point_is_refused_by_name(tmp_path):
+    for code in (None, str(tmp_path)):
+        with pytest.raises(ValueError, match=f"needs --authors-code DIR holding dadac_main.py.*"
+                                             f"got {code!r}"):
+            bench_peers.check_authors_code(code, "double_gaussian")
+
+
+def test_the_runner_gives_a_script_the_old_names_it_imports(tmp_path):
+    script = tmp_path / "old.py"
+    script.write_text("import sys\n"
+                      "import numpy as np\n"
+                      "from gymnasium.wrappers.time_limit import TimeLimit\n"
+                      "import gymnasium.wrappers\n"
+                      "assert TimeLimit is gymnasium.wrappers.TimeLimit and np.float_ is np.float64\n"
+                      "print(__name__, sys.argv[1:])\n")
+    proc = subprocess.run([sys.executable, "-m", "experiments.peers.authors_compat", str(script),
+                           "--env_id", "Hopper-v4"], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "__main__ ['--env_id', 'Hopper-v4']"
