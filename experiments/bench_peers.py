@@ -37,6 +37,17 @@ authors  the authors' DADAC code (``--authors-code DIR``: a checkout of
          2N iterations; its rate is N over the difference of the two wall
          times, which cancels what both runs do once (start-up, the warm-up
          buffer, the evaluation and save at iteration 0).
+brax     Brax's own SAC (``brax.training.agents.sac``) on Brax's MJX humanoid
+         beside our compiled SAC on the same task (``--env humanoid --delay
+         none``), one after the other: ``--brax-envs`` envs, batch
+         ``--batch-size``, 3 x 256 GELU nets, one update per env step (Brax:
+         ``grad_updates_per_step`` = envs; ours ``--utd 1``, ``--policy-delay
+         1``: the policy every update, as Brax), ``--brax-warmup`` random env
+         steps first. Brax's trainer needs an older JAX than this project's,
+         so it runs in the interpreter ``--brax-python`` names
+         (:mod:`experiments.peers.brax_sac`); its figure is the
+         ``training/sps`` of its second epoch of ``--brax-epoch-steps`` env
+         steps (the first compiles), ours the learning chunks after the first.
 train    SB3 SAC on the delayed env at 1 gradient update per env step
          (train_freq=1, gradient_steps=1), batch ``--batch-size``, for each net
          in ``--nets`` (``gelu3x256``: net_arch [256, 256, 256] with
@@ -82,6 +93,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--parts", default="rollout,ours,sbx,train",
                         help="which parts: rollout, ours, sbx (when installed), authors (with "
                              "--authors-code), train")
+    parser.add_argument("--brax-python", default=None,
+                        help="an interpreter with Brax's trainer and the JAX it needs, for the "
+                             "brax part")
+    parser.add_argument("--brax-envs", type=int, default=64, help="the brax part's envs")
+    parser.add_argument("--brax-warmup", type=int, default=8192,
+                        help="the brax part's random env steps before learning")
+    parser.add_argument("--brax-epoch-steps", type=int, default=3072,
+                        help="the brax part's timed env steps (Brax: one epoch after the one "
+                             "that compiles; ours: the same two epochs as chunks)")
     parser.add_argument("--authors-code", default=None,
                         help="a checkout of the authors' DADAC code (github.com/yuzhuoru/code11 "
                              "at bc645c5) for the authors part")
@@ -393,6 +413,65 @@ def authors_delay(code: str, delay: str) -> str:
     return name
 
 
+def bench_brax(args) -> dict:
+    """Brax's SAC and our compiled SAC on the MJX humanoid, one after the other
+    (the module doc): env steps/s of each, and ours over Brax's."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+
+    if not args.brax_python or not os.path.isfile(args.brax_python):
+        raise ValueError(f"the brax part needs --brax-python PATH, an interpreter with Brax's "
+                         f"trainer, got {args.brax_python!r}")
+    n, e, w = args.brax_envs, args.brax_epoch_steps, args.brax_warmup
+    if e % n or w % n:
+        raise ValueError(f"--brax-epoch-steps {e} and --brax-warmup {w} must be multiples of "
+                         f"--brax-envs {n}")
+    here = os.path.dirname(os.path.abspath(__file__))
+    t0 = time.perf_counter()
+    proc = subprocess.run([args.brax_python, os.path.join(here, "peers", "brax_sac.py"),
+                           "humanoid", str(n), str(args.batch_size), "256,256,256", str(w), str(e)],
+                          capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=""))
+    if proc.returncode != 0:
+        raise RuntimeError(f"brax_sac.py exited {proc.returncode}:\n{proc.stderr[-3000:]}")
+    brax = json.loads(proc.stdout.strip().splitlines()[-1])
+    brax["bench_wall_s"] = time.perf_counter() - t0
+    if len(brax["epochs"]) < 2:
+        raise RuntimeError(f"Brax reported {len(brax['epochs'])} training epochs, not 2")
+    brax["steps_per_s"] = brax["epochs"][1]["sps"]
+    print(f"  brax SAC: {brax['steps_per_s']:.1f} env steps/s (its second epoch; JAX "
+          f"{brax['jax']}, first epoch done {brax['epochs'][0]['seconds_from_start']:.0f} s "
+          "after the start)", flush=True)
+
+    root = os.path.dirname(here)
+    chunk = e // 4 - (e // 4) % n or n
+    with tempfile.TemporaryDirectory(prefix="compiled-sac-") as out:
+        t0 = time.perf_counter()
+        ours = subprocess.run([sys.executable, "-m", "experiments.run", "--env", "humanoid",
+                               "--delay", "none", "--algo", "sac", "--hidden", "256,256,256",
+                               "--activation", "gelu", "--batch-size", str(args.batch_size),
+                               "--policy-delay", "1", "--num-envs", str(n), "--utd", "1",
+                               "--warmup", str(w), "--steps", str(w + 2 * e),
+                               "--chunk-steps", str(chunk), "--eval-every", "0",
+                               "--checkpoint-every", "0", "--no-progress", "--out", out],
+                              cwd=root, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if ours.returncode != 0:
+            raise RuntimeError(f"our compiled SAC exited {ours.returncode}:\n{ours.stderr[-3000:]}")
+        rows = [json.loads(line) for line in open(os.path.join(out, "metrics.jsonl"))]
+    learning = [r for r in rows if r.get("kind") == "train" and r.get("phase") == "learning"][1:]
+    if not learning:
+        raise RuntimeError("our compiled SAC logged no learning chunk after its first")
+    seconds = sum(r["seconds"] for r in learning)
+    ours_r = {"steps_per_s": len(learning) * chunk / seconds, "timed_steps": len(learning) * chunk,
+              "chunk_steps": chunk, "wall_s": wall}
+    print(f"  ours compiled SAC: {ours_r['steps_per_s']:.1f} env steps/s ({ours_r['timed_steps']} "
+          f"env steps timed, run {wall:.0f} s)", flush=True)
+    return {"brax": brax, "ours": ours_r, "envs": n, "batch_size": args.batch_size,
+            "ratio": ours_r["steps_per_s"] / brax["steps_per_s"]}
+
+
 def check_authors_code(code, delay: str) -> None:
     """Refuses, naming it, a ``--authors-code`` that is not a checkout of the
     authors' DADAC or a delay their code does not have."""
@@ -513,6 +592,10 @@ def main(args) -> dict:
             runs = [bench_sac(args, env_id, obs_pmf, act_pmf, "gelu3x256", 0, library="sbx")
                     for _ in range(max(1, args.train_repeats))]
             results["sbx"] = _best(runs)
+    if "brax" in parts:
+        results["brax"] = bench_brax(args)
+        print(f"  ours compiled SAC / brax SAC (MJX humanoid): {results['brax']['ratio']:.2f}x",
+              flush=True)
     if "authors" in parts:
         check_authors_code(args.authors_code, args.delay)
         results["authors"] = best_setting([bench_authors(args, env_id, th)
