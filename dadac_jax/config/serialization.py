@@ -59,7 +59,8 @@ def config_from_dict(d: dict) -> TrainConfig:
     d.pop("format", None)
     learner = dict(d.pop("learner"))
     # written before a field existed: it means the behaviour trained with
-    absent = {**(ADDED_FIELDS if version == 1 else {}), **(ADDED_AFTER_FORMAT_2 if version <= 2 else {})}
+    absent = {**(ADDED_FIELDS if version == 1 else {}),
+              **(ADDED_AFTER_FORMAT_2 if version <= 2 else {})}
     for key, old in absent.items():
         part, _, name = key.rpartition(".")
         (learner if part == "learner" else d).setdefault(name, old)

@@ -13,8 +13,8 @@ from dadac_jax.core.config_fields import config_field
 from dadac_jax.core.errors import ConfigError, option
 from dadac_jax.core.validation import check_int, check_number
 
-__all__ = ["TrainConfig", "Delays", "WARMUP_ACTIONS", "LAYOUTS", "VECTORIZATIONS", "INT32_MAX", "parse_delay_switch",
-           "FORMAT_VERSION"]
+__all__ = ["TrainConfig", "Delays", "WARMUP_ACTIONS", "LAYOUTS", "VECTORIZATIONS", "INT32_MAX",
+           "parse_delay_switch", "FORMAT_VERSION"]
 
 #: The format of a saved config (``config.json``, the checkpoint record) that
 #: :meth:`TrainConfig.to_dict` writes, under ``"format"``
@@ -172,9 +172,9 @@ class TrainConfig:
             raise ValueError(f"unknown vectorization {self.vectorization!r}; valid: "
                              f"{', '.join(VECTORIZATIONS)}")
         if self.vectorization != "sync" and not host.is_gym(self.env):
-            raise ConfigError(f"{option('vectorization', repr(self.vectorization), self.vectorization)}"
-                              f" applies to Gymnasium envs (gym:<id>), which step on the host; env "
-                              f"{self.env!r} steps inside the compiled program")
+            flag = option("vectorization", repr(self.vectorization), self.vectorization)
+            raise ConfigError(f"{flag} applies to Gymnasium envs (gym:<id>), which step on the "
+                              f"host; env {self.env!r} steps inside the compiled program")
 
     def _check_delay_estimation(self) -> None:
         """The estimator's settings, and the observation-delay switch."""
