@@ -36,6 +36,10 @@ from dadac_jax.core.types import Transition
 
 HORIZON = 25
 N_ENVS = 16
+#: The training scans compile at XLA's level 1, not the suite's 0: they run
+#: hundreds of updates, which level 0's code makes slower than level 1's extra
+#: compile time (the file's CPU time 149 s at level 0, 123 s at level 1).
+TRAIN_COMPILE = {"xla_backend_optimization_level": 1}
 
 
 class EnvState(NamedTuple):
@@ -203,7 +207,7 @@ def make_run(learner, replay, task=POINT, iterations=300, warmup=60, updates_per
 
 
 def train(learner, replay, key, task=POINT, **kwargs):
-    return jax.jit(make_run(learner, replay, task, **kwargs))(key)
+    return jax.jit(make_run(learner, replay, task, **kwargs), compiler_options=TRAIN_COMPILE)(key)
 
 
 def test_test_env_conserves_reward_and_ends_episodes():
@@ -256,7 +260,8 @@ def match_returns(algo, **estimator):
     untrained policy's."""
     k_eval = jax.random.key(123)
     learner, replay = make_setup(algo, MATCH, **estimator)
-    run = jax.jit(jax.vmap(make_run(learner, replay, MATCH, iterations=300)))
+    run = jax.jit(jax.vmap(make_run(learner, replay, MATCH, iterations=300)),
+                  compiler_options=TRAIN_COMPILE)
     init_ls, ls, metrics = run(jax.random.split(jax.random.key(0), SEEDS))
     assert all(np.isfinite(np.asarray(v)).all() for v in metrics.values()), algo
     # the seeds' trained and initial parameters, [2 * SEEDS, ...], evaluated in one program
