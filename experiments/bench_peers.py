@@ -391,8 +391,6 @@ AUTHORS_DELAYS = {"double_gaussian": "DoubleGaussian", "gamma": "gama"}
 def authors_delay(code: str, delay: str) -> str:
     """The authors' name of our observation delay ``delay``, its PMF checked
     equal to theirs (``utils/delay_distribution.py`` of the checkout ``code``)."""
-    import importlib.util as util
-
     import numpy as np
 
     from dadac_jax.core import delays
@@ -400,9 +398,9 @@ def authors_delay(code: str, delay: str) -> str:
     if delay not in AUTHORS_DELAYS:
         raise ValueError(f"the authors' code has no delay {delay!r}; it has "
                          f"{', '.join(AUTHORS_DELAYS)}")
-    spec = util.spec_from_file_location("authors_delays",
+    spec = importlib.util.spec_from_file_location("authors_delays",
                                         os.path.join(code, "utils", "delay_distribution.py"))
-    module = util.module_from_spec(spec)
+    module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     name = AUTHORS_DELAYS[delay]
     classes = {"DoubleGaussian": "DoubleGaussianDistribution", "gama": "GamaDistribution"}
