@@ -92,7 +92,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--action-delay", default=None, help="action delay (same forms)")
     parser.add_argument("--parts", default="rollout,ours,sbx,train",
                         help="which parts: rollout, ours, sbx (when installed), authors (with "
-                             "--authors-code), train")
+                             "--authors-code), brax (with --brax-python), train")
     parser.add_argument("--brax-python", default=None,
                         help="an interpreter with Brax's trainer and the JAX it needs, for the "
                              "brax part")
@@ -384,8 +384,10 @@ def bench_sac(args, env_id, obs_pmf, act_pmf, net: str, threads: int, library: s
     return r
 
 
-#: Our delay names and the authors' (``--obs_delay_dis``) for the same PMF.
-AUTHORS_DELAYS = {"double_gaussian": "DoubleGaussian", "gamma": "gama"}
+#: Our delay names and the authors' for the same PMF: their ``--obs_delay_dis``
+#: value and the class of ``utils/delay_distribution.py`` that holds its PMF.
+AUTHORS_DELAYS = {"double_gaussian": ("DoubleGaussian", "DoubleGaussianDistribution"),
+                  "gamma": ("gama", "GamaDistribution")}
 
 
 def authors_delay(code: str, delay: str) -> str:
@@ -398,13 +400,12 @@ def authors_delay(code: str, delay: str) -> str:
     if delay not in AUTHORS_DELAYS:
         raise ValueError(f"the authors' code has no delay {delay!r}; it has "
                          f"{', '.join(AUTHORS_DELAYS)}")
-    spec = importlib.util.spec_from_file_location("authors_delays",
-                                        os.path.join(code, "utils", "delay_distribution.py"))
+    spec = importlib.util.spec_from_file_location(
+        "authors_delays", os.path.join(code, "utils", "delay_distribution.py"))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    name = AUTHORS_DELAYS[delay]
-    classes = {"DoubleGaussian": "DoubleGaussianDistribution", "gama": "GamaDistribution"}
-    theirs = getattr(module, classes[name])().dis_probability()
+    name, cls = AUTHORS_DELAYS[delay]
+    theirs = getattr(module, cls)().dis_probability()
     ours = delays.get(delay).pmf
     if len(theirs) != len(ours) or not np.allclose(theirs, ours, atol=1e-6):
         raise ValueError(f"the authors' {name} PMF {list(theirs)} is not our {delay} {list(ours)}")
@@ -443,7 +444,7 @@ def bench_brax(args) -> dict:
           "after the start)", flush=True)
 
     root = os.path.dirname(here)
-    chunk = e // 4 - (e // 4) % n or n
+    chunk = max(n, e // 4 // n * n)  # about four chunks an epoch, whole vector steps
     with tempfile.TemporaryDirectory(prefix="compiled-sac-") as out:
         t0 = time.perf_counter()
         ours = subprocess.run([sys.executable, "-m", "experiments.run", "--env", "humanoid",
@@ -470,33 +471,36 @@ def bench_brax(args) -> dict:
             "ratio": ours_r["steps_per_s"] / brax["steps_per_s"]}
 
 
-def check_authors_code(code, delay: str) -> None:
-    """Refuses, naming it, a ``--authors-code`` that is not a checkout of the
-    authors' DADAC or a delay their code does not have."""
+def check_authors_code(code, delay: str) -> str:
+    """The authors' name of ``delay`` (:func:`authors_delay`); refuses, naming
+    it, a ``--authors-code`` that is not a checkout of the authors' DADAC or a
+    delay their code does not have."""
     if not code or not os.path.isfile(os.path.join(code, "dadac_main.py")):
         raise ValueError(f"the authors part needs --authors-code DIR holding dadac_main.py "
                          f"(a checkout of github.com/yuzhuoru/code11 at bc645c5), got {code!r}")
-    authors_delay(code, delay)
+    return authors_delay(code, delay)
 
 
-def _authors_run(args, env_id, threads: int, iterations: int, workdir) -> float:
-    """Wall seconds of one run of the authors' ``dadac_main.py`` (a process of its own)."""
+def _authors_run(args, env_id, delay_name: str, threads: int, iterations: int,
+                 workdir) -> float:
+    """Wall seconds of one run of the authors' ``dadac_main.py`` (a process of
+    its own) under their delay ``delay_name``."""
     import subprocess
     import sys
 
     script = os.path.join(os.path.abspath(args.authors_code), "dadac_main.py")
-    argv = [sys.executable, "-m", "experiments.peers.authors_compat", script, "--env_id", env_id, "--delay_mode", "obs",
-            "--obs_delay_dis", authors_delay(args.authors_code, args.delay), "--seed", str(args.seed + 1),
-            "--sample_batch_size", "1", "--replay_batch_size", str(args.batch_size),
+    argv = [sys.executable, "-m", "experiments.peers.authors_compat", script,
+            "--env_id", env_id, "--delay_mode", "obs", "--obs_delay_dis", delay_name,
+            "--seed", str(args.seed + 1), "--sample_batch_size", "1", "--replay_batch_size", str(args.batch_size),
             "--buffer_warm_size", str(args.authors_warmup),
             "--max_iteration", str(iterations), "--eval_interval", str(10**9),
             "--apprfunc_save_interval", str(10**9), "--log_save_interval", str(10**9),
             "--save_folder", os.path.join(str(workdir), f"t{threads}-i{iterations}")]
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads),
-               CUDA_VISIBLE_DEVICES="")
-    t0 = time.perf_counter()
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # this repository
-    env["PYTHONPATH"] = os.pathsep.join([root, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    path = os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads),
+               CUDA_VISIBLE_DEVICES="", PYTHONPATH=path)
+    t0 = time.perf_counter()
     proc = subprocess.run(argv, cwd=str(workdir), env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
@@ -505,15 +509,16 @@ def _authors_run(args, env_id, threads: int, iterations: int, workdir) -> float:
     return wall
 
 
-def bench_authors(args, env_id, threads: int) -> dict:
-    """The authors' DADAC at ``threads`` torch threads: env steps (= updates) per
-    second from a run of N and one of 2N iterations (the module doc)."""
+def bench_authors(args, env_id, delay_name: str, threads: int) -> dict:
+    """The authors' DADAC at ``threads`` torch threads under their delay
+    ``delay_name``: env steps (= updates) per second from a run of N and one
+    of 2N iterations (the module doc)."""
     import tempfile
 
     n = args.authors_iterations
     with tempfile.TemporaryDirectory(prefix="authors-dadac-") as workdir:
-        short = _authors_run(args, env_id, threads, n, workdir)
-        long = _authors_run(args, env_id, threads, 2 * n, workdir)
+        short = _authors_run(args, env_id, delay_name, threads, n, workdir)
+        long = _authors_run(args, env_id, delay_name, threads, 2 * n, workdir)
     if long <= short:
         raise RuntimeError(f"the authors' run of {2 * n} iterations took {long:.1f} s, not more "
                            f"than the run of {n} ({short:.1f} s): give more --authors-iterations")
@@ -595,8 +600,8 @@ def main(args) -> dict:
         print(f"  ours compiled SAC / brax SAC (MJX humanoid): {results['brax']['ratio']:.2f}x",
               flush=True)
     if "authors" in parts:
-        check_authors_code(args.authors_code, args.delay)
-        results["authors"] = best_setting([bench_authors(args, env_id, th)
+        delay_name = check_authors_code(args.authors_code, args.delay)
+        results["authors"] = best_setting([bench_authors(args, env_id, delay_name, th)
                                            for th in thread_order(threads, 1)])
         print(f"  authors' DADAC: best setting {results['authors']['torch_threads']} torch "
               f"thread(s), {results['authors']['steps_per_s']:.1f} env steps/s", flush=True)

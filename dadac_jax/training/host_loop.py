@@ -252,13 +252,13 @@ class HostPrograms:
     :class:`Programs`), over its :class:`~dadac_envs.host.HostEnvs`."""
 
     def __init__(self, config: TrainConfig, make: Callable, devices=None):
-        self.config, self.make, self.vectorization = config, make, config.vectorization
+        self.config, self.make = config, make
         s, n = config.seeds, config.num_envs
         described = describe(config, make)
         self.history, self.keys = described.history, described.keys
         self.view_example, self.step_example = described.view, described.step
         self.envs = host_envs(config, make, s * n, self.history, config.obs_delay,
-                              config.action_delay, self.vectorization)
+                              config.action_delay, config.vectorization)
         self.components = _HostComponents(config, self.envs, described.components.learner,
                                           described.components.replay,
                                           described.components.example_transition)
@@ -391,7 +391,7 @@ class HostPrograms:
         if self._eval_envs is None:
             self._eval_envs = host_envs(config, self.make, config.seeds * config.eval_episodes,
                                         self.history, config.obs_delay, config.action_delay,
-                                        self.vectorization)
+                                        config.vectorization)
         keys = jax.random.split(key, config.seeds)
         returns = evaluate_on_host(self._eval_envs, self._act_eval, learner_states, keys,
                                    config.eval_episodes)
