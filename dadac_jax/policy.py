@@ -117,9 +117,12 @@ def make_env(config, learner, obs_delay=AS_TRAINED, action_delay=AS_TRAINED, **k
 
         return host.delayed_env(host_loop.maker(config), config.obs_delay if obs_delay is AS_TRAINED
                                 else obs_delay, config.action_delay if action_delay is AS_TRAINED
-                                else action_delay, action_history=learner.action_history)
+                                else action_delay, action_history=learner.action_history,
+                                packet_ages=learner.packet_ages)
     args = dict(config.env_kwargs)
     args.update(episode_length=config.episode_length, action_history=learner.action_history)
+    if learner.packet_ages:
+        args["packet_ages"] = True
     if obs_delay is AS_TRAINED and config.obs_switch is not None:  # the drift it trained under
         args["obs_delay_switch"] = config.env_delay_switch()
     args.update(kwargs)

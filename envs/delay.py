@@ -79,7 +79,7 @@ from dadac_jax.core import delays as delays_lib
 from dadac_jax.core.validation import check_int
 
 from .canonical import canonicalize
-from .delay_info import STEP_INFO_KEYS, step_info
+from .delay_info import STEP_INFO_KEYS, packet_ages, step_info
 from .delay_queues import (PAYLOAD_FIELDS, DelayQueues, arrivals, deliver, draw_delay, empty_queues,
                            send_action, send_observation, where_tree)
 
@@ -143,6 +143,11 @@ class DelayWrapper(Env):
         created from this env's ``step``-th step since its explicit reset on
         (counted across auto-resets) draw their delay from ``delay`` instead
         of ``obs_delay`` (the module docstring, "Drift").
+      packet_ages: each observation packet also carries the send step of
+        the action that produced it (the one applied in the physics step that
+        made it; while frozen, the final packet's), and ``info`` reports
+        ``obs_action_age`` and the ``next_obs_age`` / ``next_obs_action_age``
+        before any auto-reset (:mod:`dadac_envs.delay_info`).
 
     ``reset(rng)`` takes a raw ``uint32[2]`` key (a typed key is converted);
     ``reset``/``step`` are unbatched: ``jax.vmap`` them for many envs.
@@ -151,7 +156,7 @@ class DelayWrapper(Env):
     def __init__(self, env: Env, obs_delay=None, action_delay=None, *,
                  action_history: int = 0, auto_reset: bool = True,
                  sim_reset: str = "fresh", record_delays: bool = False,
-                 obs_delay_switch=None):
+                 obs_delay_switch=None, packet_ages: bool = False):
         action_history = check_int("action_history", action_history, minimum=0)
         if sim_reset not in SIM_RESET_MODES:
             raise ValueError(f"sim_reset must be one of {SIM_RESET_MODES}, got {sim_reset!r}")
@@ -172,6 +177,7 @@ class DelayWrapper(Env):
         self.auto_reset = bool(auto_reset)
         self.sim_reset = sim_reset
         self.record_delays = bool(record_delays)
+        self.packet_ages = bool(packet_ages)
         self._obs_size = None
         # The simulator's reset/step behind jit: jit caches their traces, so
         # an MJX model's Python is traced once per input signature however
@@ -283,7 +289,8 @@ class DelayWrapper(Env):
         return (f"DelayWrapper({type(self.env.unwrapped).__name__}, obs_delay={self._obs_delay.name}, "
                 f"action_delay={self._action_delay.name}, episode_length={self.episode_length}, "
                 f"action_history={self._history}, auto_reset={self.auto_reset}, "
-                f"sim_reset={self.sim_reset!r}{switch})")
+                f"sim_reset={self.sim_reset!r}{switch}"
+                f"{', packet_ages=True' if self.packet_ages else ''})")
 
     # ------------------------------------------------------------ internals
     @staticmethod
@@ -301,7 +308,8 @@ class DelayWrapper(Env):
         return empty_queues(sim, key, sim_init, action_slots=self._action_delay.max_delay + 1,
                             obs_slots=self._obs_slots, action_size=self.action_size,
                             history=self._history,
-                            switch_at=None if self._obs_switch is None else self._obs_switch[0])
+                            switch_at=None if self._obs_switch is None else self._obs_switch[0],
+                            packet_ages=self.packet_ages)
 
     @staticmethod
     def _sim_state(pipeline_state, q: DelayQueues) -> State:
@@ -309,7 +317,8 @@ class DelayWrapper(Env):
 
     def _info(self, q: DelayQueues, **values) -> dict:
         """:func:`dadac_envs.delay_info.step_info` of this wrapper."""
-        return step_info(q, history=self._history, record_delays=self.record_delays, **values)
+        return step_info(q, history=self._history, record_delays=self.record_delays,
+                         packet_ages=self.packet_ages, **values)
 
     def _draw_delays(self, q: DelayQueues, key):
         """``(d_a, d_o)``: the delays of this step's action and observation
@@ -371,7 +380,7 @@ class DelayWrapper(Env):
         info = self._info(q, env_reward=zero, env_flags=(zero, zero, zero),
                           terminated=zero, truncated=zero,
                           next_obs=q.held_obs, next_true_obs=sim.obs, next_history=q.history,
-                          d_o=no_delay, d_a=no_delay,
+                          d_o=no_delay, d_a=no_delay, next_ages=packet_ages(q, q.t - 1),
                           obs_arrivals=jnp.zeros((self._obs_slots,), _I32),
                           action_arrivals=jnp.zeros((self.action_arrivals_size,), _I32))
         return DelayState(pipeline_state=sim.pipeline_state, obs=q.held_obs, reward=zero,
@@ -393,8 +402,12 @@ class DelayWrapper(Env):
         act = send_action(q, t, a, d_a, self._action_delay.max_delay + 1)
         # 3. physics (frozen once the simulator is done).
         sim, frozen, env_reward, term, trunc = self._physics(state.pipeline_state, q, act.applied)
-        # 4. observation packet out.
-        obs = send_observation(q, t, sim.obs, env_reward, term, trunc, d_o, self._obs_slots)
+        # 4. observation packet out (with packet ages, stamped with the send
+        # step of the action that produced it: the final packet's while frozen).
+        sim_act_sent = (None if q.sim_act_sent is None
+                        else jnp.where(frozen, q.sim_act_sent, act.applied_sent))
+        obs = send_observation(q, t, sim.obs, env_reward, term, trunc, d_o, self._obs_slots,
+                               sim_act_sent)
         # 5. the agent takes the newest arrived packet.
         held, reward = deliver(q, obs, t)
         done = held.held_term | held.held_trunc
@@ -414,7 +427,9 @@ class DelayWrapper(Env):
             sim_init=q.sim_init,
             clock=None if q.clock is None else q.clock + 1,
             obs_switch_at=q.obs_switch_at,
+            sim_act_sent=sim_act_sent,
         )
+        next_ages = packet_ages(nq, t)  # before any reset
         pipeline_state = sim.pipeline_state
 
         # 6. the agent's episode ended: reset simulator, queues and counters.
@@ -424,7 +439,7 @@ class DelayWrapper(Env):
         info = self._info(nq, env_reward=env_reward, env_flags=(term, trunc, ~frozen),
                           terminated=held.held_term, truncated=held.held_trunc,
                           next_obs=held.held_obs, next_true_obs=sim.obs, next_history=history,
-                          d_o=d_o, d_a=d_a, obs_arrivals=obs_arrivals,
+                          d_o=d_o, d_a=d_a, next_ages=next_ages, obs_arrivals=obs_arrivals,
                           action_arrivals=action_arrivals)
         return DelayState(pipeline_state=pipeline_state, obs=nq.held_obs, reward=reward,
                           done=done.astype(_F32), metrics=sim.metrics, info=info, delay=nq)

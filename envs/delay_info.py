@@ -19,6 +19,12 @@ Keys (all present at reset and after every step, fixed dtypes):
   ``next_action_history`` the same before any auto-reset, only when H > 0
   ``obs_delay_sample``, ``action_delay_sample`` int32, the delays drawn for
                    this step's two packets, only with ``record_delays=True``
+  ``obs_action_age`` int32  the held packet's creation step minus the send
+                   step of the action that produced it (the action applied in
+                   the physics step that made it), only with ``packet_ages=True``;
+                   ``obs_age + obs_action_age`` is that action's age now
+  ``next_obs_age``, ``next_obs_action_age`` the two ages before any auto-reset,
+                   only with ``packet_ages=True``
   ``obs_arrivals`` int32    [K_o + 1] entry ``d``: how many observation packets
                    reached the agent this step (arrival step ``t``) with delay
                    ``d`` (arrival minus creation step); zeros at reset
@@ -59,7 +65,7 @@ from dadac_jax.core import env_info
 
 from .delay_queues import DelayQueues
 
-__all__ = ["STEP_INFO_KEYS", "step_info"]
+__all__ = ["STEP_INFO_KEYS", "packet_ages", "step_info"]
 
 #: The ``info`` keys that describe the step just taken, not the state after
 #: it (:mod:`dadac_jax.core.env_info`): a transition reads these, and every
@@ -71,13 +77,23 @@ _F32 = jnp.float32
 _I32 = jnp.int32
 
 
-def step_info(q: DelayQueues, *, history: int, record_delays: bool, env_reward, env_flags,
-              terminated, truncated, next_obs, next_true_obs, next_history, d_o, d_a,
-              obs_arrivals, action_arrivals) -> dict:
+def packet_ages(q: DelayQueues, t_now):
+    """``(obs_age, obs_action_age)`` of the packet held in ``q`` after step
+    ``t_now``; None without packet ages."""
+    if q.held_act_sent is None:
+        return None
+    return ((t_now - q.held_sent).astype(_I32), (q.held_sent - q.held_act_sent).astype(_I32))
+
+
+def step_info(q: DelayQueues, *, history: int, record_delays: bool, packet_ages: bool,
+              env_reward, env_flags, terminated, truncated, next_obs, next_true_obs,
+              next_history, d_o, d_a, next_ages, obs_arrivals, action_arrivals) -> dict:
     """The ``info`` of the state whose queues are ``q`` (after any auto-reset).
 
     ``history``: H (the ``*action_history`` keys only when H > 0);
     ``record_delays``: also the two delays drawn (``d_o``, ``d_a``);
+    ``packet_ages``: also the held packet's ``obs_action_age`` and, from
+    ``next_ages`` (:func:`packet_ages` before any reset), the ``next_*`` ages;
     ``env_flags``: the simulator's (terminated, truncated, stepped)."""
     t_now = q.t - 1  # index of the step just taken (-1 at reset)
     info = dict(
@@ -98,6 +114,9 @@ def step_info(q: DelayQueues, *, history: int, record_delays: bool, env_reward, 
     if history:
         info["action_history"] = q.history
         info["next_action_history"] = next_history
+    if packet_ages:
+        info["obs_action_age"] = (q.held_sent - q.held_act_sent).astype(_I32)
+        info["next_obs_age"], info["next_obs_action_age"] = next_ages
     if record_delays:
         info["obs_delay_sample"] = jnp.asarray(d_o, _I32)
         info["action_delay_sample"] = jnp.asarray(d_a, _I32)

@@ -73,6 +73,11 @@ class DelayQueues:
     # only with an observation-delay switch (None otherwise):
     clock: Optional[jax.Array] = None          # i32, steps since the explicit reset
     obs_switch_at: Optional[jax.Array] = None  # i32, clock from which the second P_o holds
+    # only with packet ages (None otherwise): the send step of the action that
+    # produced an observation (the one applied in the physics step that made it)
+    sim_act_sent: Optional[jax.Array] = None   # i32, of the simulator's current obs (-1 at reset)
+    obs_act_sent: Optional[jax.Array] = None   # i32 [K_o+1], of each packet
+    held_act_sent: Optional[jax.Array] = None  # i32, of the held packet
 
 
 class ActionStream(NamedTuple):
@@ -94,6 +99,7 @@ class ObsStream(NamedTuple):
     obs_reward: jax.Array
     obs_term: jax.Array
     obs_trunc: jax.Array
+    obs_act_sent: Optional[jax.Array] = None
 
 
 class Held(NamedTuple):
@@ -103,6 +109,7 @@ class Held(NamedTuple):
     held_sent: jax.Array
     held_term: jax.Array
     held_trunc: jax.Array
+    held_act_sent: Optional[jax.Array] = None
 
 
 def where_tree(c, x, y):
@@ -141,13 +148,16 @@ def newest_arrived(sent, arrive, t, held_sent):
 
 
 def empty_queues(sim, key, sim_init, *, action_slots: int, obs_slots: int, action_size: int,
-                 history: int, switch_at: Optional[int]) -> DelayQueues:
+                 history: int, switch_at: Optional[int],
+                 packet_ages: bool = False) -> DelayQueues:
     """Queues of a new episode whose simulator state is ``sim``: both rings
     empty, the zero action applied, the simulator's observation held.
 
     ``action_slots``, ``obs_slots``: the ring sizes (``K_a + 1``, ``K_o + 1``);
     ``history``: H, the actions kept (0: none); ``switch_at``: the switch step
-    of an observation-delay switch (None without one: no clock)."""
+    of an observation-delay switch (None without one: no clock);
+    ``packet_ages``: keep each packet's producing action (the initial
+    observation's is the zero action, sent at step -1)."""
     ka, ko = action_slots, obs_slots
     obs = jnp.asarray(sim.obs, _F32)
     a = action_size
@@ -176,6 +186,9 @@ def empty_queues(sim, key, sim_init, *, action_slots: int, obs_slots: int, actio
         sim_init=sim_init,
         clock=None if switch_at is None else jnp.zeros((), _I32),
         obs_switch_at=None if switch_at is None else jnp.asarray(switch_at, _I32),
+        sim_act_sent=jnp.full((), -1, _I32) if packet_ages else None,
+        obs_act_sent=empty(ko) if packet_ages else None,
+        held_act_sent=jnp.full((), -1, _I32) if packet_ages else None,
     )
 
 
@@ -193,10 +206,11 @@ def send_action(q: DelayQueues, t, a, d_a, slots: int) -> ActionStream:
 
 
 def send_observation(q: DelayQueues, t, obs, env_reward, term, trunc, d_o,
-                     slots: int) -> ObsStream:
+                     slots: int, act_sent=None) -> ObsStream:
     """The observation packet created at step ``t`` (``obs``, the step's env
-    reward and flags) enters the observation ring (``slots`` = K_o + 1) with
-    delay ``d_o``."""
+    reward and flags; with packet ages ``act_sent``, the send step of the
+    action that produced ``obs``) enters the observation ring (``slots`` =
+    K_o + 1) with delay ``d_o``."""
     slot_o = jnp.arange(slots, dtype=_I32) == t % slots
     obs_buf = q.obs_buf.at[t % slots].set(obs)
     obs_sent = jnp.where(slot_o, t, q.obs_sent)
@@ -204,7 +218,8 @@ def send_observation(q: DelayQueues, t, obs, env_reward, term, trunc, d_o,
     obs_reward = jnp.where(slot_o, env_reward, q.obs_reward)
     obs_term = jnp.where(slot_o, term, q.obs_term)
     obs_trunc = jnp.where(slot_o, trunc, q.obs_trunc)
-    return ObsStream(obs_buf, obs_sent, obs_arrive, obs_reward, obs_term, obs_trunc)
+    obs_act_sent = None if q.obs_act_sent is None else jnp.where(slot_o, act_sent, q.obs_act_sent)
+    return ObsStream(obs_buf, obs_sent, obs_arrive, obs_reward, obs_term, obs_trunc, obs_act_sent)
 
 
 def deliver(q: DelayQueues, o: ObsStream, t) -> tuple[Held, jax.Array]:
@@ -216,7 +231,9 @@ def deliver(q: DelayQueues, o: ObsStream, t) -> tuple[Held, jax.Array]:
     held_obs = jnp.where(found_o, o.obs_buf[i_o], q.held_obs)
     held_term = jnp.where(found_o, o.obs_term[i_o], q.held_term)
     held_trunc = jnp.where(found_o, o.obs_trunc[i_o], q.held_trunc)
+    held_act_sent = (None if q.held_act_sent is None
+                     else jnp.where(found_o, o.obs_act_sent[i_o], q.held_act_sent))
     # cum(new) - cum(old) == sum of the rewards of packets created in between.
     between = (o.obs_sent > q.held_sent) & (o.obs_sent <= held_sent)
     reward = jnp.sum(jnp.where(between, o.obs_reward, jnp.zeros((), _F32)))
-    return Held(held_obs, held_sent, held_term, held_trunc), reward
+    return Held(held_obs, held_sent, held_term, held_trunc, held_act_sent), reward

@@ -40,8 +40,10 @@ transform's), as numpy values: ``obs_age``, ``action_age``, ``true_obs``,
 ``terminated``, ``truncated``, ``next_obs``, ``next_true_obs``,
 ``obs_arrivals`` / ``action_arrivals`` (per delay, the packets that arrived
 this step, dropped ones included), ``action_history`` /
-``next_action_history`` with ``action_history=H > 0`` and the two delays
-drawn with ``record_delays``. There is no auto-reset inside the wrapper
+``next_action_history`` with ``action_history=H > 0``, ``obs_action_age``,
+``next_obs_age`` and ``next_obs_action_age`` with ``packet_ages`` (each
+packet then carries the send step of the action that produced it), and the
+two delays drawn with ``record_delays``. There is no auto-reset inside the wrapper
 (Gymnasium's caller resets, e.g. a vector env), so each ``next_*`` key
 equals its current counterpart; a vector env's ``final_info`` keeps them
 across its reset.
@@ -188,14 +190,19 @@ class DelayedEnv(gym.Wrapper):
       reported_max_delay: K: ``env`` is delayed by nature and reports its
         own arrivals (module docstring), passed on in ``K + 1`` bins; the
         wrapper's delays must then be none.
+      packet_ages: report ``obs_action_age`` (the held packet's creation step
+        minus the send step of the action that produced it) and the
+        ``next_*`` ages; an env delayed by nature must report its own
+        ``obs_action_age``.
     """
 
     def __init__(self, env: gym.Env, obs_delay=None, action_delay=None, *,
                  seed: Optional[int] = None,
                  delay_source: Optional[Callable[[], Tuple[int, int]]] = None,
                  action_history: int = 0, record_delays: bool = False,
-                 reported_max_delay: Optional[int] = None):
+                 reported_max_delay: Optional[int] = None, packet_ages: bool = False):
         super().__init__(env)
+        self.packet_ages = bool(packet_ages)
         self._obs = _Stream(obs_delay)
         self._act = _Stream(action_delay)
         if reported_max_delay is not None:
@@ -282,6 +289,11 @@ class DelayedEnv(gym.Wrapper):
         self._held_sent = -1
         self._held_term = False
         self._held_trunc = False
+        # the send step of the action that produced each packet, the held one
+        # and the simulator's current observation (-1: the zero action)
+        self._obs_act_sent = [-1] * ko
+        self._held_act_sent = -1
+        self._sim_act_sent = -1
         # simulator
         self._sim_obs = obs
         self._sim_term = False
@@ -335,6 +347,7 @@ class DelayedEnv(gym.Wrapper):
         else:
             obs, r, term, trunc, self._inner_info = self.env.step(self._applied)
             self._sim_obs = np.array(obs, copy=True)
+            self._sim_act_sent = self._applied_sent
             env_reward = float(r)
             self._sim_term = bool(term)
             self._sim_trunc = bool(trunc) and not self._sim_term
@@ -345,6 +358,7 @@ class DelayedEnv(gym.Wrapper):
         self._obs_buf[i], self._obs_sent[i], self._obs_arrive[i] = self._sim_obs, t, t + d_o
         self._obs_reward[i], self._obs_term[i], self._obs_trunc[i] = \
             env_reward, self._sim_term, self._sim_trunc
+        self._obs_act_sent[i] = self._sim_act_sent
 
         # 5. the agent takes the newest arrived packet.
         old = self._held_sent
@@ -357,6 +371,7 @@ class DelayedEnv(gym.Wrapper):
             self._held_obs = self._obs_buf[pick]
             self._held_term, self._held_trunc = self._obs_term[pick], self._obs_trunc[pick]
             self._held_sent = best
+            self._held_act_sent = self._obs_act_sent[pick]
             # cum(new) - cum(old) == sum of the rewards of the packets in between.
             for j, s in enumerate(self._obs_sent):
                 if old < s <= best:
@@ -384,6 +399,16 @@ class DelayedEnv(gym.Wrapper):
         if self.action_history:
             info["action_history"] = self._history
             info["next_action_history"] = self._history
+        if self.packet_ages:
+            age = self._held_sent - self._held_act_sent
+            if self.reported_max_delay is not None:
+                if "obs_action_age" not in self._inner_info:
+                    raise ValueError("packet_ages: the env delayed by nature reports no "
+                                     "'obs_action_age' in its info (the age of the action that "
+                                     "produced its observation when it was made)")
+                age = int(self._inner_info["obs_action_age"])
+            info["obs_action_age"] = age
+            info["next_obs_age"], info["next_obs_action_age"] = info["obs_age"], age
         if self.record_delays:
             info["obs_delay_sample"] = d_o
             info["action_delay_sample"] = d_a

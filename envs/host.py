@@ -141,7 +141,7 @@ def time_limit(env) -> Optional[int]:
 
 
 def _delayed(make: Callable, obs_delay, action_delay, action_history: int, record_delays: bool,
-             reported_max_delay: Optional[int] = None):
+             reported_max_delay: Optional[int] = None, packet_ages: bool = False):
     """One delayed env of ``make()`` (actions rescaled to [-1, 1])."""
     from gymnasium.wrappers import RescaleAction
 
@@ -150,25 +150,28 @@ def _delayed(make: Callable, obs_delay, action_delay, action_history: int, recor
     env = RescaleAction(make(), np.float32(-1.0), np.float32(1.0))
     return DelayedEnv(env, obs_delay=obs_delay, action_delay=action_delay,
                       action_history=action_history, record_delays=record_delays,
-                      reported_max_delay=reported_max_delay)
+                      reported_max_delay=reported_max_delay, packet_ages=packet_ages)
 
 
 def delayed_env(make: Callable, obs_delay=None, action_delay=None, *, action_history: int = 0,
-                record_delays: bool = False, reported_max_delay: Optional[int] = None):
+                record_delays: bool = False, reported_max_delay: Optional[int] = None,
+                packet_ages: bool = False):
     """One delayed Gymnasium env of ``make()``, as :class:`HostEnvs` builds each of its
     envs (actions rescaled to [-1, 1]; delays in any form
     :func:`dadac_jax.core.delays.resolve` takes; ``reported_max_delay`` for
     an env delayed by nature, :class:`dadac_envs.gymnasium_delay.DelayedEnv`)."""
     obs_d, act_d = delays_lib.resolve(obs_delay), delays_lib.resolve(action_delay)
-    return _delayed(make, obs_d.pmf, act_d.pmf, action_history, record_delays, reported_max_delay)
+    return _delayed(make, obs_d.pmf, act_d.pmf, action_history, record_delays, reported_max_delay,
+                    packet_ages)
 
 
 class _Maker:
     """A picklable ``() -> delayed env`` (async vector envs build each env in its process)."""
 
     def __init__(self, make, obs_pmf, action_pmf, action_history, record_delays,
-                 reported_max_delay):
-        self.args = (make, obs_pmf, action_pmf, action_history, record_delays, reported_max_delay)
+                 reported_max_delay, packet_ages):
+        self.args = (make, obs_pmf, action_pmf, action_history, record_delays, reported_max_delay,
+                     packet_ages)
 
     def __call__(self):
         return _delayed(*self.args)
@@ -189,6 +192,8 @@ class HostEnvs:
       reported_max_delay: K, the bins (``K + 1``) of the arrivals an env
         delayed by nature reports; required for such an env (whose delays
         must then be none), ignored for any other.
+      packet_ages: the packets' ages in ``info`` (``obs_action_age`` and the
+        ``next_*`` ages; DCAC reads them).
 
     The attributes the learner is built from are the JAX transform's:
     ``observation_size``, ``action_size``, ``obs_delay``, ``action_delay``,
@@ -200,7 +205,8 @@ class HostEnvs:
 
     def __init__(self, make: Callable, count: int, obs_delay=None, action_delay=None, *,
                  name: str = "gym env", action_history: int = 0, record_delays: bool = False,
-                 vectorization: str = "sync", reported_max_delay: Optional[int] = None):
+                 vectorization: str = "sync", reported_max_delay: Optional[int] = None,
+                 packet_ages: bool = False):
         gym = require()
         from .gymnasium_delay import reports_delays as in_info
 
@@ -210,6 +216,7 @@ class HostEnvs:
         self.obs_delay, self.action_delay = delays_lib.resolve(obs_delay), delays_lib.resolve(action_delay)
         self.total_delay = delays_lib.convolve(self.obs_delay, self.action_delay)
         self.action_history = int(action_history)
+        self.packet_ages = bool(packet_ages)
         probe = make()
         try:
             self.observation_size, self.action_size = check_spaces(probe, name)
@@ -225,7 +232,7 @@ class HostEnvs:
         else:
             reported_max_delay = None
         maker = _Maker(make, self.obs_delay.pmf, self.action_delay.pmf, self.action_history,
-                       record_delays, reported_max_delay)
+                       record_delays, reported_max_delay, self.packet_ages)
         vector = gym.vector.SyncVectorEnv if vectorization == "sync" else gym.vector.AsyncVectorEnv
         # a process with JAX's threads must not fork: the workers start from a fresh server
         options = {} if vectorization == "sync" else {"context": "forkserver"}
@@ -293,7 +300,8 @@ def _check_delayed_by_nature(name: str, added, reported_max_delay) -> None:
 
 
 _INT_KEYS = frozenset({"obs_age", "action_age", "obs_arrivals", "action_arrivals",
-                       "obs_delay_sample", "action_delay_sample"})
+                       "obs_delay_sample", "action_delay_sample", "obs_action_age",
+                       "next_obs_age", "next_obs_action_age"})
 
 
 def _f32(x) -> np.ndarray:

@@ -169,7 +169,8 @@ def describe(name: str, build: bool = False) -> EnvInfo:
 
 def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[int] = None,
          action_history: int = 0, auto_reset: bool = True, sim_reset: Optional[str] = None,
-         record_delays: bool = False, obs_delay_switch=None, **kwargs) -> DelayWrapper:
+         record_delays: bool = False, obs_delay_switch=None, packet_ages: bool = False,
+         **kwargs) -> DelayWrapper:
     """A delayed env (unbatched; ``jax.vmap`` its ``reset``/``step``).
 
     Args:
@@ -189,6 +190,8 @@ def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[
         ``obs_delay`` takes): from that step of each env (counted since its
         explicit reset, across auto-resets) the observation delay is drawn
         from ``delay`` (:class:`envs.delay.DelayWrapper`, "Drift").
+      packet_ages: each observation packet carries the send step of the
+        action that produced it; ``info`` reports the ages (DCAC reads them).
       **kwargs: passed to the env constructor.
     """
     key = canonical_name(name)
@@ -206,4 +209,4 @@ def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[
     sim, default_reset = make_simulator(key, episode_length, **kwargs)
     return DelayWrapper(sim, obs_d, act_d, action_history=action_history, auto_reset=auto_reset,
                         sim_reset=sim_reset or default_reset, record_delays=record_delays,
-                        obs_delay_switch=switch)
+                        obs_delay_switch=switch, packet_ages=packet_ages)

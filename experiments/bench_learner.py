@@ -127,6 +127,11 @@ def _flops(compiled) -> float:
     return float(cost.get("flops", float("nan")))
 
 
+#: The packet-age fields: 1 for an observation age (1 .. K - K // 2), 0 for an action
+#: age (0 .. K // 2), so the totals cover 1 .. K.
+_AGES = {"obs_age": 1, "next_obs_age": 1, "obs_action_age": 0, "next_obs_action_age": 0}
+
+
 def synthetic_batch(key, batch_size, window, obs_size, action_size, learner=None):
     """Random humanoid-sized windows, with the extras ``learner.replay_fields`` names."""
     from dadac_jax.core.types import Batch
@@ -136,7 +141,13 @@ def synthetic_batch(key, batch_size, window, obs_size, action_size, learner=None
     for i, name in enumerate(learner.replay_fields if learner is not None else ()):
         shape = {"action_history": (learner.action_history, action_size), "true_obs": (obs_size,),
                  "next_true_obs": (obs_size,)}.get(name, ())
-        x = jax.random.normal(jax.random.fold_in(ks[5], i), (batch_size, window) + shape)
+        k = jax.random.fold_in(ks[5], i)
+        if name in _AGES:  # DCAC's packet ages: totals 1 .. K (its buffer)
+            half = learner.action_history // 2
+            low, high = (1, learner.action_history - half) if _AGES[name] else (0, half)
+            extras[name] = jax.random.randint(k, (batch_size, window), low, high + 1)
+            continue
+        x = jax.random.normal(k, (batch_size, window) + shape)
         extras[name] = jnp.ones_like(x) if name == "env_stepped" else (
             jnp.zeros_like(x) if name in ("env_terminated", "env_truncated") else x)
     return Batch(

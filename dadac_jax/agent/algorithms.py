@@ -11,17 +11,21 @@ switches of its row:
 | `sac`           | expected value | no              | delayed obs             | the window itself           | 1             |
 | `state_aug_mlp` | expected value | no              | obs + last K actions    | true state, one step        | 1             |
 | `bpql`          | expected value | no              | obs + last d actions    | obs delivered d steps later | d + 1         |
+| `dcac`          | state value    | resampled chain | obs + last K actions + the packet's two ages | its own augmented state | K |
 
 Adding an algorithm is adding a row: its critic and target switches, how
 many past actions its actor reads, which env ``info`` fields the replay must
 keep for it, how its critic sees a replay window and how long that window is.
+DCAC's update is its own (:mod:`dadac_jax.agent.dcac_updates`): a
+state-value critic on the augmented state and a target over a re-drawn
+action chain.
 """
 
 from __future__ import annotations
 
 from typing import Callable, NamedTuple, Optional
 
-from dadac_jax.agent import baselines
+from dadac_jax.agent import baselines, dcac
 
 __all__ = ["Algorithm", "ALGORITHMS", "ALGOS", "ALGO_DESCRIPTIONS", "get"]
 
@@ -36,6 +40,14 @@ def _no_fields(history: int) -> tuple:
 
 def _target_window(target_window: int, history: int) -> int:
     return target_window
+
+
+def _history_input(history: int) -> Callable:
+    return baselines.augment
+
+
+def _history_input_size(obs_size: int, action_size: int, history: int) -> int:
+    return obs_size + history * action_size
 
 
 class Algorithm(NamedTuple):
@@ -56,6 +68,12 @@ class Algorithm(NamedTuple):
         or None: the critic sees the window as sampled.
       window: ``window(target_window, H) -> W``, the replay window to sample
         (``target_window`` = the PMF's length in the target).
+      input_hook: ``input_hook(H) -> policy_input(obs, info)``, the actor's
+        input of an algorithm that reads more than the delayed obs, or None.
+      input_size: ``input_size(O, A, H) -> P``, that input's size.
+      dcac: DCAC's own update (a state-value critic on the actor's input,
+        the target over a re-drawn action chain); the env's packets must
+        carry their ages (``packet_ages``).
     """
 
     name: str
@@ -66,11 +84,9 @@ class Algorithm(NamedTuple):
     replay_fields: Callable = _no_fields
     view: Optional[Callable] = None
     window: Callable = _target_window
-
-    @property
-    def augmented(self) -> bool:
-        """The actor's input is the obs plus past actions (the baselines)."""
-        return self.view is not None
+    input_hook: Optional[Callable] = None
+    input_size: Optional[Callable] = None
+    dcac: bool = False
 
 
 ALGORITHMS = {a.name: a for a in (
@@ -87,12 +103,20 @@ ALGORITHMS = {a.name: a for a in (
               "sent (K = largest total delay), critic on the true undelayed state",
               distributional=False, value_correction=False,
               history=baselines.state_aug_history, replay_fields=baselines.state_aug_fields,
-              view=baselines.state_aug_view),
+              view=baselines.state_aug_view, input_hook=_history_input,
+              input_size=_history_input_size),
     Algorithm("bpql", "BPQL: actor on the delayed obs + last d actions sent (d = assumed constant "
               "delay), beta critic on the obs delivered d steps later",
               distributional=False, value_correction=False,
               history=baselines.bpql_history, replay_fields=baselines.bpql_fields,
-              view=baselines.bpql_view, window=baselines.bpql_window),
+              view=baselines.bpql_view, window=baselines.bpql_window, input_hook=_history_input,
+              input_size=_history_input_size),
+    Algorithm("dcac", "DCAC (Bouteiller et al., ICLR 2021): actor and twin state-value critics on "
+              "the delayed obs + last K actions sent + the packet's observation and action ages; "
+              "the target re-draws the actions that had not yet reached the simulator",
+              distributional=False, value_correction=False, history=dcac.history,
+              replay_fields=dcac.fields, window=dcac.window, input_hook=dcac.policy_input,
+              input_size=dcac.input_size, dcac=True),
 )}
 
 #: The algorithm names, in the table's order.

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dadac_jax.agent import algorithms, baselines, estimators
+from dadac_jax.agent import algorithms, baselines, dcac_updates, estimators
 from dadac_jax.agent.learner_config import Hyperparams, LearnerConfig
 from dadac_jax.agent.learner_state import Learner, LearnerState, Params, PolicyMetrics
 from dadac_jax.agent.networks import (TanhGaussianActor, TwinCritic, action_from_noise,
@@ -95,8 +95,9 @@ def _actor_input(algorithm: algorithms.Algorithm, obs_size: int, action_size: in
     """``(policy_input, policy_input_size, replay_fields)``: the actor's input
     hook and size (the baselines': the obs and the last ``history`` actions
     sent) and the info fields the replay stores, checked."""
-    if algorithm.augmented:
-        default_input, default_size = baselines.augment, obs_size + history * action_size
+    if algorithm.input_hook is not None:
+        default_input = algorithm.input_hook(history)
+        default_size = algorithm.input_size(obs_size, action_size, history)
     else:
         default_input, default_size = default_policy_input, obs_size
     replay_fields = tuple(replay_fields) + algorithm.replay_fields(history)
@@ -129,8 +130,11 @@ def _update_constants(config: LearnerConfig, action_size: int,
 def _make_init(config: LearnerConfig, consts: UpdateConstants, obs_size: int,
                action_size: int, policy_input_size: int, pmf: np.ndarray) -> Callable:
     """``init(key, hparams=None) -> LearnerState``: fresh networks, the target
-    networks their copies, zero Adam moments, ``log_alpha = log(init_alpha)``."""
+    networks their copies, zero Adam moments, ``log_alpha = log(init_alpha)``.
+    DCAC's critics are state values on the actor's input (an empty action)."""
     actor, critic, adam = consts.actor, consts.critic, consts.adam
+    if config.algorithm.dcac:
+        obs_size, action_size = policy_input_size, 0
 
     def init(key: jax.Array, hparams: Optional[Hyperparams] = None) -> LearnerState:
         k_actor, k_critic = jax.random.split(key)
@@ -273,6 +277,45 @@ def _make_steps(consts: UpdateConstants, check: Callable, view: Callable, action
     return critic_step, policy_step, update_cycle
 
 
+def _sequential_cycle(critic_step: Callable, policy_step: Callable, policy_delay: int):
+    """``update_cycle`` as ``policy_delay`` critic steps in order and the
+    policy step after the last: the maths of ``policy_delay`` calls of
+    ``update`` (metrics stacked ``[policy_delay]``)."""
+    def update_cycle(state: LearnerState, batches: Batch, key: jax.Array):
+        lead = jax.tree.leaves(batches)[0].shape[0]
+        if lead != policy_delay:
+            raise ValueError(f"update_cycle takes {policy_delay} stacked batches "
+                             f"(policy_delay), got {lead}")
+        out = []
+        for i, k in enumerate(jax.random.split(key, lead)):
+            k_critic, k_policy = jax.random.split(k)
+            batch = jax.tree.map(lambda x: x[i], batches)
+            state, metrics = critic_step(state, batch, k_critic)
+            if i == lead - 1:
+                state = policy_step(state, batch, k_policy)
+            state, metrics = _with_policy_metrics(state, metrics)
+            out.append(metrics)
+        return state, jax.tree.map(lambda *m: jnp.stack(m), *out)
+
+    return update_cycle
+
+
+def _check_dcac(algorithm: algorithms.Algorithm, delay: delays_lib.DelayDistribution,
+                policy_input: Optional[Callable]) -> None:
+    """DCAC's premises: every total delay at least one step (the first
+    transition of a window never depends on its own action), and its own
+    input (the chain rebuilds it)."""
+    if not algorithm.dcac:
+        return
+    if delay.pmf[0] > 0:
+        raise ValueError(f"dcac needs every total delay (obs + action) to be at least 1 step: "
+                         f"the total delay {delay.name!r} is 0 with probability "
+                         f"{float(delay.pmf[0]):.3g}")
+    if policy_input is not None:
+        raise ValueError("dcac builds its own input (obs, actions sent, the packet's ages): "
+                         "policy_input cannot be replaced")
+
+
 def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
                  delay: delays_lib.DelayLike = None, *,
                  policy_input: Optional[Callable] = None,
@@ -305,6 +348,7 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
     action_size = check_int("action_size", action_size)
     delay = delays_lib.resolve(delay)
     algorithm = config.algorithm
+    _check_dcac(algorithm, delay, policy_input)
     history = config.action_history(delay)
     policy_input, policy_input_size, replay_fields = _actor_input(
         algorithm, obs_size, action_size, history, policy_input, policy_input_size,
@@ -321,9 +365,13 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
     check = _make_batch_check(window, estimator.segment_length, config.algo, delay, obs_size,
                               action_size)
     policy_delay = config.policy_delay
-    critic_step, policy_step, update_cycle = _make_steps(
-        consts, check, lambda batch: critic_view(algorithm, batch, history, policy_input),
-        action_size, policy_delay)
+    if algorithm.dcac:
+        critic_step, policy_step = dcac_updates.make_steps(consts, check, history)
+        update_cycle = _sequential_cycle(critic_step, policy_step, policy_delay)
+    else:
+        critic_step, policy_step, update_cycle = _make_steps(
+            consts, check, lambda batch: critic_view(algorithm, batch, history, policy_input),
+            action_size, policy_delay)
 
     def update(state: LearnerState, batch: Batch, key: jax.Array, do_policy=None):
         """``critic_step``, then ``policy_step`` when ``do_policy`` (default:
@@ -351,4 +399,4 @@ def make_learner(config: LearnerConfig, obs_size: int, action_size: int,
                    pmf=pmf, delay=delay, obs_size=obs_size, action_size=action_size,
                    policy_input_size=policy_input_size, replay_fields=replay_fields,
                    action_history=history, policy_input=policy_input,
-                   actor=consts.actor, critic=consts.critic)
+                   actor=consts.actor, critic=consts.critic, packet_ages=algorithm.dcac)

@@ -243,6 +243,11 @@ class LearnerConfig:
         return algorithms.ALGORITHMS[self.algo]
 
     @property
+    def packet_ages(self) -> bool:
+        """The env's packets must carry their ages (dcac reads them)."""
+        return self.algorithm.dcac
+
+    @property
     def distributional(self) -> bool:
         """Gaussian twin critic with the DSAC-T loss (dadac, dsac)."""
         return self.algorithm.distributional

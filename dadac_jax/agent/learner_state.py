@@ -101,9 +101,9 @@ class Learner(NamedTuple):
         ``policy_input_size``); ``deterministic`` may be a Python or traced
         bool.
       config: the :class:`LearnerConfig`.
-      window: ``K + 1`` for value-correction variants, ``d + 1`` for bpql, 1
-        for sac/dsac/state_aug_mlp; the
-        replay must sample windows at least this long.
+      window: ``K + 1`` for value-correction variants, ``d + 1`` for bpql,
+        ``K`` for dcac, 1 for sac/dsac/state_aug_mlp; the replay must sample
+        windows at least this long.
       pmf: float32 numpy, the PMF used in the target (length ``window`` but
         for the baselines, whose one-step target has length 1); with an
         estimated delay the initial ``state.pmf`` (uniform).
@@ -114,6 +114,8 @@ class Learner(NamedTuple):
         (``envs.make(..., action_history=...)``; 0 unless a baseline).
       policy_input: ``policy_input(obs, info) -> actor input``.
       actor, critic: the flax modules.
+      packet_ages: the env's packets must carry their ages
+        (``envs.make(..., packet_ages=True)``; dcac).
     """
 
     init: Callable
@@ -135,3 +137,4 @@ class Learner(NamedTuple):
     policy_input: Callable
     actor: Any
     critic: Any
+    packet_ages: bool = False

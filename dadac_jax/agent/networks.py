@@ -166,7 +166,8 @@ class CriticOutput(NamedTuple):
 
 
 class CriticHead(nn.Module):
-    """One head: ``(obs, action) -> Q`` or ``(mean, std)`` of the return."""
+    """One head: ``(obs, action) -> Q`` or ``(mean, std)`` of the return; with
+    an empty action (``[..., 0]``) a state value ``V(obs)``."""
 
     hidden_sizes: Sequence[int] = (256, 256, 256)
     activation: str = "gelu"
@@ -182,8 +183,10 @@ class CriticHead(nn.Module):
         act = get_activation(self.activation)
         width = self.hidden_sizes[0]
         dot = dense_dot_general(self.matmul_dtype)
-        x = act(nn.Dense(width, dot_general=dot, name="obs_in")(obs)
-                + nn.Dense(width, use_bias=False, dot_general=dot, name="action_in")(action))
+        x = nn.Dense(width, dot_general=dot, name="obs_in")(obs)
+        if action.shape[-1]:  # an empty action: a state value (DCAC)
+            x = x + nn.Dense(width, use_bias=False, dot_general=dot, name="action_in")(action)
+        x = act(x)
         out = MLP(self.hidden_sizes[1:], 2 if self.distributional else 1, self.activation,
                   self.matmul_dtype, name="mlp")(x)
         if not self.distributional:

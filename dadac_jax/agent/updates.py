@@ -40,6 +40,7 @@ __all__ = [
     "critic_update",
     "policy_loss",
     "policy_update",
+    "finish_policy_step",
 ]
 
 
@@ -256,13 +257,7 @@ def policy_loss(actor, critic, actor_params, critic_params, actor_input: jax.Arr
 def policy_update(consts: UpdateConstants, state: LearnerState, view: baselines.CriticView,
                   key: jax.Array) -> LearnerState:
     """Actor (:func:`policy_loss`) and temperature steps on the window's
-    first state, then the Polyak updates of the target critic (``tau``)
-    and, with ``target_policy``, of the target actor.
-
-    Temperature: ``L_alpha = mean[-log_alpha (log pi + target_entropy)]``
-    (:func:`dadac_jax.agent.losses.temperature_loss`); Polyak:
-    ``theta' <- (1 - tau) theta' + tau theta``.
-    """
+    first state, then the Polyak updates (:func:`finish_policy_step`)."""
     hp = state.hparams
     params = state.params
     alpha = jnp.exp(params.log_alpha)
@@ -272,10 +267,26 @@ def policy_update(consts: UpdateConstants, state: LearnerState, view: baselines.
     (a_loss, log_prob), a_grads = jax.value_and_grad(
         lambda ap: policy_loss(consts.actor, consts.critic, ap, params.critic, actor_input, obs0,
                                mask0, alpha, key), has_aux=True)(params.actor)
+    return finish_policy_step(consts, state, a_loss, a_grads, log_prob, mask0)
+
+
+def finish_policy_step(consts: UpdateConstants, state: LearnerState, a_loss: jax.Array,
+                       a_grads, log_prob: jax.Array, mask: jax.Array) -> LearnerState:
+    """The actor's Adam step on ``a_grads``, the temperature step on
+    ``log_prob [B]`` (``log pi(a|x)`` at the samples' first states, ``mask``
+    the valid ones) and the Polyak updates of the target critic (``tau``)
+    and, with ``target_policy``, of the target actor.
+
+    Temperature: ``L_alpha = mean[-log_alpha (log pi + target_entropy)]``
+    (:func:`dadac_jax.agent.losses.temperature_loss`); Polyak:
+    ``theta' <- (1 - tau) theta' + tau theta``.
+    """
+    hp = state.hparams
+    params = state.params
     actor_params, actor_opt = adam_step(params.actor, a_grads, state.actor_opt,
                                         hp.actor_lr, consts.adam)
     al_loss, al_grad = jax.value_and_grad(lambda la: losses.masked_mean(
-        losses.temperature_loss(la, log_prob, hp.target_entropy), mask0))(params.log_alpha)
+        losses.temperature_loss(la, log_prob, hp.target_entropy), mask))(params.log_alpha)
     log_alpha, alpha_opt = adam_step(params.log_alpha, al_grad, state.alpha_opt,
                                      hp.alpha_lr, consts.adam)
     target_critic = optax.incremental_update(params.critic, state.target_critic, hp.tau)
@@ -283,7 +294,7 @@ def policy_update(consts: UpdateConstants, state: LearnerState, view: baselines.
     if consts.target_policy:
         tau_pi = hp.tau if consts.target_policy_tau is None else consts.target_policy_tau
         target_actor = optax.incremental_update(actor_params, target_actor, tau_pi)
-    last = PolicyMetrics(a_loss, al_loss, -losses.masked_mean(log_prob, mask0))
+    last = PolicyMetrics(a_loss, al_loss, -losses.masked_mean(log_prob, mask))
     return state._replace(params=Params(actor_params, params.critic, log_alpha),
                           target_critic=target_critic, actor_opt=actor_opt,
                           alpha_opt=alpha_opt, last_policy=last, target_actor=target_actor)

@@ -155,6 +155,7 @@ class TrainConfig:
         except ValueError as e:
             raise ValueError(f"total delay (obs_delay + action_delay): {e}") from None
         self._check_delay_estimation()
+        self._check_dcac()
         if self.layout not in LAYOUTS:
             raise ValueError(f"unknown layout {self.layout!r}; valid: {', '.join(LAYOUTS)}")
         if self.warmup_actions not in WARMUP_ACTIONS:
@@ -175,6 +176,22 @@ class TrainConfig:
             flag = option("vectorization", repr(self.vectorization), self.vectorization)
             raise ConfigError(f"{flag} applies to Gymnasium envs (gym:<id>), which step on the "
                               f"host; env {self.env!r} steps inside the compiled program")
+
+    def _check_dcac(self) -> None:
+        """DCAC reads the delays from the packets: every total delay at least
+        one step, the env's own delay (no assumed one), no drift."""
+        if not self.learner.packet_ages:
+            return
+        total = self.total_delay()
+        if total.pmf[0] > 0:
+            raise ConfigError(f"{option('algo', 'dcac', 'dcac')} needs every total delay (obs + "
+                              f"action) to be at least 1 step; the total delay {total.name!r} is 0 "
+                              f"with probability {float(total.pmf[0]):.3g}")
+        for name in ("assumed_delay", "obs_delay_switch"):
+            if getattr(self, name) is not None:
+                raise ConfigError(f"{option(name)} does not apply to dcac: it reads each "
+                                  "packet's delays, and its buffer is the env's largest total "
+                                  "delay")
 
     def _check_delay_estimation(self) -> None:
         """The estimator's settings, and the observation-delay switch."""
@@ -286,6 +303,8 @@ class TrainConfig:
 
         kwargs = dict(self.env_kwargs)
         kwargs.setdefault("action_history", self.learner.action_history(self.learner_delay()))
+        if self.learner.packet_ages:
+            kwargs.setdefault("packet_ages", True)
         if self.obs_switch is not None:
             kwargs.setdefault("obs_delay_switch", self.env_delay_switch())
         return envs_lib.make(self.env, obs_delay=self.obs_delay, action_delay=self.action_delay,

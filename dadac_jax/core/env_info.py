@@ -38,7 +38,7 @@ class Field(NamedTuple):
       next_of: for a ``"step"`` field that is the pre-reset next value of a
         ``"state"`` field, that field's name.
       optional: present only when the env is asked for it
-        (``action_history=H > 0``, ``record_delays=True``).
+        (``action_history=H > 0``, ``record_delays=True``, ``packet_ages=True``).
       doc: what it holds.
     """
 
@@ -55,6 +55,9 @@ FIELDS = (
     Field("true_obs", "state", doc="the simulator's current, undelayed observation"),
     Field("action_history", "state", optional=True,
           doc="the last H actions sent, oldest first [H, A]"),
+    Field("obs_action_age", "state", optional=True,
+          doc="steps from the send of the action that produced the held observation to the "
+              "observation's creation (packet_ages=True)"),
     Field("env_reward", "step", doc="the simulator's reward this step (0 while frozen)"),
     Field("env_terminated", "step", doc="the simulator's own termination flag after the step"),
     Field("env_truncated", "step", doc="the simulator's own time-limit flag after the step"),
@@ -66,6 +69,10 @@ FIELDS = (
           doc="the simulator's observation before any auto-reset"),
     Field("next_action_history", "step", next_of="action_history", optional=True,
           doc="the action history after this step's action, before any reset"),
+    Field("next_obs_age", "step", next_of="obs_age", optional=True,
+          doc="obs_age before any reset (packet_ages=True)"),
+    Field("next_obs_action_age", "step", next_of="obs_action_age", optional=True,
+          doc="obs_action_age before any reset (packet_ages=True)"),
     Field("obs_arrivals", "step",
           doc="per delay d, the observation packets that reached the agent this step with "
               "delay d [K_o + 1] (before any reset)"),

@@ -80,6 +80,9 @@ def act_on_obs(learner, params, obs, info, key=None, deterministic: bool = True,
         raise ValueError(f"this policy acts on the observation and the last "
                          f"{learner.action_history} actions sent, but the info given has no "
                          f"'action_history': {missing_history}")
+    if learner.packet_ages and "obs_action_age" not in info:
+        raise ValueError(f"this policy reads each packet's observation and action ages, but the "
+                         f"info given has no 'obs_action_age': {missing_history}")
     policy_input = learner.policy_input
     for _ in range(obs.ndim - 1):
         policy_input = jax.vmap(policy_input)
@@ -91,7 +94,9 @@ def act_on_state(learner, params, state, key, deterministic: bool = True) -> jax
     """:func:`act_on_obs` for a delayed env state (one, or a batch)."""
     return act_on_obs(learner, params, state.obs, state.info, key, deterministic,
                       missing_history="make the env with envs.make(..., action_history="
-                      f"{learner.action_history}) (Policy.make_env does)")
+                      f"{learner.action_history}"
+                      f"{', packet_ages=True' if learner.packet_ages else ''}) "
+                      "(Policy.make_env does)")
 
 
 def run_episodes(env, act: Callable, params, key: jax.Array, episodes: int,

@@ -142,7 +142,7 @@ def host_envs(config: TrainConfig, make: Callable, count: int, history: int, obs
     reported = config.learner.max_delay if config.learner.estimated_delay else 0
     return host.HostEnvs(make, count, obs_delay, action_delay, name=config.env,
                          action_history=history, vectorization=vectorization,
-                         reported_max_delay=reported)
+                         reported_max_delay=reported, packet_ages=config.learner.packet_ages)
 
 
 def check_host_config(config: TrainConfig) -> None:
@@ -161,9 +161,10 @@ def check_host_config(config: TrainConfig) -> None:
 class _StateKeys:
     """The state keys of ``info`` a host run keeps in :class:`EnvView`."""
 
-    def __init__(self, history: int):
+    def __init__(self, history: int, packet_ages: bool = False):
         self.keys = tuple(f.name for f in env_info.FIELDS if f.describes == "state"
-                          and (history or f.name != "action_history"))
+                          and (history or f.name != "action_history")
+                          and (packet_ages or f.name != "obs_action_age"))
 
     def view(self, obs, info: dict, shape) -> EnvView:
         return EnvView(jnp.asarray(obs).reshape(shape + obs.shape[1:]),
@@ -419,7 +420,7 @@ def describe(config: TrainConfig, make: Callable) -> Described:
     envs of ``make``, from one env, reset and stepped once (a run directory
     is read back without building the run's envs)."""
     history = config.learner.action_history(config.learner_delay())
-    keys = _StateKeys(history)
+    keys = _StateKeys(history, config.learner.packet_ages)
     probe = host_envs(config, make, 1, history, config.obs_delay, config.action_delay)
     try:
         if probe.episode_length is None:
@@ -463,7 +464,7 @@ def evaluate_on_host(envs, act, learner_states, seed_keys, episodes: int, watch=
     reset (``action`` and ``reward`` None) and after each step, before
     ``alive [S * episodes]`` drops the envs whose episode that step ended
     (a recording's hook: ``envs.render()`` is the frame of that moment)."""
-    keys = _StateKeys(envs.action_history)
+    keys = _StateKeys(envs.action_history, getattr(envs, "packet_ages", False))
     s = int(np.shape(seed_keys)[0])
     seeds = [x for k in seed_keys for x in episode_seeds(k, episodes)]
     obs, info = envs.reset(seeds)

@@ -114,6 +114,9 @@ def build(config: TrainConfig, env=None, obs_size: Optional[int] = None) -> Comp
     obs_size = env.observation_size if obs_size is None else int(obs_size)
     told = config.learner_delay() if config.assumed_delay is not None else env.total_delay
     learner = learner_lib.make_learner(config.learner, obs_size, env.action_size, told)
+    if learner.packet_ages and not getattr(env, "packet_ages", False):
+        raise ValueError(f"{config.learner.algo} reads each packet's ages, but the env does not "
+                         "report them (envs.make(..., packet_ages=True))")
     have = getattr(env, "action_history", 0)
     if learner.action_history and have != learner.action_history:
         raise ValueError(f"{config.learner.algo} acts on the last {learner.action_history} actions "

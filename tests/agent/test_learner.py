@@ -41,6 +41,10 @@ def random_extras(learner, key, window, b=B):
               "env_truncated": (), "env_stepped": ()}
     out = {}
     for i, name in enumerate(learner.replay_fields):
+        if name.endswith("age"):  # DCAC's packet ages: observation 1..2, action 0..1
+            low = 1 if name.endswith("obs_age") else 0
+            out[name] = jax.random.randint(jax.random.fold_in(key, i), (b, window), low, low + 2)
+            continue
         x = jax.random.normal(jax.random.fold_in(key, i), (b, window) + shapes[name])
         out[name] = (x > 1.5).astype(jnp.float32) if name in ("env_terminated", "env_truncated") \
             else (x > -1.5).astype(jnp.float32) if name == "env_stepped" else x

@@ -18,7 +18,8 @@ it receives the flag. 25-step episodes, time-limit truncation.
   credits each action with the reward of an earlier one, and nothing the
   agent observes next depends on its action, so its critic is flat in the
   action and it cannot learn; the value-corrected target (DADAC, SAC + VC)
-  mixes the offsets the reward can arrive at and learns ``a = x``.
+  mixes the offsets the reward can arrive at and learns ``a = x``; so does
+  DCAC, from the action buffer and the packet ages the env reports.
 """
 
 from typing import Callable, NamedTuple
@@ -54,12 +55,15 @@ class EnvState(NamedTuple):
     held: jax.Array        # creation step of the held packet (-1: initial obs)
     obs: jax.Array         # [1] held observation
     key: jax.Array
+    hist: jax.Array        # [K, 1] the last K actions sent, oldest first (DCAC's buffer)
+    age: jax.Array         # the held packet's age (obs_age)
 
 
 class Task(NamedTuple):
     delay: delays.DelayDistribution  # observation delay (no action delay: the total)
     reset: Callable                  # key -> EnvState
-    step: Callable                   # (state, action [1]) -> (state after any reset, (reward, obs, done))
+    step: Callable                   # (state, action [1]) -> (state after any reset,
+    #                                   (reward, obs, done, the held packet's age before any reset))
 
 
 def make_env(delay: delays.DelayDistribution, match: bool = False) -> Task:
@@ -73,7 +77,7 @@ def make_env(delay: delays.DelayDistribution, match: bool = False) -> Task:
         z = jnp.zeros((k_max + 1,))
         return EnvState(x, jnp.int32(0), jnp.int32(0), jnp.full((k_max + 1,), -2),
                         jnp.zeros((k_max + 1,), jnp.int32), z, z, jnp.zeros((k_max + 1,), bool),
-                        jnp.int32(-1), x[None], k_next)
+                        jnp.int32(-1), x[None], k_next, jnp.zeros((k_max, 1)), jnp.int32(0))
 
     def step(s: EnvState, action):
         k_d, k_reset, k_next = jax.random.split(s.key, 3)
@@ -97,12 +101,26 @@ def make_env(delay: delays.DelayDistribution, match: bool = False) -> Task:
         reward = jnp.sum(jnp.where((created > s.held) & (created <= held), prew, 0.0))
         obs = jnp.where(got, px[newest], s.obs[0])[None]
         done = got & pflag[newest]
-        stepped = EnvState(x, sim_t, s.t + 1, created, arrive, px, prew, pflag, held, obs, k_next)
+        age = (s.t - held).astype(jnp.int32)
+        hist = jnp.concatenate([s.hist[1:], action[None]], axis=0)
+        stepped = EnvState(x, sim_t, s.t + 1, created, arrive, px, prew, pflag, held, obs, k_next,
+                           hist, age)
         fresh = reset(k_reset)
         nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
-        return nxt, (reward, obs, done)
+        return nxt, (reward, obs, done, age)
 
     return Task(delay, reset, step)
+
+
+def state_info(s: EnvState) -> dict:
+    """The env info fields of the states ``s`` (batched): the buffer and the
+    packet's ages (no action delay: the producing action was sent at the
+    packet's creation step, so its action age is 0)."""
+    return {"action_history": s.hist, "obs_age": s.age, "obs_action_age": jnp.zeros_like(s.age)}
+
+
+def actor_input(learner, s: EnvState) -> jax.Array:
+    return jax.vmap(learner.policy_input)(s.obs, state_info(s))
 
 
 POINT = make_env(delays.uniform(0, 2))
@@ -119,14 +137,14 @@ def make_setup(algo, task=POINT, matmul_dtype="float32", **estimator):
 
 
 def evaluate(policy, key, task=POINT, episodes=64):
-    """Mean return of ``policy(obs [E, 1], key) -> action [E, 1]`` over full episodes."""
+    """Mean return of ``policy(states [E], key) -> action [E, 1]`` over full episodes."""
     keys = jax.random.split(key, episodes + 1)
     state = jax.vmap(task.reset)(keys[1:])
 
     def body(carry, k):
         state, ret, alive = carry
-        action = policy(state.obs, k)
-        state, (reward, _, done) = jax.vmap(task.step)(state, action)
+        action = policy(state, k)
+        state, (reward, _, done, _) = jax.vmap(task.step)(state, action)
         ret = ret + jnp.where(alive, reward, 0.0)
         return (state, ret, alive & ~done), None
 
@@ -141,7 +159,8 @@ def policy_returns(learner, params, key, task=POINT):
     ``params`` (leaves stacked on a leading axis), in one program: its mean
     returns and whether any episode was still running."""
     def one(p):
-        return evaluate(lambda o, k: learner.act(p, o, k, deterministic=True), key, task)
+        return evaluate(lambda s, k: learner.act(p, actor_input(learner, s), k, deterministic=True),
+                        key, task)
     returns, alive = jax.jit(jax.vmap(one))(params)
     return np.asarray(returns), np.asarray(alive)
 
@@ -154,7 +173,8 @@ def random_return(key, task=POINT) -> float:
     k = (id(task), tuple(np.asarray(jax.random.key_data(key)).tolist()))
     if k not in _RANDOM_RETURNS:
         _RANDOM_RETURNS[k] = float(evaluate(
-            lambda o, k: jax.random.uniform(k, o.shape, minval=-1.0, maxval=1.0), key, task)[0])
+            lambda s, k: jax.random.uniform(k, s.obs.shape, minval=-1.0, maxval=1.0), key,
+            task)[0])
     return _RANDOM_RETURNS[k]
 
 
@@ -165,8 +185,16 @@ def stack(*trees):
 def make_run(learner, replay, task=POINT, iterations=300, warmup=60, updates_per_step=4):
     """``run(key) -> (initial learner state, trained state, metrics)``: pure, so
     it can be jitted, or vmapped over seeds."""
+    k = task.delay.max_delay
+    zero_age = jnp.zeros((), jnp.int32)
+    fields = learner.replay_fields
+    extras = lambda h, age, next_age: {  # noqa: E731
+        name: v for name, v in dict(action_history=h, obs_age=age, obs_action_age=0 * age,
+                                    next_obs_age=next_age, next_obs_action_age=0 * age).items()
+        if name in fields}
     example = Transition(jnp.zeros((1,)), jnp.zeros((1,)), jnp.zeros(()), jnp.zeros((1,)),
-                         jnp.zeros((), bool), jnp.zeros((), bool))
+                         jnp.zeros((), bool), jnp.zeros((), bool),
+                         extras(jnp.zeros((k, 1)), zero_age, zero_age))
 
     length, batch_size = learner.config.segment_length, learner.config.batch_size
     if length == 1:
@@ -178,12 +206,13 @@ def make_run(learner, replay, task=POINT, iterations=300, warmup=60, updates_per
         ls, rs, es = carry
         i, k = inp
         k_act, k_rand, k_upd = jax.random.split(k, 3)
-        policy_a = learner.act(ls.params, es.obs, k_act)
+        policy_a = learner.act(ls.params, actor_input(learner, es), k_act)
         random_a = jax.random.uniform(k_rand, (N_ENVS, 1), minval=-1.0, maxval=1.0)
         action = jnp.where(i < warmup, random_a, policy_a)
-        nes, (reward, next_obs, done) = jax.vmap(task.step)(es, action)
+        nes, (reward, next_obs, done, next_age) = jax.vmap(task.step)(es, action)
         rs = replay.add(rs, Transition(es.obs, action, reward, next_obs,
-                                       jnp.zeros_like(done), done))
+                                       jnp.zeros_like(done), done,
+                                       extras(es.hist, es.age, next_age)))
 
         def one_update(ls, k):
             k_s, k_u = jax.random.split(k)
@@ -218,7 +247,7 @@ def test_test_env_conserves_reward_and_ends_episodes():
     step = jax.jit(POINT.step)
     for t in range(HORIZON + POINT.delay.max_delay + 1):
         x_before, frozen = s.x, s.sim_t >= HORIZON
-        s2, (r, _, done) = step(s, jnp.array([0.3]))
+        s2, (r, _, done, _) = step(s, jnp.array([0.3]))
         if not frozen:
             total_env += -abs(float(jnp.clip(x_before + 0.075, -2, 2)))
         total_agent += float(r)
@@ -285,13 +314,15 @@ def test_cheap_estimators_learn_when_the_reward_arrives_late(algo, estimator):
 
 
 @pytest.mark.slow
-def test_value_correction_learns_when_the_reward_arrives_late():
+def test_delay_aware_targets_learn_when_the_reward_arrives_late():
     """On MATCH, DADAC and SAC + VC (every seed) reach a return that SAC, DSAC,
     the random and the frozen policies do not come near: the value correction
-    is what learns here. Seeds vmapped in one program per variant."""
+    is what learns here. So does DCAC, whose target re-draws the actions whose
+    rewards had not yet arrived and whose critic sees the actions in flight.
+    Seeds vmapped in one program per variant."""
     k_eval = jax.random.key(123)
     returns = {}
-    for algo in ("dadac", "sac_vc", "sac", "dsac"):
+    for algo in ("dadac", "sac_vc", "dcac", "sac", "dsac"):
         returns[algo], untrained = match_returns(algo)
         if algo == "dadac":
             frozen = untrained
@@ -302,6 +333,6 @@ def test_value_correction_learns_when_the_reward_arrives_late():
     bound = -3.0
     assert random_ret < bound - 5 and np.all(frozen < bound - 5)
     naive_best = max(returns["sac"].max(), returns["dsac"].max())
-    for algo in ("dadac", "sac_vc"):
+    for algo in ("dadac", "sac_vc", "dcac"):
         assert np.all(returns[algo] > bound), (algo, returns)
         assert returns[algo].min() > naive_best + 4.0, (algo, returns)

@@ -70,9 +70,10 @@ def test_spaces_a_learner_cannot_take_are_refused_by_name(env, says):
 
 def test_the_batch_steps_as_the_delayed_envs_one_by_one_with_the_transforms_auto_reset():
     obs_d, act_d, H, count, T = [0.2, 0.5, 0.3], [0.6, 0.4], 2, 3, 80
-    batch = host.HostEnvs(walk, count, obs_d, act_d, action_history=H, record_delays=True)
+    batch = host.HostEnvs(walk, count, obs_d, act_d, action_history=H, record_delays=True,
+                          packet_ages=True)
     singles = [DelayedEnv(walk(), obs_delay=obs_d, action_delay=act_d, action_history=H,
-                          record_delays=True) for _ in range(count)]
+                          record_delays=True, packet_ages=True) for _ in range(count)]
     assert (batch.observation_size, batch.action_size, batch.episode_length) == (2, 1, 9)
     assert batch.total_delay.max_delay == 3 and (batch.obs_arrivals_size,
                                                  batch.action_arrivals_size) == (3, 2)
@@ -95,7 +96,7 @@ def test_the_batch_steps_as_the_delayed_envs_one_by_one_with_the_transforms_auto
                 ends += 1
                 o, now = env.reset()
             np.testing.assert_array_equal(obs[i], o, err_msg=f"step {t}, env {i}")
-            assert set(info) == set(step_info)
+            assert set(info) == set(step_info) and "obs_action_age" in info
             for k in info:  # a step key from the step, a state key from the state after it
                 want = step_info[k] if k in STEP_INFO_KEYS else now[k]
                 np.testing.assert_allclose(info[k][i], np.asarray(want, np.float64),

@@ -286,7 +286,7 @@ def test_agrees_with_the_jax_transform_step_by_step():
     L, T, H = 20, 400, 3
     obs_d, act_d = delays.get("double_gaussian"), delays.get("gamma")
     jenv = DelayWrapper(EpisodeWrapper(CounterBrax(), L, 1), obs_delay=obs_d, action_delay=act_d,
-                        record_delays=True, action_history=H)
+                        record_delays=True, action_history=H, packet_ages=True)
     acts = _actions(6, T)
 
     def body(s, a):
@@ -301,7 +301,8 @@ def test_agrees_with_the_jax_transform_step_by_step():
 
     draws = iter(zip(j_da.tolist(), j_do.tolist()))
     penv = DelayedEnv(CounterEnv(limit=L), obs_delay=obs_d.pmf, action_delay=act_d.pmf,
-                      delay_source=lambda: next(draws), action_history=H, record_delays=True)
+                      delay_source=lambda: next(draws), action_history=H, record_delays=True,
+                      packet_ages=True)
     obs, info = penv.reset()
     np.testing.assert_array_equal(obs, np.asarray(s0.obs))
     assert set(info) == set(s0.info)  # the same contract, key for key

@@ -8,7 +8,9 @@ delivered observation, reward, done flag, ages and flags.
 
 The simulator is a tiny deterministic env whose observation identifies the
 packet: ``[sim step n, applied action u, episode id r0]``, reward ``u``
-(integers, so float32 sums are exact), terminates when ``u == 7``.
+(integers, so float32 sums are exact), terminates when ``u == 7``. Each
+packet also carries the send step of the action that produced it (the
+packet ages DCAC reads).
 """
 
 from __future__ import annotations
@@ -64,7 +66,9 @@ class ReferenceDelayedEnv:
         self.action_packets = []           # (sent, arrive, action)
         self.applied, self.applied_sent = 0.0, -1
         self.obs_packets = []              # dicts
-        self.held = dict(sent=-1, obs=list(self.sim), cum=0.0, term=False, trunc=False)
+        self.producer = -1                 # send step of the action behind self.sim
+        self.held = dict(sent=-1, obs=list(self.sim), cum=0.0, term=False, trunc=False,
+                         act_sent=-1)
         return list(self.sim)
 
     def step(self, a: float, d_a: int, d_o: int) -> dict:
@@ -81,6 +85,7 @@ class ReferenceDelayedEnv:
         stepped = not self.frozen
         if stepped:
             u = self.applied
+            self.producer = self.applied_sent
             self.sim = [self.sim[0] + 1, u, self.sim[2]]
             env_reward = u
             term = u == TERM_ACTION
@@ -92,7 +97,7 @@ class ReferenceDelayedEnv:
         self.cum += env_reward
         # 4: observation packet (a copy of the final one while frozen).
         self.obs_packets.append(dict(sent=t, arrive=t + d_o, obs=list(self.sim), cum=self.cum,
-                                     term=self.term, trunc=self.trunc))
+                                     term=self.term, trunc=self.trunc, act_sent=self.producer))
         # 5: the agent keeps the newest arrived packet.
         arrived = [p for p in self.obs_packets if p["arrive"] <= t]
         self.obs_packets = [p for p in self.obs_packets if p["arrive"] > t]
@@ -111,7 +116,8 @@ class ReferenceDelayedEnv:
                    terminated=float(self.held["term"]),
                    truncated=float(self.held["trunc"]), true_obs=list(self.sim),
                    next_obs=list(self.held["obs"]), next_true_obs=list(self.sim),
-                   obs_arrivals=obs_arrivals, action_arrivals=action_arrivals)
+                   obs_arrivals=obs_arrivals, action_arrivals=action_arrivals,
+                   obs_action_age=self.held["sent"] - self.held["act_sent"])
         self.t += 1
         return out
 
@@ -119,7 +125,7 @@ class ReferenceDelayedEnv:
 def _make(obs_delay, action_delay, episode_length, sim_reset="fresh", history=0):
     sim = EpisodeWrapper(CounterEnv(), episode_length, 1)
     return DelayWrapper(sim, obs_delay, action_delay, action_history=history, auto_reset=True,
-                        sim_reset=sim_reset, record_delays=True)
+                        sim_reset=sim_reset, record_delays=True, packet_ages=True)
 
 
 def _actions(seed, n):
@@ -176,6 +182,9 @@ def test_matches_reference(label, obs_delay, action_delay, sim_reset):
         np.testing.assert_array_equal(info["next_action_history"][t][:, 0], hist, err_msg=where)
         assert rew[t] == r["reward"], where
         assert done[t] == r["done"], where
+        # the packet's ages before any reset: the producing action is a_{t - age - action age}
+        assert info["next_obs_age"][t] == r["obs_age"], where
+        assert info["next_obs_action_age"][t] == r["obs_action_age"], where
         for k in ("env_reward", "env_terminated", "env_truncated", "env_stepped", "terminated",
                   "truncated"):
             assert info[k][t] == r[k], (where, k)
@@ -188,6 +197,7 @@ def test_matches_reference(label, obs_delay, action_delay, sim_reset):
             r0 = float(obs[t][2]) if sim_reset == "fresh" else float(s0.obs[2])
             np.testing.assert_array_equal(obs[t], ref.reset(r0), err_msg=where)
             assert info["obs_age"][t] == 0 and info["action_age"][t] == 0, where
+            assert info["obs_action_age"][t] == 0, where
             np.testing.assert_array_equal(info["true_obs"][t], obs[t])
             np.testing.assert_array_equal(info["action_history"][t], 0.0)
             hist = [0.0] * 3
@@ -196,6 +206,7 @@ def test_matches_reference(label, obs_delay, action_delay, sim_reset):
             np.testing.assert_array_equal(info["true_obs"][t], r["true_obs"], err_msg=where)
             assert info["obs_age"][t] == r["obs_age"], where
             assert info["action_age"][t] == r["action_age"], where
+            assert info["obs_action_age"][t] == r["obs_action_age"], where
             np.testing.assert_array_equal(info["action_history"][t][:, 0], hist, err_msg=where)
     assert episodes >= 10, episodes
     np.testing.assert_array_equal(s0.info["obs_arrivals"], 0)
