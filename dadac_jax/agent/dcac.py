@@ -1,6 +1,6 @@
 """DCAC, the Delay-Correcting Actor-Critic (Bouteiller, Ramstedt et al.,
 "Reinforcement Learning with Random Delays", ICLR 2021), as pure functions
-(docs/design.md section 5.3).
+(docs/design.md section 5, "DCAC").
 
 **Augmented state.** The agent acts on what it knows of the delays::
 
