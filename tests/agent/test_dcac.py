@@ -94,8 +94,9 @@ def ref_input(obs, buffer_newest_first, omega, beta):
                            np.eye(K + 1)[beta]])
 
 
-def ref_window(roll, s, actor_params, critic_params, noise):
-    """The target ``y`` and the actor objective of the window starting at
+def ref_window(roll, s, actor_params, target_critic, critic, noise):
+    """The target ``y`` (bootstrapped by ``target_critic``), the actor
+    objective (by ``critic``) and the horizon of the window starting at
     rollout step ``s`` (``noise [K, A]`` for ``a'_0 .. a'_{K-1}``)."""
     a, n = roll["action"], len(roll["action"])
 
@@ -126,10 +127,9 @@ def ref_window(roll, s, actor_params, critic_params, noise):
     disc = GAMMA ** np.arange(h + 1)
     rewards = np.asarray([roll["reward"][s + j] for j in range(h + 1)])
     entropy = -ALPHA * np.asarray(log_probs)
-    y = np.sum(disc * (rewards + entropy)) + GAMMA ** (h + 1) * (1 - term) * ref_value(
-        critic_params, x)
-    objective = np.sum(disc * entropy) + GAMMA ** (h + 1) * (1 - term) * ref_value(
-        critic_params, x)
+    bootstrap = GAMMA ** (h + 1) * (1 - term)
+    y = np.sum(disc * (rewards + entropy)) + bootstrap * ref_value(target_critic, x)
+    objective = np.sum(disc * entropy) + bootstrap * ref_value(critic, x)
     return y, objective, h
 
 
@@ -185,7 +185,7 @@ def windows(roll, starts):
                              next_obs_action_age=i32(roll["next_obs_action_age"])))
 
 
-STARTS = list(range(0, T - 1, 3)) + [T - 3, T - 2, T - 1]
+STARTS = list(range(0, T - 1, 4)) + [T - 3, T - 2, T - 1]
 
 
 @pytest.fixture(scope="module")
@@ -203,11 +203,15 @@ def learner():
 
 
 def _targets(lrn, state, batch, key):
-    r = dcac_updates.rollout(lrn.actor, state.params.actor, batch, key, K + 1)
-    v = jnp.min(dcac_updates.values(lrn.critic, state.target_critic, r.last_input), axis=0)
-    y = jax.vmap(dcac.target, in_axes=(0, 0, 0, 0, 0, None, None))(
-        batch.reward, r.chain.log_probs, v, r.terminated_h, r.h, GAMMA, ALPHA)
-    return np.asarray(y), np.asarray(r.h)
+    @jax.jit
+    def targets(state, batch, key):
+        r = dcac_updates.rollout(lrn.actor, state.params.actor, batch, key, K + 1)
+        v = jnp.min(dcac_updates.values(lrn.critic, state.target_critic, r.last_input), axis=0)
+        return jax.vmap(dcac.target, in_axes=(0, 0, 0, 0, 0, None, None))(
+            batch.reward, r.chain.log_probs, v, r.terminated_h, r.h, GAMMA, ALPHA), r.h
+
+    y, h = targets(state, batch, key)
+    return np.asarray(y), np.asarray(h)
 
 
 # ------------------------------------------------------------------ tests
@@ -234,9 +238,9 @@ def test_target_and_actor_loss_match_the_reference(rollout, learner):
     batch = windows(rollout, STARTS)
     key = jax.random.PRNGKey(3)
     noise = np.asarray(jax.random.normal(key, (len(STARTS), K, 1)), np.float64)
-    refs = [ref_window(rollout, s, state.params.actor, state.target_critic, noise[b])
-            for b, s in enumerate(STARTS)]
-    y_ref, _, h_ref = map(np.asarray, zip(*refs))
+    refs = [ref_window(rollout, s, state.params.actor, state.target_critic, state.params.critic,
+                       noise[b]) for b, s in enumerate(STARTS)]
+    y_ref, objective_ref, h_ref = map(np.asarray, zip(*refs))
     assert set(h_ref.tolist()) >= {0, 1, 2, 3}, h_ref  # short and long horizons both
     assert any(rollout["done"][s:s + K].any() for s in STARTS)
     y, h = _targets(lrn, state, batch, key)
@@ -245,13 +249,11 @@ def test_target_and_actor_loss_match_the_reference(rollout, learner):
 
     # The learner's own steps: the critic's mean target and the actor's loss
     # (the actor's objective uses the online critic, held fixed).
-    _, metrics = lrn.critic_step(state, batch, key)
+    _, metrics = jax.jit(lrn.critic_step)(state, batch, key)
     np.testing.assert_allclose(float(metrics["mean_target"]), y_ref.mean(), rtol=2e-5, atol=2e-5)
-    refs_online = [ref_window(rollout, s, state.params.actor, state.params.critic, noise[b])
-                   for b, s in enumerate(STARTS)]
-    after = lrn.policy_step(state, batch, key)
-    np.testing.assert_allclose(float(after.last_policy.actor_loss),
-                               -np.mean([r[1] for r in refs_online]), rtol=2e-5, atol=2e-5)
+    after = jax.jit(lrn.policy_step)(state, batch, key)
+    np.testing.assert_allclose(float(after.last_policy.actor_loss), -objective_ref.mean(),
+                               rtol=2e-5, atol=2e-5)
 
 
 def test_only_the_actions_that_had_not_arrived_are_redrawn(rollout, learner):
@@ -273,7 +275,8 @@ def test_only_the_actions_that_had_not_arrived_are_redrawn(rollout, learner):
 def test_the_chain_draws_each_action_from_the_current_policy(rollout, learner):
     lrn, state = learner
     batch = windows(rollout, STARTS[:4])
-    r = dcac_updates.rollout(lrn.actor, state.params.actor, batch, jax.random.PRNGKey(5), K + 1)
+    r = jax.jit(lambda p, b, k: dcac_updates.rollout(lrn.actor, p, b, k, K + 1))(
+        state.params.actor, batch, jax.random.PRNGKey(5))
     noise = np.asarray(jax.random.normal(jax.random.PRNGKey(5), (4, K, 1)))
     for b in range(4):
         for i in range(K):

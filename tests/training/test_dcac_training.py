@@ -16,6 +16,9 @@ import dadac_jax
 from tests.support.runs import TINY_FLAGS, cli_refusal, main, train_rows
 
 STEPS = 200
+#: A short total delay (1..2 steps): the trainer's wiring, not the maths
+#: (test_dcac.py), is what runs here, and the chain of K = 2 compiles fast.
+DELAY = ["--delay", "uniform:1:2"]
 
 
 @pytest.mark.slow
@@ -25,7 +28,7 @@ def test_dcac_trains_evaluates_and_loads_on_both_env_paths(env, tmp_path, capsys
 
     flags = [f if f != "pendulum" else env for f in TINY_FLAGS]
     out = tmp_path / "run"
-    assert main(*flags, "--algo", "dcac", "--steps", STEPS, "--out", out) == 0
+    assert main(*flags, *DELAY, "--algo", "dcac", "--steps", STEPS, "--out", out) == 0
     rows = train_rows(out)
     evals = [r for r in rows if r["kind"] == "eval"]
     assert [r["step"] for r in evals] == [0, STEPS]
