@@ -221,6 +221,7 @@ def main(argv=None) -> int:
     run_cli.quiet_dependencies()  # before anything imports Brax
     parser = build_parser()
     args = parser.parse_args(argv)
+    from dadac_jax.agent import algorithms
     from dadac_jax.training import compile_cache
     from dadac_jax.config import presets
 
@@ -243,6 +244,7 @@ def main(argv=None) -> int:
     variants = parse_variants(args.variant, parser)
     base_argv = list(argv if argv is not None else sys.argv[1:])
     runs = []  # (label, directory name, algo, variant, flags, config)
+    default_list = args.algos == parser.get_default("algos")
     for variant, flags in variants:
         vargs = args if variant is None else parser.parse_args(base_argv + shlex.split(flags))
         for algo in algos:
@@ -250,6 +252,12 @@ def main(argv=None) -> int:
             try:
                 config = run_cli.config_from_args(vargs, parser, algo=algo)
             except (ValueError, TypeError) as e:
+                if default_list and algorithms.get(algo).dcac:
+                    # the default list takes every algorithm the task allows: DCAC
+                    # needs a total delay of at least one step (and the env's own)
+                    print(f"{label}: left out of the default --algos: {run_cli.cli_message(e)}",
+                          file=sys.stderr)
+                    continue
                 parser.error(f"{label}: {run_cli.cli_message(e)}")
             runs.append((label, run_dir_name(algo, variant), algo,
                          variant or "", flags, config))

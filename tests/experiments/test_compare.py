@@ -154,6 +154,21 @@ def test_compare_bad_statistics_flags_exit_2(args, message, tmp_path, capsys):
     assert e.value.code == 2 and message in capsys.readouterr().err
 
 
+def test_the_default_list_leaves_dcac_out_where_the_delay_can_be_0_and_says_so(tmp_path, capsys):
+    """FLAGS' delay, uniform:0:2, can be 0: the default --algos runs the
+    other six and says why DCAC is not among them; named, DCAC is refused.
+    (A bad --improvement-of stops both before anything trains, listing the runs.)"""
+    with pytest.raises(SystemExit) as e:
+        compare.main([*FLAGS, "--out", str(tmp_path / "x"), "--improvement-of", "x"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2
+    assert "dcac: left out of the default --algos: --algo dcac needs every total delay" in err
+    assert "its runs: dadac, dsac, sac_vc, sac, state_aug_mlp, bpql" in err
+    with pytest.raises(SystemExit) as e:
+        compare.main([*FLAGS, "--out", str(tmp_path / "x"), "--algos", "sac,dcac"])
+    assert e.value.code == 2 and "dcac: --algo dcac needs every total delay" in capsys.readouterr().err
+
+
 def test_compare_refuses_a_variant_named_twice(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         compare.main([*FLAGS, "--out", str(tmp_path / "x"), "--variant", "a=", "--variant", "a=--lr 1"])
