@@ -4,7 +4,9 @@
       --algos dadac,dsac,sac_vc,sac,state_aug_mlp,bpql --seeds 8 --steps 50000
 
 Takes every flag of ``experiments.run`` that makes a config (env, delays,
-budget, network size, preset, ...) plus ``--algos``; runs each algorithm in
+budget, network size, preset, ...) plus ``--algos`` (default: every
+algorithm; DCAC only where the task's total delay is at least one step, a
+line on stderr says when it is left out); runs each algorithm in
 turn with ``--seeds`` seeds vmapped in one program, each in its own run
 directory ``OUT/<algo>/`` (config, metrics, curve, checkpoints; ``OUT`` is
 ``--out``, default ``runs/compare-<env>-<delay>-<steps>``), and writes
