@@ -192,8 +192,7 @@ class DelayedEnv(gym.Wrapper):
         wrapper's delays must then be none.
       packet_ages: report ``obs_action_age`` (the held packet's creation step
         minus the send step of the action that produced it) and the
-        ``next_*`` ages; an env delayed by nature must report its own
-        ``obs_action_age``.
+        ``next_*`` ages (not for an env delayed by nature).
     """
 
     def __init__(self, env: gym.Env, obs_delay=None, action_delay=None, *,
@@ -215,6 +214,10 @@ class DelayedEnv(gym.Wrapper):
                                  "adds none (obs_delay and action_delay must be None), got "
                                  f"obs max delay {self._obs.max_delay}, action max delay "
                                  f"{self._act.max_delay}")
+            if packet_ages:
+                raise ValueError("packet_ages: an env delayed by nature reports its arrivals, "
+                                 "not its packets' action ages; they are given for the delays "
+                                 "this wrapper simulates")
             reported_max_delay = int(reported_max_delay)
         self.reported_max_delay = reported_max_delay
         self._inner_info: dict = {}
@@ -401,12 +404,6 @@ class DelayedEnv(gym.Wrapper):
             info["next_action_history"] = self._history
         if self.packet_ages:
             age = self._held_sent - self._held_act_sent
-            if self.reported_max_delay is not None:
-                if "obs_action_age" not in self._inner_info:
-                    raise ValueError("packet_ages: the env delayed by nature reports no "
-                                     "'obs_action_age' in its info (the age of the action that "
-                                     "produced its observation when it was made)")
-                age = int(self._inner_info["obs_action_age"])
             info["obs_action_age"] = age
             info["next_obs_age"], info["next_obs_action_age"] = info["obs_age"], age
         if self.record_delays:

@@ -100,6 +100,8 @@ def test_a_delay_on_top_of_the_device_and_half_a_report_are_refused(device_class
         DelayedEnv(gym.make("Pendulum-v1"), reported_max_delay=K).reset(seed=0)
     with pytest.raises(ValueError, match="adds none"):
         DelayedEnv(device_class(), obs_delay=2, reported_max_delay=K)
+    with pytest.raises(ValueError, match="packet_ages: an env delayed by nature"):
+        DelayedEnv(device_class(), reported_max_delay=K, packet_ages=True)
 
 
 @pytest.mark.slow
