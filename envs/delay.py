@@ -79,7 +79,7 @@ from dadac_jax.core import delays as delays_lib
 from dadac_jax.core.validation import check_int
 
 from .canonical import canonicalize
-from .delay_info import STEP_INFO_KEYS, packet_ages, step_info
+from .delay_info import STEP_INFO_KEYS, held_packet_ages, step_info
 from .delay_queues import (PAYLOAD_FIELDS, DelayQueues, arrivals, deliver, draw_delay, empty_queues,
                            send_action, send_observation, where_tree)
 
@@ -380,7 +380,7 @@ class DelayWrapper(Env):
         info = self._info(q, env_reward=zero, env_flags=(zero, zero, zero),
                           terminated=zero, truncated=zero,
                           next_obs=q.held_obs, next_true_obs=sim.obs, next_history=q.history,
-                          d_o=no_delay, d_a=no_delay, next_ages=packet_ages(q, q.t - 1),
+                          d_o=no_delay, d_a=no_delay, next_ages=held_packet_ages(q, q.t - 1),
                           obs_arrivals=jnp.zeros((self._obs_slots,), _I32),
                           action_arrivals=jnp.zeros((self.action_arrivals_size,), _I32))
         return DelayState(pipeline_state=sim.pipeline_state, obs=q.held_obs, reward=zero,
@@ -429,7 +429,7 @@ class DelayWrapper(Env):
             obs_switch_at=q.obs_switch_at,
             sim_act_sent=sim_act_sent,
         )
-        next_ages = packet_ages(nq, t)  # before any reset
+        next_ages = held_packet_ages(nq, t)  # before any reset
         pipeline_state = sim.pipeline_state
 
         # 6. the agent's episode ended: reset simulator, queues and counters.

@@ -65,7 +65,7 @@ from dadac_jax.core import env_info
 
 from .delay_queues import DelayQueues
 
-__all__ = ["STEP_INFO_KEYS", "packet_ages", "step_info"]
+__all__ = ["STEP_INFO_KEYS", "held_packet_ages", "step_info"]
 
 #: The ``info`` keys that describe the step just taken, not the state after
 #: it (:mod:`dadac_jax.core.env_info`): a transition reads these, and every
@@ -77,7 +77,7 @@ _F32 = jnp.float32
 _I32 = jnp.int32
 
 
-def packet_ages(q: DelayQueues, t_now):
+def held_packet_ages(q: DelayQueues, t_now):
     """``(obs_age, obs_action_age)`` of the packet held in ``q`` after step
     ``t_now``; None without packet ages."""
     if q.held_act_sent is None:
@@ -93,7 +93,7 @@ def step_info(q: DelayQueues, *, history: int, record_delays: bool, packet_ages:
     ``history``: H (the ``*action_history`` keys only when H > 0);
     ``record_delays``: also the two delays drawn (``d_o``, ``d_a``);
     ``packet_ages``: also the held packet's ``obs_action_age`` and, from
-    ``next_ages`` (:func:`packet_ages` before any reset), the ``next_*`` ages;
+    ``next_ages`` (:func:`held_packet_ages` before any reset), the ``next_*`` ages;
     ``env_flags``: the simulator's (terminated, truncated, stepped)."""
     t_now = q.t - 1  # index of the step just taken (-1 at reset)
     info = dict(

@@ -63,6 +63,7 @@ from dadac_jax.core.types import Batch
 
 __all__ = [
     "FIELDS",
+    "check_total_delay",
     "history",
     "fields",
     "window",
@@ -81,6 +82,16 @@ __all__ = [
 
 #: The env info fields DCAC reads (the env must be made with ``packet_ages``).
 FIELDS = ("action_history", "obs_age", "obs_action_age", "next_obs_age", "next_obs_action_age")
+
+
+def check_total_delay(delay, who: str) -> None:
+    """A ValueError, led by ``who``, when the total ``delay`` (a
+    ``DelayDistribution``) can be 0: DCAC's first transition of a window must
+    never depend on the window's own action."""
+    if delay.pmf[0] > 0:
+        raise ValueError(f"{who} needs every total delay (obs + action) to be at least 1 step; "
+                         f"the total delay {delay.name!r} is 0 with probability "
+                         f"{float(delay.pmf[0]):.3g}")
 
 
 def history(max_delay: int, mean_delay: float, bpql_delay=None) -> int:
@@ -110,7 +121,8 @@ def augment(obs: jax.Array, info: Mapping[str, jax.Array], width: int) -> jax.Ar
 
 
 def policy_input(history: int) -> Callable:
-    """The actor's (and critics') input hook ``(obs, info) -> x`` for a buffer of ``K = history``."""
+    """The actor's (and critics') input hook ``(obs, info) -> x`` for a
+    buffer of ``K = history`` actions."""
     return functools.partial(augment, width=history + 1)
 
 

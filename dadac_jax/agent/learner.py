@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dadac_jax.agent import algorithms, baselines, dcac_updates, estimators
+from dadac_jax.agent import algorithms, baselines, dcac, dcac_updates, estimators
 from dadac_jax.agent.learner_config import Hyperparams, LearnerConfig
 from dadac_jax.agent.learner_state import Learner, LearnerState, Params, PolicyMetrics
 from dadac_jax.agent.networks import (TanhGaussianActor, TwinCritic, action_from_noise,
@@ -221,6 +221,16 @@ def _with_policy_metrics(state: LearnerState, metrics: dict):
     return state, metrics
 
 
+def _cycle_length(batches: Batch, policy_delay: int) -> int:
+    """The leading axis of ``update_cycle``'s stacked batches, checked to be
+    ``policy_delay``."""
+    lead = jax.tree.leaves(batches)[0].shape[0]
+    if lead != policy_delay:
+        raise ValueError(f"update_cycle takes {policy_delay} stacked batches "
+                         f"(policy_delay), got {lead}")
+    return lead
+
+
 def _make_steps(consts: UpdateConstants, check: Callable, view: Callable, action_size: int,
                 policy_delay: int):
     """``(critic_step, policy_step, update_cycle)`` of
@@ -253,10 +263,7 @@ def _make_steps(consts: UpdateConstants, check: Callable, view: Callable, action
         leading ``[policy_delay]`` axis; metrics come back stacked ``[policy_delay]``
         (as from ``lax.scan`` over ``update``).
         """
-        lead = jax.tree.leaves(batches)[0].shape[0]
-        if lead != policy_delay:
-            raise ValueError(f"update_cycle takes {policy_delay} stacked batches "
-                             f"(policy_delay), got {lead}")
+        lead = _cycle_length(batches, policy_delay)
         subs = [view(check(jax.tree.map(lambda x: x[i], batches))) for i in range(lead)]
         keys = jax.random.split(key, lead)
         k_critic, k_policy = zip(*(jax.random.split(k) for k in keys))
@@ -282,10 +289,7 @@ def _sequential_cycle(critic_step: Callable, policy_step: Callable, policy_delay
     policy step after the last: the maths of ``policy_delay`` calls of
     ``update`` (metrics stacked ``[policy_delay]``)."""
     def update_cycle(state: LearnerState, batches: Batch, key: jax.Array):
-        lead = jax.tree.leaves(batches)[0].shape[0]
-        if lead != policy_delay:
-            raise ValueError(f"update_cycle takes {policy_delay} stacked batches "
-                             f"(policy_delay), got {lead}")
+        lead = _cycle_length(batches, policy_delay)
         out = []
         for i, k in enumerate(jax.random.split(key, lead)):
             k_critic, k_policy = jax.random.split(k)
@@ -307,10 +311,7 @@ def _check_dcac(algorithm: algorithms.Algorithm, delay: delays_lib.DelayDistribu
     input (the chain rebuilds it)."""
     if not algorithm.dcac:
         return
-    if delay.pmf[0] > 0:
-        raise ValueError(f"dcac needs every total delay (obs + action) to be at least 1 step: "
-                         f"the total delay {delay.name!r} is 0 with probability "
-                         f"{float(delay.pmf[0]):.3g}")
+    dcac.check_total_delay(delay, "dcac")
     if policy_input is not None:
         raise ValueError("dcac builds its own input (obs, actions sent, the packet's ages): "
                          "policy_input cannot be replaced")

@@ -6,7 +6,7 @@ import dataclasses
 import functools
 from typing import Any, NamedTuple, Optional
 
-from dadac_jax.agent import delay_estimation
+from dadac_jax.agent import dcac, delay_estimation
 from dadac_jax.agent.learner_config import LearnerConfig
 from dadac_jax.core import delays as delays_lib
 from dadac_jax.core.config_fields import config_field
@@ -182,11 +182,10 @@ class TrainConfig:
         one step, the env's own delay (no assumed one), no drift."""
         if not self.learner.packet_ages:
             return
-        total = self.total_delay()
-        if total.pmf[0] > 0:
-            raise ConfigError(f"{option('algo', 'dcac', 'dcac')} needs every total delay (obs + "
-                              f"action) to be at least 1 step; the total delay {total.name!r} is 0 "
-                              f"with probability {float(total.pmf[0]):.3g}")
+        try:
+            dcac.check_total_delay(self.total_delay(), option("algo", "dcac", "dcac"))
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
         for name in ("assumed_delay", "obs_delay_switch"):
             if getattr(self, name) is not None:
                 raise ConfigError(f"{option(name)} does not apply to dcac: it reads each "
