@@ -55,6 +55,17 @@ distributions before the switch; :meth:`DelayWrapper.obs_delay_at` and
 :meth:`DelayWrapper.total_delay_at` give those in force at an env step.
 (The int32 clock wraps after 2**31 steps of one env.)
 
+Markov channels (:class:`dadac_jax.core.delays.MarkovDelay`, either stream):
+the queues hold the channel's link state (``act_link``, ``obs_link``). The
+packet of step ``t`` draws its delay from the PMF of the state the link is in
+(the same single uniform and inverse CDF), then the link takes its step from
+one more uniform (``fold_in`` of the step's draw key, so the delays of
+independent channels are drawn exactly as without a Markov one). The link
+starts in a state drawn from the chain's stationary distribution at the
+explicit :meth:`DelayWrapper.reset` and runs on across auto-resets (a link
+does not reset with an episode). A Markov observation channel takes no
+``obs_delay_switch``.
+
 Simulator resets on auto-reset (``sim_reset``): ``"fresh"`` calls the inner
 env's ``reset`` with a new key (every step, selected under ``where``, which is
 cheap for pure-JAX envs like pendulum); ``"cached"`` restores the simulator
@@ -81,7 +92,7 @@ from dadac_jax.core.validation import check_int
 from .canonical import canonicalize
 from .delay_info import STEP_INFO_KEYS, held_packet_ages, step_info
 from .delay_queues import (PAYLOAD_FIELDS, DelayQueues, arrivals, deliver, draw_delay, empty_queues,
-                           send_action, send_observation, where_tree)
+                           first_link, next_link, send_action, send_observation, where_tree)
 
 __all__ = ["DelayWrapper", "DelayState", "DelayQueues", "canonicalize", "SIM_RESET_MODES",
            "PAYLOAD_FIELDS", "STEP_INFO_KEYS", "resolve_switch"]
@@ -90,6 +101,8 @@ SIM_RESET_MODES = ("fresh", "cached")
 
 _F32 = jnp.float32
 _I32 = jnp.int32
+#: ``fold_in`` data of the link states' uniforms (apart from the delays').
+_LINK_STREAM = 0x11A6
 
 
 @struct.dataclass
@@ -165,6 +178,14 @@ class DelayWrapper(Env):
         self._action_delay = delays_lib.resolve(action_delay)
         self._total_delay = delays_lib.convolve(self._obs_delay, self._action_delay)
         self._obs_switch = resolve_switch(obs_delay_switch)
+        self._channels = (self._action_delay, self._obs_delay)
+        self._markov = any(isinstance(d, delays_lib.MarkovDelay) for d in self._channels)
+        if self._obs_switch is not None and (
+                isinstance(self._obs_delay, delays_lib.MarkovDelay)
+                or isinstance(self._obs_switch[1], delays_lib.MarkovDelay)):
+            raise ValueError("obs_delay_switch switches between independent delays: a Markov "
+                             f"observation channel ({self._obs_delay.name!r} -> "
+                             f"{self._obs_switch[1].name!r}) does not switch")
         if self._obs_switch is None:
             self._total_after = self._total_delay
             k_o = self._obs_delay.max_delay
@@ -303,13 +324,23 @@ class DelayWrapper(Env):
     def _sim_reset(self, key) -> State:
         return self._sim_reset_fn(key)
 
-    def _init_queues(self, sim: State, key, sim_init) -> DelayQueues:
+    def _init_queues(self, sim: State, key, sim_init, links=(None, None)) -> DelayQueues:
         """Queues of a new episode whose simulator state is ``sim``."""
         return empty_queues(sim, key, sim_init, action_slots=self._action_delay.max_delay + 1,
                             obs_slots=self._obs_slots, action_size=self.action_size,
                             history=self._history,
                             switch_at=None if self._obs_switch is None else self._obs_switch[0],
-                            packet_ages=self.packet_ages)
+                            packet_ages=self.packet_ages, links=links)
+
+    def _first_links(self, key):
+        """The link states of the Markov channels (action, observation) at an
+        explicit reset, drawn from their stationary distributions; None for
+        a channel that is not one."""
+        if not self._markov:
+            return None, None
+        u = jax.random.uniform(jax.random.fold_in(key, _LINK_STREAM), (2,), _F32)
+        return tuple(first_link(d, u[i]) if isinstance(d, delays_lib.MarkovDelay) else None
+                     for i, d in enumerate(self._channels))
 
     @staticmethod
     def _sim_state(pipeline_state, q: DelayQueues) -> State:
@@ -321,16 +352,23 @@ class DelayWrapper(Env):
                          packet_ages=self.packet_ages, **values)
 
     def _draw_delays(self, q: DelayQueues, key):
-        """``(d_a, d_o)``: the delays of this step's action and observation
-        packets, from one uniform each (the observation delay from the
-        distribution of the queues' clock)."""
+        """``(d_a, d_o, links)``: the delays of this step's action and
+        observation packets, from one uniform each (the observation delay
+        from the distribution of the queues' clock; a Markov channel's from
+        its link state's PMF), and the channels' link states for the next
+        step (one more uniform each, from a stream of their own)."""
         # One uniform per packet: the two delays of a step are independent.
         u = jax.random.uniform(key, (2,), _F32)
-        d_a = draw_delay(self._action_delay, u[0])
-        d_o = draw_delay(self._obs_delay, u[1])
+        d_a = draw_delay(self._action_delay, u[0], q.act_link)
+        d_o = draw_delay(self._obs_delay, u[1], q.obs_link)
         if self._obs_switch is not None:  # drift: same uniform, the distribution of the clock
             d_o = jnp.where(q.clock >= q.obs_switch_at, draw_delay(self._obs_switch[1], u[1]), d_o)
-        return d_a, d_o
+        links = (q.act_link, q.obs_link)
+        if self._markov:
+            u_link = jax.random.uniform(jax.random.fold_in(key, _LINK_STREAM), (2,), _F32)
+            links = tuple(None if s is None else next_link(d, s, u_link[i])
+                          for i, (d, s) in enumerate(zip(self._channels, links)))
+        return d_a, d_o, links
 
     def _physics(self, pipeline_state, q: DelayQueues, applied):
         """Step 3: the simulator applies ``applied``, frozen once it is done.
@@ -360,7 +398,8 @@ class DelayWrapper(Env):
         # The clock and the switch step run on across episodes.
         keep = dict(act_buf=nq.act_buf, obs_buf=nq.obs_buf, obs_reward=nq.obs_reward,
                     obs_term=nq.obs_term, obs_trunc=nq.obs_trunc, sim_init=None,
-                    clock=nq.clock, obs_switch_at=nq.obs_switch_at)
+                    clock=nq.clock, obs_switch_at=nq.obs_switch_at,
+                    act_link=nq.act_link, obs_link=nq.obs_link)
         reset = where_tree(done, rq.replace(**keep), nq.replace(**keep))
         reset = reset.replace(act_buf=nq.act_buf, obs_buf=nq.obs_buf, obs_reward=nq.obs_reward,
                               obs_term=nq.obs_term, obs_trunc=nq.obs_trunc, sim_init=q.sim_init)
@@ -374,7 +413,7 @@ class DelayWrapper(Env):
         sim_key, delay_key = jax.random.split(rng)
         sim = self._sim_reset(sim_key)
         cache = self.auto_reset and self.sim_reset == "cached"
-        q = self._init_queues(sim, delay_key, sim if cache else None)
+        q = self._init_queues(sim, delay_key, sim if cache else None, self._first_links(delay_key))
         zero = jnp.zeros((), _F32)
         no_delay = jnp.zeros((), _I32)
         info = self._info(q, env_reward=zero, env_flags=(zero, zero, zero),
@@ -395,7 +434,7 @@ class DelayWrapper(Env):
         fresh = self.auto_reset and self.sim_reset == "fresh"
         keys = jax.random.split(q.key, 3 if fresh else 2)
         key, k_draw = keys[0], keys[1]
-        d_a, d_o = self._draw_delays(q, k_draw)
+        d_a, d_o, links = self._draw_delays(q, k_draw)
         a = jnp.reshape(jnp.asarray(action, _F32), (self.action_size,))
 
         # 1-2. action packet in, newest arrived action applied.
@@ -428,6 +467,7 @@ class DelayWrapper(Env):
             clock=None if q.clock is None else q.clock + 1,
             obs_switch_at=q.obs_switch_at,
             sim_act_sent=sim_act_sent,
+            act_link=links[0], obs_link=links[1],
         )
         next_ages = held_packet_ages(nq, t)  # before any reset
         pipeline_state = sim.pipeline_state

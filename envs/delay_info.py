@@ -19,6 +19,10 @@ Keys (all present at reset and after every step, fixed dtypes):
   ``next_action_history`` the same before any auto-reset, only when H > 0
   ``obs_delay_sample``, ``action_delay_sample`` int32, the delays drawn for
                    this step's two packets, only with ``record_delays=True``
+  ``obs_link``, ``action_link`` int32, a Markov channel's link state (the
+                   one its next packet is sent in: the initial one at an
+                   explicit reset, it runs on across episodes), only with
+                   ``record_delays=True`` and for a Markov channel
   ``obs_action_age`` int32  the held packet's creation step minus the send
                    step of the action that produced it (the action applied in
                    the physics step that made it), only with ``packet_ages=True``;
@@ -91,7 +95,8 @@ def step_info(q: DelayQueues, *, history: int, record_delays: bool, packet_ages:
     """The ``info`` of the state whose queues are ``q`` (after any auto-reset).
 
     ``history``: H (the ``*action_history`` keys only when H > 0);
-    ``record_delays``: also the two delays drawn (``d_o``, ``d_a``);
+    ``record_delays``: also the two delays drawn (``d_o``, ``d_a``) and the
+    link states of Markov channels;
     ``packet_ages``: also the held packet's ``obs_action_age`` and, from
     ``next_ages`` (:func:`held_packet_ages` before any reset), the ``next_*`` ages;
     ``env_flags``: the simulator's (terminated, truncated, stepped)."""
@@ -120,4 +125,8 @@ def step_info(q: DelayQueues, *, history: int, record_delays: bool, packet_ages:
     if record_delays:
         info["obs_delay_sample"] = jnp.asarray(d_o, _I32)
         info["action_delay_sample"] = jnp.asarray(d_a, _I32)
+        if q.obs_link is not None:
+            info["obs_link"] = q.obs_link
+        if q.act_link is not None:
+            info["action_link"] = q.act_link
     return info

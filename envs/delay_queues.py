@@ -33,7 +33,7 @@ from flax import struct
 from dadac_jax.core import delays as delays_lib
 
 __all__ = ["DelayQueues", "PAYLOAD_FIELDS", "ActionStream", "ObsStream", "Held", "where_tree",
-           "draw_delay", "newest_arrived", "arrivals", "empty_queues", "send_action",
+           "draw_delay", "next_link", "first_link", "inverse_cdf_table", "newest_arrived", "arrivals", "empty_queues", "send_action",
            "send_observation", "deliver"]
 
 #: Queue fields holding packet contents. On an episode reset they are not
@@ -78,6 +78,10 @@ class DelayQueues:
     sim_act_sent: Optional[jax.Array] = None   # i32, of the simulator's current obs (-1 at reset)
     obs_act_sent: Optional[jax.Array] = None   # i32 [K_o+1], of each packet
     held_act_sent: Optional[jax.Array] = None  # i32, of the held packet
+    # only for a Markov channel (None otherwise): its link state, the one the
+    # next packet is sent in; it runs on across episodes
+    act_link: Optional[jax.Array] = None       # i32, the action channel's
+    obs_link: Optional[jax.Array] = None       # i32, the observation channel's
 
 
 class ActionStream(NamedTuple):
@@ -117,12 +121,39 @@ def where_tree(c, x, y):
     return jax.tree.map(lambda a, b: jnp.where(c, a, b), x, y)
 
 
-def draw_delay(dist: delays_lib.DelayDistribution, u: jax.Array) -> jax.Array:
-    """Inverse-CDF draw from one uniform ``u`` in [0, 1): P(d = k) = pmf[k]."""
+def inverse_cdf_table(rows) -> np.ndarray:
+    """float32 ``[R, N - 1]``: per row of ``rows`` (``[R, N]``, each summing to
+    1), the cumulative sums an inverse-CDF draw compares a uniform with; an
+    entry past which the row has no mass is 2 (never reached), so a draw
+    never lands on a zero-probability index through float32 rounding."""
+    p = np.asarray(rows, np.float64)
+    cdf = np.cumsum(p, axis=-1)[..., :-1]
+    rest = np.cumsum(p[..., ::-1], axis=-1)[..., ::-1][..., 1:]  # mass above each index
+    return np.where(rest > 0, cdf, 2.0).astype(np.float32)
+
+
+def draw_delay(dist: delays_lib.DelayDistribution, u: jax.Array, link=None) -> jax.Array:
+    """Inverse-CDF draw from one uniform ``u`` in [0, 1): P(d = k) = pmf[k];
+    for a :class:`~dadac_jax.core.delays.MarkovDelay`, from the PMF of link
+    state ``link``: P(d = k) = pmfs[link, k]."""
     if dist.is_deterministic:
         return jnp.int32(dist.max_delay)
-    cdf = np.cumsum(np.asarray(dist.pmf, np.float64))[:-1].astype(np.float32)
-    return jnp.sum(u >= jnp.asarray(cdf)).astype(_I32)
+    if link is not None:
+        cdf = jnp.asarray(inverse_cdf_table(dist.pmfs))[link]
+    else:
+        cdf = jnp.asarray(inverse_cdf_table(dist.pmf))
+    return jnp.sum(u >= cdf).astype(_I32)
+
+
+def next_link(dist: delays_lib.MarkovDelay, link, u: jax.Array) -> jax.Array:
+    """The link state after ``link``, from one uniform ``u`` in [0, 1):
+    P(next = j) = transition[link, j]."""
+    return jnp.sum(u >= jnp.asarray(inverse_cdf_table(dist.transition))[link]).astype(_I32)
+
+
+def first_link(dist: delays_lib.MarkovDelay, u: jax.Array) -> jax.Array:
+    """A link state drawn from the stationary distribution, from one uniform."""
+    return jnp.sum(u >= jnp.asarray(inverse_cdf_table(dist.stationary))).astype(_I32)
 
 
 def arrivals(sent, arrive, t):
@@ -149,7 +180,7 @@ def newest_arrived(sent, arrive, t, held_sent):
 
 def empty_queues(sim, key, sim_init, *, action_slots: int, obs_slots: int, action_size: int,
                  history: int, switch_at: Optional[int],
-                 packet_ages: bool = False) -> DelayQueues:
+                 packet_ages: bool = False, links=(None, None)) -> DelayQueues:
     """Queues of a new episode whose simulator state is ``sim``: both rings
     empty, the zero action applied, the simulator's observation held.
 
@@ -157,7 +188,8 @@ def empty_queues(sim, key, sim_init, *, action_slots: int, obs_slots: int, actio
     ``history``: H, the actions kept (0: none); ``switch_at``: the switch step
     of an observation-delay switch (None without one: no clock);
     ``packet_ages``: keep each packet's producing action (the initial
-    observation's is the zero action, sent at step -1)."""
+    observation's is the zero action, sent at step -1); ``links``: the link
+    states ``(action, observation)`` of Markov channels (None for another)."""
     ka, ko = action_slots, obs_slots
     obs = jnp.asarray(sim.obs, _F32)
     a = action_size
@@ -189,6 +221,8 @@ def empty_queues(sim, key, sim_init, *, action_slots: int, obs_slots: int, actio
         sim_act_sent=jnp.full((), -1, _I32) if packet_ages else None,
         obs_act_sent=empty(ko) if packet_ages else None,
         held_act_sent=jnp.full((), -1, _I32) if packet_ages else None,
+        act_link=links[0],
+        obs_link=links[1],
     )
 
 

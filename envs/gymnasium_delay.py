@@ -53,6 +53,13 @@ Delays: each stream's PMF (index = delay in agent steps) comes from ``None``
 with a ``.pmf`` attribute (e.g. a :class:`dadac_jax.core.delays.DelayDistribution`).
 Each step draws the action delay, then the observation delay, by inverse CDF
 from one ``Generator.random()`` each (no draw for a deterministic stream).
+A Markov channel (:class:`MarkovChannel`, or a
+:class:`dadac_jax.core.delays.MarkovDelay`) draws its packet's delay from the
+PMF of its link state; then each Markov channel's link state takes its step
+(action's, then observation's), one ``random()`` each. The link states are
+drawn from their stationary distributions whenever the delay generator is
+seeded (at construction and at ``reset(seed=...)``) and run on across
+episodes, as in the JAX transform.
 ``delay_source`` replaces the draws with a callable returning
 ``(action_delay, obs_delay)``: a way to replay a recorded delay sequence.
 
@@ -71,12 +78,12 @@ Only numpy and gymnasium are imported here: this module works without JAX.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Optional, Tuple
+from typing import Any, Callable, NamedTuple, Optional, Tuple
 
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["DelayedEnv", "as_pmf", "reports_delays", "REPORTED_KEYS", "SUM_TOLERANCE"]
+__all__ = ["DelayedEnv", "MarkovChannel", "as_pmf", "reports_delays", "REPORTED_KEYS", "SUM_TOLERANCE"]
 
 #: Tolerance on ``sum(pmf) == 1`` (the same as :mod:`dadac_jax.core.delays`).
 SUM_TOLERANCE = 1e-3
@@ -153,10 +160,50 @@ def _delay_rng(seed: Optional[int]) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0xDE1A,)))
 
 
-class _Stream:
-    """One delayed stream: a PMF, its inverse-CDF table and its max delay."""
+class MarkovChannel(NamedTuple):
+    """A Markov channel in numpy (:class:`dadac_jax.core.delays.MarkovDelay`
+    has the same attributes and is taken as it is): ``pmf`` the stationary
+    marginal ``[K + 1]``, ``pmfs`` each link state's delay PMF ``[S, K + 1]``,
+    ``transition`` the link state's row-stochastic ``[S, S]`` matrix,
+    ``stationary`` its stationary distribution ``[S]``."""
 
-    __slots__ = ("pmf", "max_delay", "size", "cdf", "fixed")
+    pmf: np.ndarray
+    pmfs: np.ndarray
+    transition: np.ndarray
+    stationary: np.ndarray
+
+
+def _inverse_cdf(p: np.ndarray) -> np.ndarray:
+    """Per row of ``p``, the cumulative sums an inverse-CDF draw compares a
+    uniform with (2, never reached, where no mass is left above the index),
+    as :func:`dadac_envs.delay_queues.inverse_cdf_table`."""
+    cdf = np.cumsum(p, axis=-1)[..., :-1]
+    rest = np.cumsum(p[..., ::-1], axis=-1)[..., ::-1][..., 1:]
+    return np.where(rest > 0, cdf, 2.0)
+
+
+def _rows(what: str, rows, width: int) -> np.ndarray:
+    """``rows`` as ``[n, width]`` probability rows, each validated by :func:`as_pmf`."""
+    p = np.asarray(rows, np.float64)
+    if p.ndim != 2 or p.shape[1] != width:
+        raise ValueError(f"a Markov channel's {what} must be a matrix with {width} columns, got "
+                         f"shape {p.shape}")
+    out = np.zeros_like(p)
+    for i, row in enumerate(p):
+        try:
+            q = as_pmf(row)
+        except ValueError as e:
+            raise ValueError(f"a Markov channel's {what}, row {i}: {e}") from None
+        out[i, : q.size] = q
+    return out
+
+
+class _Stream:
+    """One delayed stream: a PMF, its inverse-CDF table and its max delay;
+    for a Markov channel also its link state, which runs on across episodes."""
+
+    __slots__ = ("pmf", "max_delay", "size", "cdf", "fixed", "link_cdf", "transition_cdf",
+                 "stationary_cdf", "link")
 
     def __init__(self, delay):
         self.pmf = as_pmf(delay)
@@ -164,12 +211,35 @@ class _Stream:
         self.size = self.max_delay + 1
         self.fixed = int(np.count_nonzero(self.pmf > 0)) == 1
         self.cdf = np.cumsum(self.pmf)[:-1]
+        self.link = None
+        self.link_cdf = None
+        if getattr(delay, "transition", None) is not None:  # a Markov channel
+            pmfs = _rows("pmfs", delay.pmfs, self.size)
+            self.link_cdf = _inverse_cdf(pmfs)
+            self.transition_cdf = _inverse_cdf(_rows("transition", delay.transition, len(pmfs)))
+            self.stationary_cdf = _inverse_cdf(as_pmf(delay.stationary))
+
+    @property
+    def markov(self) -> bool:
+        return self.link_cdf is not None
+
+    def start(self, rng: np.random.Generator) -> None:
+        """A Markov channel's link state drawn from its stationary distribution."""
+        if self.markov:
+            self.link = int(np.sum(rng.random() >= self.stationary_cdf))
 
     def draw(self, rng: np.random.Generator) -> int:
         if self.fixed:
             return self.max_delay
+        if self.markov:  # from the PMF of the link state the packet is sent in
+            return int(np.sum(rng.random() >= self.link_cdf[self.link]))
         # P(sum(u >= cdf) = k) = pmf[k], as in envs.delay_queues.draw_delay.
         return int(np.searchsorted(self.cdf, rng.random(), side="right"))
+
+    def move(self, rng: np.random.Generator) -> None:
+        """A Markov channel's link state takes its step."""
+        if self.markov:
+            self.link = int(np.sum(rng.random() >= self.transition_cdf[self.link]))
 
 
 class DelayedEnv(gym.Wrapper):
@@ -221,7 +291,7 @@ class DelayedEnv(gym.Wrapper):
             reported_max_delay = int(reported_max_delay)
         self.reported_max_delay = reported_max_delay
         self._inner_info: dict = {}
-        self._rng = _delay_rng(seed)
+        self._seed_delays(seed)
         self._delay_source = delay_source
         self.record_delays = bool(record_delays)
         if isinstance(action_history, bool) or not isinstance(action_history, (int, np.integer)) \
@@ -249,6 +319,17 @@ class DelayedEnv(gym.Wrapper):
         return np.convolve(self._obs.pmf, self._act.pmf)
 
     @property
+    def obs_link(self) -> Optional[int]:
+        """A Markov observation channel's link state (the one its next packet
+        is sent in); None for another channel."""
+        return self._obs.link
+
+    @property
+    def action_link(self) -> Optional[int]:
+        """The same for the action channel."""
+        return self._act.link
+
+    @property
     def obs_arrivals_size(self) -> int:
         """Length of ``info["obs_arrivals"]``: the largest observation delay + 1
         (``reported_max_delay + 1`` for an env delayed by nature)."""
@@ -267,7 +348,7 @@ class DelayedEnv(gym.Wrapper):
     # --------------------------------------------------------------- reset
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         if seed is not None:
-            self._rng = _delay_rng(seed)
+            self._seed_delays(seed)
         obs, self._inner_info = self.env.reset(seed=seed, options=options)
         obs = np.array(obs, copy=True)
         if self.reported_max_delay is not None and not reports_delays(self._inner_info):
@@ -306,6 +387,14 @@ class DelayedEnv(gym.Wrapper):
                                  self._zero_action.dtype)
         return obs, self._info(0.0, False, 0, 0, np.zeros(ko, np.int32), np.zeros(ka, np.int32))
 
+    def _seed_delays(self, seed: Optional[int]) -> None:
+        """A new delay generator of ``seed``; the Markov channels' link states
+        drawn from it (action's, then observation's), from their stationary
+        distributions."""
+        self._rng = _delay_rng(seed)
+        self._act.start(self._rng)
+        self._obs.start(self._rng)
+
     # ---------------------------------------------------------------- step
     def _draw(self) -> Tuple[int, int]:
         if self._delay_source is not None:
@@ -315,7 +404,10 @@ class DelayedEnv(gym.Wrapper):
                 raise ValueError(f"delay_source gave (action {d_a}, obs {d_o}); allowed "
                                  f"0..{self._act.max_delay} and 0..{self._obs.max_delay}")
             return d_a, d_o
-        return self._act.draw(self._rng), self._obs.draw(self._rng)
+        d_a, d_o = self._act.draw(self._rng), self._obs.draw(self._rng)
+        self._act.move(self._rng)
+        self._obs.move(self._rng)
+        return d_a, d_o
 
     @staticmethod
     def _arrivals(sent: list, arrive: list, t: int) -> np.ndarray:
@@ -409,6 +501,9 @@ class DelayedEnv(gym.Wrapper):
         if self.record_delays:
             info["obs_delay_sample"] = d_o
             info["action_delay_sample"] = d_a
+            for key, stream in (("obs_link", self._obs), ("action_link", self._act)):
+                if stream.markov:
+                    info[key] = stream.link  # the one its next packet is sent in
         return info
 
     def _reported(self, info: dict, stepped: bool) -> None:

@@ -161,8 +161,20 @@ def delayed_env(make: Callable, obs_delay=None, action_delay=None, *, action_his
     :func:`dadac_jax.core.delays.resolve` takes; ``reported_max_delay`` for
     an env delayed by nature, :class:`dadac_envs.gymnasium_delay.DelayedEnv`)."""
     obs_d, act_d = delays_lib.resolve(obs_delay), delays_lib.resolve(action_delay)
-    return _delayed(make, obs_d.pmf, act_d.pmf, action_history, record_delays, reported_max_delay,
-                    packet_ages)
+    return _delayed(make, _channel(obs_d), _channel(act_d), action_history, record_delays,
+                    reported_max_delay, packet_ages)
+
+
+def _channel(dist: delays_lib.DelayDistribution):
+    """What :class:`~dadac_envs.gymnasium_delay.DelayedEnv` takes of ``dist``,
+    in numpy (an async vector env pickles it into processes without JAX):
+    its PMF, or a Markov channel's :class:`~dadac_envs.gymnasium_delay.MarkovChannel`."""
+    from .gymnasium_delay import MarkovChannel
+
+    if isinstance(dist, delays_lib.MarkovDelay):
+        return MarkovChannel(*(np.asarray(x, np.float64) for x in (
+            dist.pmf, dist.pmfs, dist.transition, dist.stationary)))
+    return np.asarray(dist.pmf, np.float64)
 
 
 class _Maker:
@@ -231,8 +243,8 @@ class HostEnvs:
             _check_delayed_by_nature(name, self.total_delay, reported_max_delay)
         else:
             reported_max_delay = None
-        maker = _Maker(make, self.obs_delay.pmf, self.action_delay.pmf, self.action_history,
-                       record_delays, reported_max_delay, self.packet_ages)
+        maker = _Maker(make, _channel(self.obs_delay), _channel(self.action_delay),
+                       self.action_history, record_delays, reported_max_delay, self.packet_ages)
         vector = gym.vector.SyncVectorEnv if vectorization == "sync" else gym.vector.AsyncVectorEnv
         # a process with JAX's threads must not fork: the workers start from a fresh server
         options = {} if vectorization == "sync" else {"context": "forkserver"}

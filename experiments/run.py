@@ -270,9 +270,15 @@ def list_lines():
     for name in delays.PRESETS:
         d = delays.get(name)
         support = f"{int(d.support.min())}..{int(d.support.max())}"
-        yield f"  {name:<16} {support:<6} mean {float(d.mean):.3f}"
-    yield "  fixed:K          a constant delay of K steps (K..K, mean K)"
-    yield "  uniform:LO:HI    uniform over LO..HI (mean (LO + HI) / 2)"
+        line = f"  {name:<16} {support:<6} mean {float(d.mean):.3f}"
+        if isinstance(d, delays.MarkovDelay):
+            pmf = " ".join(f"{k}:{float(p):.3f}" for k, p in enumerate(d.pmf) if p > 0)
+            line += (f"  Markov, {d.states} link states, in them "
+                     f"{' '.join(f'{x:.3f}' for x in d.stationary)} of the time; "
+                     f"stationary marginal {pmf}")
+        yield line
+    for form, what in delays.FORMS.items():
+        yield f"  {form:<16} {what}"
     yield "algorithms (--algo):"
     for name in ALGOS:
         yield f"  {name:<14} {ALGO_DESCRIPTIONS[name]}"

@@ -204,7 +204,13 @@ class TrainConfig:
                                       f"{option('delay_model', repr('estimated'), 'estimated')} "
                                       "only")
         if self.obs_delay_switch is not None:
-            parse_delay_switch(self.obs_delay_switch)  # a ValueError naming a bad one
+            _, after = parse_delay_switch(self.obs_delay_switch)  # a ValueError naming a bad one
+            markov = [d.name for d in (self.delays.obs, after)
+                      if isinstance(d, delays_lib.MarkovDelay)]
+            if markov:
+                raise ConfigError(f"{option('obs_delay_switch')} switches between independent "
+                                  f"delays; {markov[0]!r} is a Markov channel, whose link "
+                                  "state already changes its delays")
         if self.assumed_delay is not None and self.learner.estimated_delay:
             raise ConfigError(f"{option('assumed_delay')} tells the learner a delay; "
                               f"{option('delay_model', repr('estimated'), 'estimated')} measures "

@@ -12,12 +12,20 @@ non-finite, negative or does not sum to 1, naming the offending value.
 
 Presets are the tables of the DADAC paper's reference implementation
 (``gamma``, ``double_gaussian``, ``uniform``), see docs/design.md section 2.
+
+A :class:`MarkovDelay` is a channel whose delays are correlated in time: a
+hidden link state follows a Markov chain (one step per agent step) and each
+packet's delay is drawn from the PMF of the state the link is in when the
+packet is sent (a Gilbert-Elliott channel with two states). Its ``pmf`` is
+the stationary marginal, so everything that reads a delay's PMF (the value
+correction, the ring sizes, ``convolve``) sees the marginal; the envs draw
+from the chain. Presets: ``good_link``, ``congested_link``, ``bursty_link``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence, Union
+from typing import Optional, Sequence, Union
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +33,8 @@ import numpy as np
 
 __all__ = [
     "DelayDistribution",
+    "MarkovDelay",
+    "markov",
     "get",
     "resolve",
     "names",
@@ -112,6 +122,8 @@ class DelayDistribution:
 
     @staticmethod
     def from_dict(d: dict) -> "DelayDistribution":
+        if "transition" in d:
+            return markov(d["pmfs"], d["transition"], name=d.get("name"))
         return from_pmf(d["pmf"], name=d.get("name", "custom"))
 
     def __repr__(self) -> str:
@@ -121,6 +133,8 @@ class DelayDistribution:
     def __eq__(self, other) -> bool:
         if not isinstance(other, DelayDistribution):
             return NotImplemented
+        if type(self) is not type(other):  # a Markov channel is not its marginal
+            return False
         a, b = np.asarray(self.pmf), np.asarray(other.pmf)
         return a.shape == b.shape and bool(np.allclose(a, b, atol=1e-7))
 
@@ -214,6 +228,179 @@ def convolve(a: DelayDistribution, b: DelayDistribution) -> DelayDistribution:
     return from_pmf(p, name=f"{a.name}+{b.name}")
 
 
+@jax.tree_util.register_pytree_node_class
+@dataclasses.dataclass(frozen=True, eq=False)
+class MarkovDelay(DelayDistribution):
+    """A delay channel driven by a hidden link state (a Markov chain).
+
+    The link is in state ``s_t`` (one of ``S``) when the packet of agent step
+    ``t`` is sent; the packet's delay is drawn from ``pmfs[s_t]``, then the
+    link moves: ``P(s_{t+1} = j | s_t = i) = transition[i, j]``. The chain
+    has one stationary distribution ``pi`` (``pi transition = pi``), the
+    link starts in a state drawn from it, and ``pmf = pi @ pmfs`` is the
+    channel's marginal delay PMF. :meth:`sample` draws from the marginal
+    (independent draws); the envs draw from the chain.
+
+    Attributes:
+      pmf: float32 ``[K + 1]``, the stationary marginal.
+      pmfs: float32 ``[S, K + 1]``, the delay PMF of each link state.
+      transition: float32 ``[S, S]``, row-stochastic.
+      name: the spec :func:`get` parses back to this channel.
+    """
+
+    pmfs: jax.Array = None
+    transition: jax.Array = None
+
+    def tree_flatten(self):
+        return (self.pmf, self.pmfs, self.transition), (self.name,)
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        obj = object.__new__(cls)
+        for field, value in zip(("pmf", "pmfs", "transition"), children):
+            object.__setattr__(obj, field, value)
+        object.__setattr__(obj, "name", aux[0])
+        return obj
+
+    @property
+    def states(self) -> int:
+        """S, the number of link states (static)."""
+        return int(np.shape(self.transition)[0])
+
+    @property
+    def stationary(self) -> np.ndarray:
+        """pi, the stationary distribution of the link state (host-side)."""
+        p = np.asarray(self.transition, np.float64)
+        return _stationary(p / p.sum(axis=1, keepdims=True))
+
+    def to_dict(self) -> dict:
+        return {**super().to_dict(),
+                "pmfs": [[float(x) for x in row] for row in np.asarray(self.pmfs)],
+                "transition": [[float(x) for x in row] for row in np.asarray(self.transition)]}
+
+    def __repr__(self) -> str:
+        return (f"MarkovDelay(name={self.name!r}, states={self.states}, "
+                f"max_delay={self.max_delay}, mean={float(self.mean):.3f})")
+
+    def __eq__(self, other) -> bool:
+        if not DelayDistribution.__eq__(self, other):
+            return False
+        return all(np.shape(a) == np.shape(b) and bool(np.allclose(a, b, atol=1e-7))
+                   for a, b in ((self.pmfs, other.pmfs), (self.transition, other.transition)))
+
+    def __hash__(self) -> int:
+        return hash((DelayDistribution.__hash__(self),
+                     tuple(np.round(np.asarray(self.transition, np.float64), 7).ravel())))
+
+
+def _stationary(p: np.ndarray) -> np.ndarray:
+    """The stationary distribution of the stochastic matrix ``p`` (solves
+    ``pi p = pi, sum pi = 1``); a ValueError when it is not unique."""
+    s = p.shape[0]
+    a = np.vstack([p.T - np.eye(s), np.ones((1, s))])
+    if np.linalg.matrix_rank(p.T - np.eye(s), tol=1e-6) != s - 1:
+        raise ValueError(f"the link-state chain {p.tolist()} has more than one stationary "
+                         "distribution: its states fall into separate closed classes, and the "
+                         "link would stay in whichever it starts in")
+    pi = np.linalg.lstsq(a, np.concatenate([np.zeros(s), [1.0]]), rcond=None)[0]
+    pi = np.clip(pi, 0.0, None)
+    return pi / pi.sum()
+
+
+def _stochastic(transition, states: int) -> np.ndarray:
+    """``transition`` as a validated ``[states, states]`` row-stochastic matrix."""
+    try:
+        p = np.asarray(transition, np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"link transition matrix must be numbers, got {transition!r}") from e
+    if p.shape != (states, states):
+        raise ValueError(f"link transition matrix must be {states} x {states} (one row and "
+                         f"column per link state), got shape {p.shape}: {transition!r}")
+    if not np.all(np.isfinite(p)) or np.any(p < 0):
+        raise ValueError(f"link transition matrix has a negative or non-finite entry: {p.tolist()}")
+    sums = p.sum(axis=1)
+    bad = np.nonzero(np.abs(sums - 1.0) > SUM_TOLERANCE)[0]
+    if bad.size:
+        raise ValueError(f"link transition matrix is not stochastic: row {bad[0]} sums to "
+                         f"{sums[bad[0]]:.6g}, not 1: {p.tolist()}")
+    return p / sums[:, None]
+
+
+def _spec_number(x: float) -> str:
+    return repr(float(x)).rstrip("0").rstrip(".") if "e" not in repr(float(x)) else repr(float(x))
+
+
+def markov(states: Sequence, transition, name: Optional[str] = None) -> MarkovDelay:
+    """A :class:`MarkovDelay`: ``states[i]``, the delay of link state ``i``
+    (anything :func:`resolve` takes but another Markov channel), and
+    ``transition``, the row-stochastic ``S x S`` matrix of the link state.
+
+    Refused with the value named: fewer than one state, a state's PMF that
+    :func:`from_pmf` refuses, a matrix of the wrong shape, with a negative
+    entry or a row that does not sum to 1, and a chain with more than one
+    stationary distribution. ``name`` defaults to the spec :func:`get`
+    parses back to the same channel (``markov:S1/S2@p11,p12/p21,p22``).
+    """
+    if isinstance(states, (str, DelayDistribution)) or not isinstance(states, Sequence) \
+            or len(states) < 1:
+        raise ValueError(f"markov delay needs a sequence of one delay per link state, got {states!r}")
+    dists = []
+    for i, state in enumerate(states):
+        try:
+            dist = resolve(state)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"markov delay: link state {i} ({state!r}) is not a delay: {e}") from e
+        if isinstance(dist, MarkovDelay):
+            raise ValueError(f"markov delay: link state {i} ({state!r}) is itself a Markov channel")
+        dists.append(dist)
+    p = _stochastic(transition, len(dists))
+    pi = _stationary(p)
+    k = max(d.max_delay for d in dists)
+    pmfs = np.zeros((len(dists), k + 1))
+    for i, d in enumerate(dists):
+        pmfs[i, : d.max_delay + 1] = np.asarray(d.pmf, np.float64)
+    if name is None:
+        name = "markov:" + "/".join(_state_spec(d) for d in dists) + "@" + "/".join(
+            ",".join(_spec_number(x) for x in row) for row in p)
+    marginal = from_pmf(pi @ pmfs, name=name)
+    return MarkovDelay(pmf=marginal.pmf, name=name, pmfs=np.asarray(pmfs, np.float32),
+                       transition=np.asarray(p, np.float32))
+
+
+def _state_spec(d: DelayDistribution) -> str:
+    """A spec :func:`get` parses back to ``d`` (its name when it does)."""
+    try:
+        if get(d.name) == d:
+            return d.name
+    except ValueError:
+        pass
+    return "pmf:" + ",".join(_spec_number(x) for x in np.asarray(d.pmf, np.float64))
+
+
+def _parse_markov(rest: str) -> MarkovDelay:
+    """``S1/S2/..@ROW1/ROW2/..`` (the spec after ``markov:``)."""
+    states, sep, rows = rest.partition("@")
+    if not sep or not states or not rows:
+        raise ValueError("a Markov delay is markov:STATE1/STATE2@P11,P12/P21,P22 (one delay per "
+                         "link state, then the transition matrix's rows)")
+    try:
+        matrix = [[float(x) for x in row.split(",")] for row in rows.split("/")]
+    except ValueError:
+        raise ValueError(f"the transition matrix {rows!r} must be rows of numbers, the rows "
+                         "separated by '/', the entries by ','") from None
+    if any(len(row) != len(matrix[0]) for row in matrix):
+        raise ValueError(f"the transition matrix {rows!r} has rows of different lengths")
+    return markov([get(state) for state in states.split("/")], matrix)
+
+
+def _parse_pmf(rest: str) -> DelayDistribution:
+    try:
+        probs = [float(x) for x in rest.split(",")]
+    except ValueError:
+        raise ValueError(f"pmf:P0,P1,... takes numbers, got {rest!r}") from None
+    return from_pmf(probs, name="pmf:" + rest)
+
+
 def _with_zero(tail: Sequence[float]) -> np.ndarray:
     return np.concatenate([[0.0], np.asarray(tail, np.float64)])
 
@@ -224,16 +411,40 @@ PRESETS = {
     "double_gaussian": lambda: from_pmf(_with_zero(_DOUBLE_GAUSSIAN), name="double_gaussian"),
     "uniform": lambda: from_pmf(_with_zero(np.full(9, 1.0 / 9.0)), name="uniform"),
     "none": lambda: fixed(0),
+    # Markov channels (agent steps): a good link, rarely congested; a link
+    # that alternates between long good and long congested spells; a
+    # mostly good link with short bursts of long delays.
+    "good_link": lambda: markov(["uniform:1:2", "uniform:3:5"], [[0.98, 0.02], [0.3, 0.7]],
+                                name="good_link"),
+    "congested_link": lambda: markov(["uniform:1:3", "uniform:4:9"], [[0.95, 0.05], [0.05, 0.95]],
+                                     name="congested_link"),
+    "bursty_link": lambda: markov(["fixed:1", "uniform:5:9"], [[0.95, 0.05], [0.25, 0.75]],
+                                  name="bursty_link"),
+}
+
+#: The spec forms :func:`get` parses besides the presets, with what each is.
+FORMS = {
+    "fixed:K": "a constant delay of K steps (K..K, mean K)",
+    "uniform:LO:HI": "uniform over LO..HI (mean (LO + HI) / 2)",
+    "pmf:P0,P1,...": "P(delay = k) = Pk",
+    "iid:DELAY": "independent draws from DELAY's marginal (e.g. of a Markov channel)",
+    "markov:DELAY1/DELAY2@P11,P12/P21,P22": "a Markov channel: in link state i a packet's delay "
+                                            "is drawn from DELAYi; the link moves to state j "
+                                            "with probability Pij each step",
 }
 
 
 def names() -> list[str]:
-    """Names :func:`get` accepts (plus the forms ``fixed:K`` and ``uniform:LO:HI``)."""
-    return sorted(PRESETS) + ["fixed:K", "uniform:LO:HI"]
+    """Names :func:`get` accepts: the presets, then the forms (:data:`FORMS`)."""
+    return sorted(PRESETS) + list(FORMS)
 
 
 def get(name: str) -> DelayDistribution:
-    """A named distribution: a preset, ``fixed:K`` or ``uniform:LO:HI``."""
+    """A named distribution: a preset, ``fixed:K``, ``uniform:LO:HI``,
+    ``pmf:P0,P1,...`` (index = delay), ``iid:DELAY`` (independent draws from
+    the marginal of ``DELAY``, e.g. of a Markov channel) or
+    ``markov:DELAY1/DELAY2@P11,P12/P21,P22`` (:func:`markov`: a delay per link
+    state, then the rows of the transition matrix)."""
     if not isinstance(name, str):
         raise TypeError(f"delay name must be a string, got {name!r}")
     key = name.strip().lower()
@@ -246,6 +457,12 @@ def get(name: str) -> DelayDistribution:
         if head == "uniform" and rest:
             lo, hi = rest.split(":")
             return uniform(int(lo), int(hi))
+        if head == "pmf" and rest:
+            return _parse_pmf(rest)
+        if head == "iid" and rest:
+            return from_pmf(get(rest).pmf, name=key)
+        if head == "markov" and rest:
+            return _parse_markov(rest)
     except ValueError as e:
         raise ValueError(f"bad delay spec {name!r}: {e}") from e
     raise ValueError(f"unknown delay {name!r}; valid: {', '.join(names())}")

@@ -81,6 +81,12 @@ FIELDS = (
               "delay d [K_a + 1] (before any reset)"),
     Field("obs_delay_sample", "step", optional=True, doc="the observation delay drawn this step"),
     Field("action_delay_sample", "step", optional=True, doc="the action delay drawn this step"),
+    Field("obs_link", "state", optional=True,
+          doc="a Markov observation channel's link state, the one its next packet is sent in "
+              "(record_delays=True)"),
+    Field("action_link", "state", optional=True,
+          doc="a Markov action channel's link state, the one its next packet is sent in "
+              "(record_delays=True)"),
 )
 
 #: ``name -> Field``.

@@ -162,9 +162,11 @@ class _StateKeys:
     """The state keys of ``info`` a host run keeps in :class:`EnvView`."""
 
     def __init__(self, history: int, packet_ages: bool = False):
+        asked = {"action_history"} if history else set()
+        if packet_ages:
+            asked.add("obs_action_age")
         self.keys = tuple(f.name for f in env_info.FIELDS if f.describes == "state"
-                          and (history or f.name != "action_history")
-                          and (packet_ages or f.name != "obs_action_age"))
+                          and (not f.optional or f.name in asked))
 
     def view(self, obs, info: dict, shape) -> EnvView:
         return EnvView(jnp.asarray(obs).reshape(shape + obs.shape[1:]),

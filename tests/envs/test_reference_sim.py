@@ -152,6 +152,7 @@ CASES = [
     ("action_only_gamma", None, "gamma"),
     ("both", "uniform:0:4", [0.5, 0.1, 0.0, 0.4]),
     ("both_double_gaussian", "double_gaussian", "gamma"),
+    ("both_markov", "bursty_link", "markov:fixed:0/uniform:1:3@0.9,0.1/0.3,0.7"),
     ("none", None, None),
 ]
 

@@ -135,14 +135,28 @@ def test_list_prints_every_env_delay_and_algo_with_their_sizes(capsys):
             assert int(length) == envs.DEFAULT_EPISODE_LENGTH
 
     delay_rows = {m[0]: m[1:] for m in re.findall(
-        r"^  (\S+) +(\d+)\.\.(\d+) +mean ([\d.]+)$", out, re.M)}
+        r"^  (\S+) +(\d+)\.\.(\d+) +mean ([\d.]+)(.*)$", out, re.M)}
     assert list(delay_rows) == list(delays.PRESETS)
-    for name, (lo, hi, mean) in delay_rows.items():
-        pmf = np.asarray(delays.get(name).pmf)
+    for name, (lo, hi, mean, markov) in delay_rows.items():
+        d = delays.get(name)
+        pmf = np.asarray(d.pmf)
         support = np.nonzero(pmf > 0)[0]
         assert (int(lo), int(hi)) == (support.min(), support.max()), name
-        assert float(mean) == pytest.approx(float(delays.get(name).mean), abs=1e-3), name
-    assert re.search(r"^  fixed:K ", out, re.M) and re.search(r"^  uniform:LO:HI ", out, re.M)
+        assert float(mean) == pytest.approx(float(d.mean), abs=1e-3), name
+        if isinstance(d, delays.MarkovDelay):  # its link's time per state and its marginal
+            shown = re.fullmatch(r"  Markov, (\d) link states, in them ([\d. ]+) of the time; "
+                                 r"stationary marginal (.+)", markov)
+            assert shown and int(shown[1]) == d.states, markov
+            np.testing.assert_allclose([float(x) for x in shown[2].split()], d.stationary,
+                                       atol=1e-3)
+            marginal = dict(kv.split(":") for kv in shown[3].split())
+            assert [int(k) for k in marginal] == support.tolist(), name
+            np.testing.assert_allclose([float(p) for p in marginal.values()], pmf[support],
+                                       atol=1e-3)
+        else:
+            assert markov == "", name
+    for form in delays.FORMS:
+        assert re.search(rf"^  {re.escape(form)} ", out, re.M), form
 
     assert set(ALGO_DESCRIPTIONS) == set(ALGOS)
     algo_rows = re.findall(r"^  (\S+) +(.+)$", out.split("algorithms", 1)[1], re.M)

@@ -86,12 +86,9 @@ def test_signal_saves_the_last_completed_chunk_and_resumes(signum, code, tmp_pat
     assert [r["step"] for r in train_rows(out) if r["kind"] == "train"][-1] == step
     assert f"interrupted: checkpoint saved at step {step} in {out}; continue with --resume {out}" in err
     checkpoint.verify(out / "checkpoints", step)
-    if signum == signal.SIGTERM:
-        return  # resuming is the same from here on
-    run_cli("--resume", str(out), "--steps", str(step + 6000), "--no-progress")
-    assert checkpoint.latest(out / "checkpoints") == step + 6000
-    logged = [r["step"] for r in train_rows(out) if r["kind"] == "train"]
-    assert logged == list(range(6000, step + 6001, 6000))
+    # A run resumed from an interrupt's checkpoint runs on to the end as an
+    # uninterrupted one: test_distributed (a launch interrupted with SIGINT,
+    # resumed, equals one never stopped) and test_host_loop (Ctrl-C on the host path).
 
 
 # -- one run per directory ----------------------------------------------------

@@ -6,6 +6,7 @@ is missing without the ages). Bad delays are refused, exit 2, by name."""
 
 from __future__ import annotations
 
+import json
 import re
 
 import jax
@@ -13,12 +14,16 @@ import numpy as np
 import pytest
 
 import dadac_jax
+from dadac_jax.core import delays
 from tests.support.runs import TINY_FLAGS, cli_refusal, main, train_rows
 
 STEPS = 200
 #: A short total delay (1..2 steps): the trainer's wiring, not the maths
 #: (test_dcac.py), is what runs here, and the chain of K = 2 compiles fast.
-DELAY = ["--delay", "uniform:1:2"]
+#: The delay is a Markov channel, so its wiring through the trainer, the
+#: saved config and the loaded policy's env is tested on both paths too.
+CHANNEL = "markov:fixed:1/fixed:2@0.9,0.1/0.5,0.5"
+DELAY = ["--delay", CHANNEL]
 
 
 @pytest.mark.slow
@@ -42,7 +47,15 @@ def test_dcac_trains_evaluates_and_loads_on_both_env_paths(env, tmp_path, capsys
     assert shown == pytest.approx(evals[-1]["returns"][0], abs=0.06)
 
     policy = dadac_jax.load_policy(out)
+    saved = json.loads((out / "config.json").read_text())["obs_delay"]
+    assert saved["name"] == CHANNEL
+    np.testing.assert_allclose(saved["transition"], [[0.9, 0.1], [0.5, 0.5]], atol=1e-7)
+    assert policy.config.obs_delay == CHANNEL
     made = policy.make_env()
+    if env.startswith("gym:"):  # a Markov channel has a link state
+        assert made.obs_link in (0, 1) and made.action_link is None
+    else:
+        assert made.obs_delay == delays.get(CHANNEL)
     if env.startswith("gym:"):
         obs, info = made.reset(seed=0)
     else:
