@@ -118,11 +118,15 @@ def make_env(config, learner, obs_delay=AS_TRAINED, action_delay=AS_TRAINED, **k
         return host.delayed_env(host_loop.maker(config), config.obs_delay if obs_delay is AS_TRAINED
                                 else obs_delay, config.action_delay if action_delay is AS_TRAINED
                                 else action_delay, action_history=learner.action_history,
-                                packet_ages=learner.packet_ages)
+                                packet_ages=learner.packet_ages, obs_loss=config.obs_loss,
+                                action_loss=config.action_loss)
     args = dict(config.env_kwargs)
     args.update(episode_length=config.episode_length, action_history=learner.action_history)
     if learner.packet_ages:
         args["packet_ages"] = True
+    for name in ("obs_loss", "action_loss"):  # the link's losses, as trained
+        if getattr(config, name):
+            args[name] = getattr(config, name)
     if obs_delay is AS_TRAINED and config.obs_switch is not None:  # the drift it trained under
         args["obs_delay_switch"] = config.env_delay_switch()
     args.update(kwargs)

@@ -66,6 +66,21 @@ explicit :meth:`DelayWrapper.reset` and runs on across auto-resets (a link
 does not reset with an episode). A Markov observation channel takes no
 ``obs_delay_switch``.
 
+Loss (``obs_loss``, ``action_loss``: probabilities in [0, 1)): each packet
+of the stream is lost independently with that probability (one more uniform
+per stream and step, from ``fold_in`` of the step's draw key): it is stored
+with an arrival step that never comes (:data:`dadac_envs.delay_queues.LOST`),
+so it is never delivered nor counted in the arrivals. The agent keeps the
+newest packet that did arrive, the simulator the last action that did. A
+lost packet is reported (``info["obs_lost"]``, ``info["action_lost"]``) when
+its ring slot comes round again, ``K + 1`` steps after it was sent: by then a
+packet that has not arrived never will. Rewards are still conserved: a lost
+packet's reward reaches the agent with the next packet delivered (the
+observation ring keeps the rewards of lost packets whose slots were reused
+in ``obs_carry``). With loss the held observation can be older than ``K_o``
+steps. A frozen simulator's copies of its final packet are each lost or not,
+so the episode's end gets through with probability 1.
+
 Simulator resets on auto-reset (``sim_reset``): ``"fresh"`` calls the inner
 env's ``reset`` with a new key (every step, selected under ``where``, which is
 cheap for pure-JAX envs like pendulum); ``"cached"`` restores the simulator
@@ -87,12 +102,13 @@ from .interface import Env, State
 from flax import struct
 
 from dadac_jax.core import delays as delays_lib
-from dadac_jax.core.validation import check_int
+from dadac_jax.core.validation import check_int, check_loss
 
 from .canonical import canonicalize
 from .delay_info import STEP_INFO_KEYS, held_packet_ages, step_info
 from .delay_queues import (PAYLOAD_FIELDS, DelayQueues, arrivals, deliver, draw_delay, empty_queues,
-                           first_link, next_link, send_action, send_observation, where_tree)
+                           expired_lost, first_link, next_link, send_action,
+                           send_observation, where_tree)
 
 __all__ = ["DelayWrapper", "DelayState", "DelayQueues", "canonicalize", "SIM_RESET_MODES",
            "PAYLOAD_FIELDS", "STEP_INFO_KEYS", "resolve_switch"]
@@ -103,6 +119,8 @@ _F32 = jnp.float32
 _I32 = jnp.int32
 #: ``fold_in`` data of the link states' uniforms (apart from the delays').
 _LINK_STREAM = 0x11A6
+#: ``fold_in`` data of the loss draws' uniforms.
+_LOSS_STREAM = 0x1055
 
 
 @struct.dataclass
@@ -161,6 +179,9 @@ class DelayWrapper(Env):
         made it; while frozen, the final packet's), and ``info`` reports
         ``obs_action_age`` and the ``next_obs_age`` / ``next_obs_action_age``
         before any auto-reset (:mod:`dadac_envs.delay_info`).
+      obs_loss, action_loss: the probability, in [0, 1), that a packet of the
+        stream is lost (never arrives), independently per packet, on top of
+        its delay (the module docstring, "Loss").
 
     ``reset(rng)`` takes a raw ``uint32[2]`` key (a typed key is converted);
     ``reset``/``step`` are unbatched: ``jax.vmap`` them for many envs.
@@ -169,8 +190,11 @@ class DelayWrapper(Env):
     def __init__(self, env: Env, obs_delay=None, action_delay=None, *,
                  action_history: int = 0, auto_reset: bool = True,
                  sim_reset: str = "fresh", record_delays: bool = False,
-                 obs_delay_switch=None, packet_ages: bool = False):
+                 obs_delay_switch=None, packet_ages: bool = False, obs_loss: float = 0.0,
+                 action_loss: float = 0.0):
         action_history = check_int("action_history", action_history, minimum=0)
+        self.obs_loss = check_loss("obs_loss", obs_loss)
+        self.action_loss = check_loss("action_loss", action_loss)
         if sim_reset not in SIM_RESET_MODES:
             raise ValueError(f"sim_reset must be one of {SIM_RESET_MODES}, got {sim_reset!r}")
         self.env = env
@@ -262,6 +286,20 @@ class DelayWrapper(Env):
         return max(self._total_delay.max_delay, self._total_after.max_delay)
 
     @property
+    def loss_keys(self) -> tuple:
+        """The ``info`` keys counting lost packets: ``action_lost`` and/or
+        ``obs_lost``, for the streams that lose packets."""
+        return tuple(k for k, p in (("action_lost", self.action_loss), ("obs_lost", self.obs_loss))
+                     if p > 0)
+
+    @property
+    def _loss_info_keys(self) -> tuple:
+        """The ``info`` keys of the losses: :attr:`loss_keys`, and with
+        ``record_delays`` the draws (``*_loss_sample``)."""
+        drawn = tuple(k.replace("_lost", "_loss_sample") for k in self.loss_keys)
+        return self.loss_keys + (drawn if self.record_delays else ())
+
+    @property
     def obs_arrivals_size(self) -> int:
         """Length of ``info['obs_arrivals']``: the observation ring's size, K_o + 1."""
         return self._obs_slots
@@ -330,7 +368,8 @@ class DelayWrapper(Env):
                             obs_slots=self._obs_slots, action_size=self.action_size,
                             history=self._history,
                             switch_at=None if self._obs_switch is None else self._obs_switch[0],
-                            packet_ages=self.packet_ages, links=links)
+                            packet_ages=self.packet_ages, links=links,
+                            obs_loss=self.obs_loss > 0)
 
     def _first_links(self, key):
         """The link states of the Markov channels (action, observation) at an
@@ -369,6 +408,16 @@ class DelayWrapper(Env):
             links = tuple(None if s is None else next_link(d, s, u_link[i])
                           for i, (d, s) in enumerate(zip(self._channels, links)))
         return d_a, d_o, links
+
+    def _draw_losses(self, key):
+        """``(lost_a, lost_o)``: whether this step's action and observation
+        packets are lost, from one uniform each of a stream of their own
+        (None for a stream without loss)."""
+        if not (self.obs_loss or self.action_loss):
+            return None, None
+        u = jax.random.uniform(jax.random.fold_in(key, _LOSS_STREAM), (2,), _F32)
+        return tuple(None if p == 0 else u[i] < p
+                     for i, p in enumerate((self.action_loss, self.obs_loss)))
 
     def _physics(self, pipeline_state, q: DelayQueues, applied):
         """Step 3: the simulator applies ``applied``, frozen once it is done.
@@ -421,7 +470,8 @@ class DelayWrapper(Env):
                           next_obs=q.held_obs, next_true_obs=sim.obs, next_history=q.history,
                           d_o=no_delay, d_a=no_delay, next_ages=held_packet_ages(q, q.t - 1),
                           obs_arrivals=jnp.zeros((self._obs_slots,), _I32),
-                          action_arrivals=jnp.zeros((self.action_arrivals_size,), _I32))
+                          action_arrivals=jnp.zeros((self.action_arrivals_size,), _I32),
+                          losses={k: jnp.zeros((), _I32) for k in self._loss_info_keys})
         return DelayState(pipeline_state=sim.pipeline_state, obs=q.held_obs, reward=zero,
                           done=zero, metrics=sim.metrics, info=info, delay=q)
 
@@ -435,10 +485,21 @@ class DelayWrapper(Env):
         keys = jax.random.split(q.key, 3 if fresh else 2)
         key, k_draw = keys[0], keys[1]
         d_a, d_o, links = self._draw_delays(q, k_draw)
+        lost_a, lost_o = self._draw_losses(k_draw)
         a = jnp.reshape(jnp.asarray(action, _F32), (self.action_size,))
 
         # 1-2. action packet in, newest arrived action applied.
-        act = send_action(q, t, a, d_a, self._action_delay.max_delay + 1)
+        action_slots = self._action_delay.max_delay + 1
+        losses = {}  # the packets found lost this step (their slots come round again)
+        if lost_a is not None:
+            losses["action_lost"] = expired_lost(q.act_sent, q.act_arrive, t)
+        if lost_o is not None:
+            losses["obs_lost"] = expired_lost(q.obs_sent, q.obs_arrive, t)
+        if self.record_delays:  # this step's packets lost or not
+            for name, lost in (("action_loss_sample", lost_a), ("obs_loss_sample", lost_o)):
+                if lost is not None:
+                    losses[name] = lost.astype(_I32)
+        act = send_action(q, t, a, d_a, action_slots, lost_a)
         # 3. physics (frozen once the simulator is done).
         sim, frozen, env_reward, term, trunc = self._physics(state.pipeline_state, q, act.applied)
         # 4. observation packet out (with packet ages, stamped with the send
@@ -446,9 +507,10 @@ class DelayWrapper(Env):
         sim_act_sent = (None if q.sim_act_sent is None
                         else jnp.where(frozen, q.sim_act_sent, act.applied_sent))
         obs = send_observation(q, t, sim.obs, env_reward, term, trunc, d_o, self._obs_slots,
-                               sim_act_sent)
+                               sim_act_sent, lost_o)
         # 5. the agent takes the newest arrived packet.
-        held, reward = deliver(q, obs, t)
+        held, reward, carry = deliver(q, obs, t)
+        obs = obs._replace(obs_carry=carry)
         done = held.held_term | held.held_trunc
 
         # Arrival counts per delay, from this step's metadata (before any reset).
@@ -480,6 +542,6 @@ class DelayWrapper(Env):
                           terminated=held.held_term, truncated=held.held_trunc,
                           next_obs=held.held_obs, next_true_obs=sim.obs, next_history=history,
                           d_o=d_o, d_a=d_a, next_ages=next_ages, obs_arrivals=obs_arrivals,
-                          action_arrivals=action_arrivals)
+                          action_arrivals=action_arrivals, losses=losses)
         return DelayState(pipeline_state=pipeline_state, obs=nq.held_obs, reward=reward,
                           done=done.astype(_F32), metrics=sim.metrics, info=info, delay=nq)

@@ -29,6 +29,13 @@ Keys (all present at reset and after every step, fixed dtypes):
                    ``obs_age + obs_action_age`` is that action's age now
   ``next_obs_age``, ``next_obs_action_age`` the two ages before any auto-reset,
                    only with ``packet_ages=True``
+  ``obs_lost``, ``action_lost`` int32, with packet loss on the stream: 1
+                   when a packet of it was found lost this step, i.e. its
+                   slot came round again (``K + 1`` steps after it was sent)
+                   and it had not arrived; 0 otherwise and at reset
+  ``obs_loss_sample``, ``action_loss_sample`` int32, 1 when this step's
+                   packet of the stream is lost, only with ``record_delays=True``
+                   and loss on the stream
   ``obs_arrivals`` int32    [K_o + 1] entry ``d``: how many observation packets
                    reached the agent this step (arrival step ``t``) with delay
                    ``d`` (arrival minus creation step); zeros at reset
@@ -91,7 +98,8 @@ def held_packet_ages(q: DelayQueues, t_now):
 
 def step_info(q: DelayQueues, *, history: int, record_delays: bool, packet_ages: bool,
               env_reward, env_flags, terminated, truncated, next_obs, next_true_obs,
-              next_history, d_o, d_a, next_ages, obs_arrivals, action_arrivals) -> dict:
+              next_history, d_o, d_a, next_ages, obs_arrivals, action_arrivals,
+              losses=None) -> dict:
     """The ``info`` of the state whose queues are ``q`` (after any auto-reset).
 
     ``history``: H (the ``*action_history`` keys only when H > 0);
@@ -99,7 +107,9 @@ def step_info(q: DelayQueues, *, history: int, record_delays: bool, packet_ages:
     link states of Markov channels;
     ``packet_ages``: also the held packet's ``obs_action_age`` and, from
     ``next_ages`` (:func:`held_packet_ages` before any reset), the ``next_*`` ages;
-    ``env_flags``: the simulator's (terminated, truncated, stepped)."""
+    ``env_flags``: the simulator's (terminated, truncated, stepped);
+    ``losses``: the lost-packet counts (``obs_lost``, ``action_lost``) of
+    the streams that lose packets."""
     t_now = q.t - 1  # index of the step just taken (-1 at reset)
     info = dict(
         obs_age=(t_now - q.held_sent).astype(_I32),
@@ -116,6 +126,7 @@ def step_info(q: DelayQueues, *, history: int, record_delays: bool, packet_ages:
         obs_arrivals=jnp.asarray(obs_arrivals, _I32),
         action_arrivals=jnp.asarray(action_arrivals, _I32),
     )
+    info.update(losses or {})
     if history:
         info["action_history"] = q.history
         info["next_action_history"] = next_history

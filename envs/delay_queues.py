@@ -33,7 +33,7 @@ from flax import struct
 from dadac_jax.core import delays as delays_lib
 
 __all__ = ["DelayQueues", "PAYLOAD_FIELDS", "ActionStream", "ObsStream", "Held", "where_tree",
-           "draw_delay", "next_link", "first_link", "inverse_cdf_table", "newest_arrived", "arrivals", "empty_queues", "send_action",
+           "draw_delay", "next_link", "first_link", "expired_lost", "LOST", "inverse_cdf_table", "newest_arrived", "arrivals", "empty_queues", "send_action",
            "send_observation", "deliver"]
 
 #: Queue fields holding packet contents. On an episode reset they are not
@@ -42,6 +42,8 @@ PAYLOAD_FIELDS = ("act_buf", "obs_buf", "obs_reward", "obs_term", "obs_trunc")
 
 _F32 = jnp.float32
 _I32 = jnp.int32
+#: The arrival step of a lost packet: never reached, so it never arrives.
+LOST = int(np.iinfo(np.int32).max)
 
 
 @struct.dataclass
@@ -82,6 +84,10 @@ class DelayQueues:
     # next packet is sent in; it runs on across episodes
     act_link: Optional[jax.Array] = None       # i32, the action channel's
     obs_link: Optional[jax.Array] = None       # i32, the observation channel's
+    # only with observation loss (None otherwise): the env rewards of lost
+    # packets created after the held one whose slots were reused since; the
+    # next delivery adds them to the agent's reward
+    obs_carry: Optional[jax.Array] = None      # f32
 
 
 class ActionStream(NamedTuple):
@@ -104,6 +110,7 @@ class ObsStream(NamedTuple):
     obs_term: jax.Array
     obs_trunc: jax.Array
     obs_act_sent: Optional[jax.Array] = None
+    obs_carry: Optional[jax.Array] = None
 
 
 class Held(NamedTuple):
@@ -180,7 +187,8 @@ def newest_arrived(sent, arrive, t, held_sent):
 
 def empty_queues(sim, key, sim_init, *, action_slots: int, obs_slots: int, action_size: int,
                  history: int, switch_at: Optional[int],
-                 packet_ages: bool = False, links=(None, None)) -> DelayQueues:
+                 packet_ages: bool = False, links=(None, None),
+                 obs_loss: bool = False) -> DelayQueues:
     """Queues of a new episode whose simulator state is ``sim``: both rings
     empty, the zero action applied, the simulator's observation held.
 
@@ -189,7 +197,8 @@ def empty_queues(sim, key, sim_init, *, action_slots: int, obs_slots: int, actio
     of an observation-delay switch (None without one: no clock);
     ``packet_ages``: keep each packet's producing action (the initial
     observation's is the zero action, sent at step -1); ``links``: the link
-    states ``(action, observation)`` of Markov channels (None for another)."""
+    states ``(action, observation)`` of Markov channels (None for another);
+    ``obs_loss``: observation packets can be lost (keep the lost ones' rewards)."""
     ka, ko = action_slots, obs_slots
     obs = jnp.asarray(sim.obs, _F32)
     a = action_size
@@ -223,44 +232,69 @@ def empty_queues(sim, key, sim_init, *, action_slots: int, obs_slots: int, actio
         held_act_sent=jnp.full((), -1, _I32) if packet_ages else None,
         act_link=links[0],
         obs_link=links[1],
+        obs_carry=jnp.zeros((), _F32) if obs_loss else None,
     )
 
 
-def send_action(q: DelayQueues, t, a, d_a, slots: int) -> ActionStream:
+def send_action(q: DelayQueues, t, a, d_a, slots: int, lost=None) -> ActionStream:
     """The action packet ``a`` sent at step ``t`` with delay ``d_a`` enters
-    the action ring (``slots`` = K_a + 1); the newest arrived action is the
-    one applied (the applied one stays when none newer arrived)."""
+    the action ring (``slots`` = K_a + 1), never to arrive when ``lost``;
+    the newest arrived action is the one applied (the applied one stays when
+    none newer arrived)."""
     slot_a = jnp.arange(slots, dtype=_I32) == t % slots  # small metadata: one-hot writes
     act_buf = q.act_buf.at[t % slots].set(a)             # payload: in-place row write
     act_sent = jnp.where(slot_a, t, q.act_sent)
-    act_arrive = jnp.where(slot_a, t + d_a, q.act_arrive)
+    act_arrive = jnp.where(slot_a, _arrival(t, d_a, lost), q.act_arrive)
     i_a, found_a, applied_sent = newest_arrived(act_sent, act_arrive, t, q.applied_sent)
     applied = jnp.where(found_a, act_buf[i_a], q.applied)
     return ActionStream(act_buf, act_sent, act_arrive, applied, applied_sent)
 
 
+def _arrival(t, d, lost):
+    """The arrival step of a packet sent at ``t`` with delay ``d``: :data:`LOST` if ``lost``."""
+    return t + d if lost is None else jnp.where(lost, jnp.int32(LOST), t + d)
+
+
+def expired_lost(sent, arrive, t) -> jax.Array:
+    """int32 0 or 1: whether the packet in the slot that step ``t`` reuses
+    was lost. A packet arrives within ``max_delay`` steps, so one that has
+    not when its slot comes round again (``max_delay + 1`` steps after it
+    was sent) never will: that is when a receiver can count it lost."""
+    slot = t % sent.shape[0]
+    return ((sent[slot] >= 0) & (arrive[slot] == LOST)).astype(_I32)
+
+
 def send_observation(q: DelayQueues, t, obs, env_reward, term, trunc, d_o,
-                     slots: int, act_sent=None) -> ObsStream:
+                     slots: int, act_sent=None, lost=None) -> ObsStream:
     """The observation packet created at step ``t`` (``obs``, the step's env
     reward and flags; with packet ages ``act_sent``, the send step of the
     action that produced ``obs``) enters the observation ring (``slots`` =
-    K_o + 1) with delay ``d_o``."""
-    slot_o = jnp.arange(slots, dtype=_I32) == t % slots
-    obs_buf = q.obs_buf.at[t % slots].set(obs)
+    K_o + 1) with delay ``d_o``, never to arrive when ``lost``. With loss,
+    the reward of a lost packet newer than the held one whose slot this
+    packet takes goes to ``obs_carry`` (it is the only packet that leaves the
+    ring undelivered and newer than the held one)."""
+    i = t % slots
+    slot_o = jnp.arange(slots, dtype=_I32) == i
+    carry = q.obs_carry
+    if carry is not None:
+        carry = carry + jnp.where(q.obs_sent[i] > q.held_sent, q.obs_reward[i], jnp.zeros((), _F32))
+    obs_buf = q.obs_buf.at[i].set(obs)
     obs_sent = jnp.where(slot_o, t, q.obs_sent)
-    obs_arrive = jnp.where(slot_o, t + d_o, q.obs_arrive)
+    obs_arrive = jnp.where(slot_o, _arrival(t, d_o, lost), q.obs_arrive)
     obs_reward = jnp.where(slot_o, env_reward, q.obs_reward)
     obs_term = jnp.where(slot_o, term, q.obs_term)
     obs_trunc = jnp.where(slot_o, trunc, q.obs_trunc)
     obs_act_sent = None if q.obs_act_sent is None else jnp.where(slot_o, act_sent, q.obs_act_sent)
-    return ObsStream(obs_buf, obs_sent, obs_arrive, obs_reward, obs_term, obs_trunc, obs_act_sent)
+    return ObsStream(obs_buf, obs_sent, obs_arrive, obs_reward, obs_term, obs_trunc, obs_act_sent,
+                     carry)
 
 
-def deliver(q: DelayQueues, o: ObsStream, t) -> tuple[Held, jax.Array]:
+def deliver(q: DelayQueues, o: ObsStream, t) -> tuple[Held, jax.Array, Optional[jax.Array]]:
     """The agent takes the newest packet of ``o`` arrived by ``t`` (keeping
-    the held one when none newer arrived); returns it and the agent's reward,
-    the env rewards of the packets created after the old held one up to the
-    new one."""
+    the held one when none newer arrived); returns it, the agent's reward
+    (the env rewards of the packets created after the old held one up to
+    the new one, with loss the carried rewards of lost ones among them) and
+    the carry left (0 after a delivery; None without loss)."""
     i_o, found_o, held_sent = newest_arrived(o.obs_sent, o.obs_arrive, t, q.held_sent)
     held_obs = jnp.where(found_o, o.obs_buf[i_o], q.held_obs)
     held_term = jnp.where(found_o, o.obs_term[i_o], q.held_term)
@@ -270,4 +304,8 @@ def deliver(q: DelayQueues, o: ObsStream, t) -> tuple[Held, jax.Array]:
     # cum(new) - cum(old) == sum of the rewards of packets created in between.
     between = (o.obs_sent > q.held_sent) & (o.obs_sent <= held_sent)
     reward = jnp.sum(jnp.where(between, o.obs_reward, jnp.zeros((), _F32)))
-    return Held(held_obs, held_sent, held_term, held_trunc, held_act_sent), reward
+    carry = o.obs_carry
+    if carry is not None:
+        reward = reward + jnp.where(found_o, carry, jnp.zeros((), _F32))
+        carry = jnp.where(found_o, jnp.zeros((), _F32), carry)
+    return Held(held_obs, held_sent, held_term, held_trunc, held_act_sent), reward, carry

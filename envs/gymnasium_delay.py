@@ -43,7 +43,8 @@ this step, dropped ones included), ``action_history`` /
 ``next_action_history`` with ``action_history=H > 0``, ``obs_action_age``,
 ``next_obs_age`` and ``next_obs_action_age`` with ``packet_ages`` (each
 packet then carries the send step of the action that produced it), and the
-two delays drawn with ``record_delays``. There is no auto-reset inside the wrapper
+two delays drawn with ``record_delays``; ``obs_lost`` / ``action_lost`` with
+packet loss. There is no auto-reset inside the wrapper
 (Gymnasium's caller resets, e.g. a vector env), so each ``next_*`` key
 equals its current counterpart; a vector env's ``final_info`` keeps them
 across its reset.
@@ -62,6 +63,13 @@ seeded (at construction and at ``reset(seed=...)``) and run on across
 episodes, as in the JAX transform.
 ``delay_source`` replaces the draws with a callable returning
 ``(action_delay, obs_delay)``: a way to replay a recorded delay sequence.
+
+Loss (``obs_loss``, ``action_loss``): after the delays and the link moves,
+each stream with loss draws one more ``random()`` (action's, then
+observation's); below the probability, its packet is lost: it never arrives
+nor counts as an arrival; it is reported lost (``info[...]_lost`` = 1) when
+its ring slot comes round again, ``K + 1`` steps after it was sent; its
+reward reaches the agent with the next packet delivered. As in the JAX transform.
 
 Delayed by nature: an env that is itself delayed (a real device behind a
 network) reports its own transport in the ``info`` of ``reset`` and of every
@@ -198,6 +206,18 @@ def _rows(what: str, rows, width: int) -> np.ndarray:
     return out
 
 
+def _loss(name: str, p) -> float:
+    """A packet-loss probability in [0, 1) (as ``dadac_jax.core.validation.check_loss``)."""
+    if isinstance(p, (bool, np.bool_)) or not isinstance(p, (int, float, np.integer, np.floating)) \
+            or not 0.0 <= float(p) < 1.0:
+        raise ValueError(f"{name} must be in [0, 1), got {p!r}")
+    return float(p)
+
+
+#: The arrival step of a lost packet: never reached (as ``dadac_envs.delay_queues.LOST``).
+LOST = 2**31 - 1
+
+
 class _Stream:
     """One delayed stream: a PMF, its inverse-CDF table and its max delay;
     for a Markov channel also its link state, which runs on across episodes."""
@@ -263,15 +283,20 @@ class DelayedEnv(gym.Wrapper):
       packet_ages: report ``obs_action_age`` (the held packet's creation step
         minus the send step of the action that produced it) and the
         ``next_*`` ages (not for an env delayed by nature).
+      obs_loss, action_loss: the probability in [0, 1) that a packet of the
+        stream is lost (module docstring, "Loss").
     """
 
     def __init__(self, env: gym.Env, obs_delay=None, action_delay=None, *,
                  seed: Optional[int] = None,
                  delay_source: Optional[Callable[[], Tuple[int, int]]] = None,
                  action_history: int = 0, record_delays: bool = False,
-                 reported_max_delay: Optional[int] = None, packet_ages: bool = False):
+                 reported_max_delay: Optional[int] = None, packet_ages: bool = False,
+                 obs_loss: float = 0.0, action_loss: float = 0.0):
         super().__init__(env)
         self.packet_ages = bool(packet_ages)
+        self.obs_loss = _loss("obs_loss", obs_loss)
+        self.action_loss = _loss("action_loss", action_loss)
         self._obs = _Stream(obs_delay)
         self._act = _Stream(action_delay)
         if reported_max_delay is not None:
@@ -288,6 +313,10 @@ class DelayedEnv(gym.Wrapper):
                 raise ValueError("packet_ages: an env delayed by nature reports its arrivals, "
                                  "not its packets' action ages; they are given for the delays "
                                  "this wrapper simulates")
+            if self.obs_loss or self.action_loss:
+                raise ValueError("an env delayed by nature loses its own packets: the wrapper "
+                                 f"adds no loss, got obs_loss={self.obs_loss}, "
+                                 f"action_loss={self.action_loss}")
             reported_max_delay = int(reported_max_delay)
         self.reported_max_delay = reported_max_delay
         self._inner_info: dict = {}
@@ -377,6 +406,7 @@ class DelayedEnv(gym.Wrapper):
         # and the simulator's current observation (-1: the zero action)
         self._obs_act_sent = [-1] * ko
         self._held_act_sent = -1
+        self._carry = 0.0  # rewards of lost packets newer than the held one, out of the ring
         self._sim_act_sent = -1
         # simulator
         self._sim_obs = obs
@@ -409,6 +439,9 @@ class DelayedEnv(gym.Wrapper):
         self._obs.move(self._rng)
         return d_a, d_o
 
+    def _lost(self, p: float) -> bool:
+        return p > 0 and self._rng.random() < p
+
     @staticmethod
     def _arrivals(sent: list, arrive: list, t: int) -> np.ndarray:
         """Per delay, the packets of a ring that arrive at step ``t`` (empty slots never count)."""
@@ -423,11 +456,15 @@ class DelayedEnv(gym.Wrapper):
             raise RuntimeError("DelayedEnv.step called before reset")
         t = self._t
         d_a, d_o = self._draw()
+        lost_a, lost_o = self._lost(self.action_loss), self._lost(self.obs_loss)
 
         # 1-2. action packet in, newest arrived action applied.
         a = np.array(action, dtype=self._zero_action.dtype, copy=True).reshape(self._zero_action.shape)
         i = t % self._act.size
-        self._act_buf[i], self._act_sent[i], self._act_arrive[i] = a, t, t + d_a
+        found_lost = {"action_lost": int(self._act_sent[i] >= 0 and self._act_arrive[i] == LOST),
+                      "action_loss_sample": int(lost_a), "obs_loss_sample": int(lost_o)}
+        self._act_buf[i], self._act_sent[i] = a, t
+        self._act_arrive[i] = LOST if lost_a else t + d_a
         best, pick = self._applied_sent, -1
         for j, s in enumerate(self._act_sent):
             if s > best and self._act_arrive[j] <= t:
@@ -448,9 +485,14 @@ class DelayedEnv(gym.Wrapper):
             self._sim_trunc = bool(trunc) and not self._sim_term
             self._frozen = self._sim_term or self._sim_trunc
 
-        # 4. observation packet out.
+        # 4. observation packet out (the reward of a lost packet newer than the
+        # held one, whose slot this one takes, is carried to the next delivery).
         i = t % self._obs.size
-        self._obs_buf[i], self._obs_sent[i], self._obs_arrive[i] = self._sim_obs, t, t + d_o
+        found_lost["obs_lost"] = int(self._obs_sent[i] >= 0 and self._obs_arrive[i] == LOST)
+        if self._obs_sent[i] > self._held_sent:
+            self._carry += self._obs_reward[i]
+        self._obs_buf[i], self._obs_sent[i] = self._sim_obs, t
+        self._obs_arrive[i] = LOST if lost_o else t + d_o
         self._obs_reward[i], self._obs_term[i], self._obs_trunc[i] = \
             env_reward, self._sim_term, self._sim_trunc
         self._obs_act_sent[i] = self._sim_act_sent
@@ -471,16 +513,17 @@ class DelayedEnv(gym.Wrapper):
             for j, s in enumerate(self._obs_sent):
                 if old < s <= best:
                     reward += self._obs_reward[j]
+            reward, self._carry = reward + self._carry, 0.0
         if self.action_history:
             self._history = np.concatenate([self._history[1:], a[None]], axis=0)
         self._t = t + 1
         info = self._info(env_reward, stepped, d_o, d_a,
                           self._arrivals(self._obs_sent, self._obs_arrive, t),
-                          self._arrivals(self._act_sent, self._act_arrive, t))
+                          self._arrivals(self._act_sent, self._act_arrive, t), found_lost)
         return self._held_obs, reward, self._held_term, self._held_trunc, info
 
     def _info(self, env_reward: float, stepped: bool, d_o: int, d_a: int, obs_arrivals,
-              action_arrivals) -> dict:
+              action_arrivals, found_lost=None) -> dict:
         t_now = self._t - 1  # index of the step just taken (-1 at reset)
         info = {"obs_age": t_now - self._held_sent, "action_age": t_now - self._applied_sent,
                 "true_obs": self._sim_obs, "env_reward": env_reward,
@@ -489,6 +532,12 @@ class DelayedEnv(gym.Wrapper):
                 "terminated": float(self._held_term), "truncated": float(self._held_trunc),
                 "next_obs": self._held_obs, "next_true_obs": self._sim_obs,
                 "obs_arrivals": obs_arrivals, "action_arrivals": action_arrivals}
+        for key, p in (("action_lost", self.action_loss), ("obs_lost", self.obs_loss)):
+            if p > 0:
+                info[key] = (found_lost or {}).get(key, 0)
+                if self.record_delays:
+                    drawn = key.replace("_lost", "_loss_sample")
+                    info[drawn] = (found_lost or {}).get(drawn, 0)
         if self.reported_max_delay is not None:
             self._reported(info, stepped)
         if self.action_history:

@@ -36,6 +36,7 @@ import numpy as np
 from dadac_jax.core import delays as delays_lib
 from dadac_jax.core import env_info
 from dadac_jax.core.errors import ConfigError
+from dadac_jax.core.validation import check_loss
 
 __all__ = ["PREFIX", "VECTORIZATION", "is_gym", "canonical_name", "require", "gym_id",
            "check_registered", "make_simulator", "check_spaces", "time_limit", "delayed_env",
@@ -141,8 +142,10 @@ def time_limit(env) -> Optional[int]:
 
 
 def _delayed(make: Callable, obs_delay, action_delay, action_history: int, record_delays: bool,
-             reported_max_delay: Optional[int] = None, packet_ages: bool = False):
-    """One delayed env of ``make()`` (actions rescaled to [-1, 1])."""
+             reported_max_delay: Optional[int] = None, packet_ages: bool = False,
+             losses=(0.0, 0.0)):
+    """One delayed env of ``make()`` (actions rescaled to [-1, 1]); ``losses``:
+    ``(obs_loss, action_loss)``."""
     from gymnasium.wrappers import RescaleAction
 
     from .gymnasium_delay import DelayedEnv
@@ -150,19 +153,22 @@ def _delayed(make: Callable, obs_delay, action_delay, action_history: int, recor
     env = RescaleAction(make(), np.float32(-1.0), np.float32(1.0))
     return DelayedEnv(env, obs_delay=obs_delay, action_delay=action_delay,
                       action_history=action_history, record_delays=record_delays,
-                      reported_max_delay=reported_max_delay, packet_ages=packet_ages)
+                      reported_max_delay=reported_max_delay, packet_ages=packet_ages,
+                      obs_loss=losses[0], action_loss=losses[1])
 
 
 def delayed_env(make: Callable, obs_delay=None, action_delay=None, *, action_history: int = 0,
                 record_delays: bool = False, reported_max_delay: Optional[int] = None,
-                packet_ages: bool = False):
+                packet_ages: bool = False, obs_loss: float = 0.0, action_loss: float = 0.0):
     """One delayed Gymnasium env of ``make()``, as :class:`HostEnvs` builds each of its
     envs (actions rescaled to [-1, 1]; delays in any form
     :func:`dadac_jax.core.delays.resolve` takes; ``reported_max_delay`` for
-    an env delayed by nature, :class:`dadac_envs.gymnasium_delay.DelayedEnv`)."""
+    an env delayed by nature, and packet loss,
+    :class:`dadac_envs.gymnasium_delay.DelayedEnv`)."""
     obs_d, act_d = delays_lib.resolve(obs_delay), delays_lib.resolve(action_delay)
+    losses = check_loss("obs_loss", obs_loss), check_loss("action_loss", action_loss)
     return _delayed(make, _channel(obs_d), _channel(act_d), action_history, record_delays,
-                    reported_max_delay, packet_ages)
+                    reported_max_delay, packet_ages, losses)
 
 
 def _channel(dist: delays_lib.DelayDistribution):
@@ -181,9 +187,9 @@ class _Maker:
     """A picklable ``() -> delayed env`` (async vector envs build each env in its process)."""
 
     def __init__(self, make, obs_pmf, action_pmf, action_history, record_delays,
-                 reported_max_delay, packet_ages):
+                 reported_max_delay, packet_ages, losses):
         self.args = (make, obs_pmf, action_pmf, action_history, record_delays, reported_max_delay,
-                     packet_ages)
+                     packet_ages, losses)
 
     def __call__(self):
         return _delayed(*self.args)
@@ -206,6 +212,8 @@ class HostEnvs:
         must then be none), ignored for any other.
       packet_ages: the packets' ages in ``info`` (``obs_action_age`` and the
         ``next_*`` ages; DCAC reads them).
+      obs_loss, action_loss: the probability in [0, 1) that a packet of the
+        stream is lost.
 
     The attributes the learner is built from are the JAX transform's:
     ``observation_size``, ``action_size``, ``obs_delay``, ``action_delay``,
@@ -218,7 +226,7 @@ class HostEnvs:
     def __init__(self, make: Callable, count: int, obs_delay=None, action_delay=None, *,
                  name: str = "gym env", action_history: int = 0, record_delays: bool = False,
                  vectorization: str = "sync", reported_max_delay: Optional[int] = None,
-                 packet_ages: bool = False):
+                 packet_ages: bool = False, obs_loss: float = 0.0, action_loss: float = 0.0):
         gym = require()
         from .gymnasium_delay import reports_delays as in_info
 
@@ -229,6 +237,8 @@ class HostEnvs:
         self.total_delay = delays_lib.convolve(self.obs_delay, self.action_delay)
         self.action_history = int(action_history)
         self.packet_ages = bool(packet_ages)
+        self.obs_loss, self.action_loss = (check_loss("obs_loss", obs_loss),
+                                           check_loss("action_loss", action_loss))
         probe = make()
         try:
             self.observation_size, self.action_size = check_spaces(probe, name)
@@ -244,7 +254,8 @@ class HostEnvs:
         else:
             reported_max_delay = None
         maker = _Maker(make, _channel(self.obs_delay), _channel(self.action_delay),
-                       self.action_history, record_delays, reported_max_delay, self.packet_ages)
+                       self.action_history, record_delays, reported_max_delay, self.packet_ages,
+                       (self.obs_loss, self.action_loss))
         vector = gym.vector.SyncVectorEnv if vectorization == "sync" else gym.vector.AsyncVectorEnv
         # a process with JAX's threads must not fork: the workers start from a fresh server
         options = {} if vectorization == "sync" else {"context": "forkserver"}

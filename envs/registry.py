@@ -24,7 +24,7 @@ import functools
 from typing import Callable, Dict, NamedTuple, Optional
 
 from dadac_jax.core.errors import ConfigError
-from dadac_jax.core.validation import check_int
+from dadac_jax.core.validation import check_int, check_loss
 from . import host, playground
 from .interface import EpisodeWrapper
 from .delay import SIM_RESET_MODES, STEP_INFO_KEYS, DelayState, DelayWrapper, canonicalize, resolve_switch
@@ -170,7 +170,7 @@ def describe(name: str, build: bool = False) -> EnvInfo:
 def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[int] = None,
          action_history: int = 0, auto_reset: bool = True, sim_reset: Optional[str] = None,
          record_delays: bool = False, obs_delay_switch=None, packet_ages: bool = False,
-         **kwargs) -> DelayWrapper:
+         obs_loss: float = 0.0, action_loss: float = 0.0, **kwargs) -> DelayWrapper:
     """A delayed env (unbatched; ``jax.vmap`` its ``reset``/``step``).
 
     Args:
@@ -192,6 +192,8 @@ def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[
         from ``delay`` (:class:`envs.delay.DelayWrapper`, "Drift").
       packet_ages: each observation packet carries the send step of the
         action that produced it; ``info`` reports the ages (DCAC reads them).
+      obs_loss, action_loss: the probability in [0, 1) that a packet of the
+        stream is lost (:class:`envs.delay.DelayWrapper`, "Loss").
       **kwargs: passed to the env constructor.
     """
     key = canonical_name(name)
@@ -206,7 +208,9 @@ def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[
 
     obs_d, act_d = delays.resolve(obs_delay), delays.resolve(action_delay)
     switch = resolve_switch(obs_delay_switch)
+    obs_loss, action_loss = check_loss("obs_loss", obs_loss), check_loss("action_loss", action_loss)
     sim, default_reset = make_simulator(key, episode_length, **kwargs)
     return DelayWrapper(sim, obs_d, act_d, action_history=action_history, auto_reset=auto_reset,
                         sim_reset=sim_reset or default_reset, record_delays=record_delays,
-                        obs_delay_switch=switch, packet_ages=packet_ages)
+                        obs_delay_switch=switch, packet_ages=packet_ages, obs_loss=obs_loss,
+                        action_loss=action_loss)

@@ -11,7 +11,7 @@ from dadac_jax.agent.learner_config import LearnerConfig
 from dadac_jax.core import delays as delays_lib
 from dadac_jax.core.config_fields import config_field
 from dadac_jax.core.errors import ConfigError, option
-from dadac_jax.core.validation import check_int, check_number
+from dadac_jax.core.validation import check_int, check_loss, check_number
 
 __all__ = ["TrainConfig", "Delays", "WARMUP_ACTIONS", "LAYOUTS", "VECTORIZATIONS", "INT32_MAX",
            "parse_delay_switch", "FORMAT_VERSION"]
@@ -19,7 +19,7 @@ __all__ = ["TrainConfig", "Delays", "WARMUP_ACTIONS", "LAYOUTS", "VECTORIZATIONS
 #: The format of a saved config (``config.json``, the checkpoint record) that
 #: :meth:`TrainConfig.to_dict` writes, under ``"format"``
 #: (:mod:`dadac_jax.config.serialization` reads it back).
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 
 #: The largest value the trainer's int32 step and update counters hold.
 INT32_MAX = 2**31 - 1
@@ -91,6 +91,10 @@ class TrainConfig:
     obs_delay: Any = config_field("double_gaussian", "observation delay: "
                              + ", ".join(delays_lib.names()), kind="delay")
     action_delay: Any = config_field(None, "action delay, the same forms", kind="delay", none_means="none")
+    obs_loss: float = config_field(0.0, "the probability, in [0, 1), that an observation packet "
+                                   "is lost (never arrives), on top of its delay")
+    action_loss: float = config_field(0.0, "the probability, in [0, 1), that an action packet is "
+                                      "lost")
     episode_length: Optional[int] = config_field(None, "time limit in env steps",
                                            none_means="the env's own")
     num_envs: int = config_field(1, "envs stepped together")
@@ -147,6 +151,8 @@ class TrainConfig:
         for name in ("replay_capacity", "episode_length"):
             check_int(name, getattr(self, name), allow_none=True)
         check_number("utd", self.utd, low=0.0)
+        for name in ("obs_loss", "action_loss"):
+            check_loss(name, getattr(self, name))
         self._check_iteration()
         self._check_counters()
         try:
@@ -179,7 +185,7 @@ class TrainConfig:
 
     def _check_dcac(self) -> None:
         """DCAC reads the delays from the packets: every total delay at least
-        one step, the env's own delay (no assumed one), no drift."""
+        one step, the env's own delay (no assumed one), no drift, no loss."""
         if not self.learner.packet_ages:
             return
         try:
@@ -191,6 +197,12 @@ class TrainConfig:
                 raise ConfigError(f"{option(name)} does not apply to dcac: it reads each "
                                   "packet's delays, and its buffer is the env's largest total "
                                   "delay")
+        for name in ("obs_loss", "action_loss"):
+            if getattr(self, name):
+                value = str(getattr(self, name))
+                raise ConfigError(f"{option(name, value, value)} does not apply to dcac: "
+                                  "with packet loss the held observation can be older than the "
+                                  "largest delay, which its augmented state cannot hold")
 
     def _check_delay_estimation(self) -> None:
         """The estimator's settings, and the observation-delay switch."""
@@ -310,6 +322,9 @@ class TrainConfig:
         kwargs.setdefault("action_history", self.learner.action_history(self.learner_delay()))
         if self.learner.packet_ages:
             kwargs.setdefault("packet_ages", True)
+        for name in ("obs_loss", "action_loss"):
+            if getattr(self, name):
+                kwargs.setdefault(name, getattr(self, name))
         if self.obs_switch is not None:
             kwargs.setdefault("obs_delay_switch", self.env_delay_switch())
         return envs_lib.make(self.env, obs_delay=self.obs_delay, action_delay=self.action_delay,

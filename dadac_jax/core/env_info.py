@@ -79,8 +79,17 @@ FIELDS = (
     Field("action_arrivals", "step",
           doc="per delay d, the action packets that reached the simulator this step with "
               "delay d [K_a + 1] (before any reset)"),
+    Field("obs_lost", "step", optional=True,
+          doc="1 when an observation packet was found lost this step (not arrived when its "
+              "slot came round, K_o + 1 steps after it was sent); with observation loss"),
+    Field("action_lost", "step", optional=True,
+          doc="the same for the action packets; with action loss"),
     Field("obs_delay_sample", "step", optional=True, doc="the observation delay drawn this step"),
     Field("action_delay_sample", "step", optional=True, doc="the action delay drawn this step"),
+    Field("obs_loss_sample", "step", optional=True,
+          doc="1 when this step's observation packet is lost (record_delays=True, with loss)"),
+    Field("action_loss_sample", "step", optional=True,
+          doc="1 when this step's action packet is lost (record_delays=True, with loss)"),
     Field("obs_link", "state", optional=True,
           doc="a Markov observation channel's link state, the one its next packet is sent in "
               "(record_delays=True)"),

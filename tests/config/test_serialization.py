@@ -21,7 +21,7 @@ def test_a_config_round_trips_with_its_format():
     config = dataclasses.replace(presets.make("fast", env="pendulum", algo="sac_vc"),
                                  obs_delay="gamma", action_delay=(0.5, 0.5))
     d = json.loads(json.dumps(config.to_dict()))
-    assert d["format"] == FORMAT_VERSION == 3
+    assert d["format"] == FORMAT_VERSION == 4
     assert serialization.config_from_dict(d) == dataclasses.replace(
         config, replay_capacity=config.replay_per_env)
 
@@ -43,7 +43,16 @@ def test_format_2_reads_the_fields_added_after_it_as_what_they_meant():
     assert not checkpoint.config_differences(d, saved())
 
 
-@pytest.mark.parametrize("version", [2, 3])
+def test_format_3_reads_the_packet_loss_added_after_it_as_none():
+    d = saved(format=3)
+    del d["obs_loss"], d["action_loss"]
+    assert serialization.ADDED_AFTER_FORMAT_3 == {"obs_loss": 0.0, "action_loss": 0.0}
+    assert serialization.config_from_dict(d) == serialization.config_from_dict(saved())
+    assert not checkpoint.config_differences(d, saved())
+    assert checkpoint.config_differences(d, saved(obs_loss=0.05)) == [("obs_loss", 0.0, 0.05)]
+
+
+@pytest.mark.parametrize("version", [2, 3, 4])
 def test_formats_2_and_on_must_hold_every_field(version):
     d = saved(format=version)
     del d["learner"]["discount_mode"], d["seeds"]
@@ -52,10 +61,10 @@ def test_formats_2_and_on_must_hold_every_field(version):
         serialization.config_from_dict(d)
 
 
-@pytest.mark.parametrize("version", [4, 0, "2", True, None])
+@pytest.mark.parametrize("version", [5, 0, "2", True, None])
 def test_an_unknown_format_is_refused_naming_it(version):
     with pytest.raises(ConfigError, match=rf"has format {version!r}, which this version of "
-                                          r"dadac-jax does not read \(it reads formats 1 to 3\)"):
+                                          r"dadac-jax does not read \(it reads formats 1 to 4\)"):
         serialization.config_from_dict(saved(format=version))
 
 

@@ -116,7 +116,9 @@ def test_a_delayed_playground_task_shifts_observations_and_resets_at_its_time_li
 def test_a_playground_task_trains_checkpoints_and_evaluates(tmp_path):
     pytest.importorskip("mujoco_playground")
     out = tmp_path / "run"
-    proc = run_cli(*TINY_FLAGS, "--env", TASK, "--steps", "200", "--out", out)
+    # episodes of 50 steps: the evaluations step MJX on the CPU, slowly
+    proc = run_cli(*TINY_FLAGS, "--env", TASK, "--episode-length", "50", "--steps", "200",
+                   "--out", out)
     assert "backend: cpu" in proc.stderr
     rows = train_rows(out)
     evals = [r for r in rows if r["kind"] == "eval"]

@@ -11,7 +11,8 @@ from experiments import bench_all, bench_learner
 def test_learner_bench_runs_and_renders():
     p = argparse.ArgumentParser()
     bench_learner.add_arguments(p)
-    args = p.parse_args(["--algos", "dadac", "--obs-size", "8", "--action-size", "2",
+    args = p.parse_args(["--algos", "dadac", "--delay", "fixed:2", "--obs-size", "8",
+                         "--action-size", "2",
                          "--hidden", "16,16", "--batch-size", "16", "--seconds", "0.2",
                          "--block", "0.05", "--matmul-size", "128", "--k-values", "2",
                          "--k-algos", "dadac", "--offset-samples", "1", "--segment-lengths", "2",

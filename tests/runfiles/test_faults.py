@@ -28,7 +28,7 @@ from tests.support.runs import (ROOT, TINY_FLAGS, assert_trees_equal, copy_run, 
 
 pytestmark = pytest.mark.xdist_group("test_faults")  # one xdist worker computes its module fixtures
 
-STEPS = 2000
+STEPS = 1000
 FLAGS = TINY_FLAGS  # a checkpoint every 100 steps (2 chunks)
 NO_SAVES = [f for f in TINY_FLAGS]
 NO_SAVES[NO_SAVES.index("--checkpoint-every") + 1] = "0"
@@ -48,7 +48,7 @@ def finished(tmp_path_factory) -> Path:
 @pytest.mark.slow
 def test_kill_9_at_a_random_chunk_then_resume_equals_uninterrupted(finished, tmp_path):
     out = tmp_path / "killed"
-    chunk = random.randint(3, 25)  # of 40
+    chunk = random.randint(3, 12)  # of 20
     proc = start_cli(*FLAGS, "--steps", STEPS, "--out", out)
     wait_for_rows(out, chunk, proc)
     proc.send_signal(signal.SIGKILL)

@@ -122,8 +122,9 @@ def test_a_disk_turned_read_only_mid_run(small_disk):
     line = assert_one_clear_line(done, "read-only file system")
     assert_nothing_lost(out, line)
     disk.make_writable()
-    run_cli("--resume", out, "--steps", 1000, "--no-progress")
-    assert checkpoint.verify(out / "checkpoints", 1000)["step"] == 1000
+    end = checkpoint.list_steps(out / "checkpoints")[-1] + 100  # resumed past its newest save
+    run_cli("--resume", out, "--steps", end, "--no-progress")
+    assert checkpoint.verify(out / "checkpoints", end)["step"] == end
 
 
 def test_the_run_directory_deleted_mid_run(small_disk):

@@ -68,6 +68,10 @@ def test_resume_refuses_other_config(tiny_run, tmp_path, capsys):
     (["--action-delay", "markov:fixed:1/pmf:0.5,0.6@0.5,0.5/0.5,0.5"],
      "bad delay spec 'pmf:0.5,0.6': delay PMF must sum to 1, sums to 1.1"),
     (["--delay", "markov:fixed:1/fixed:3@1,0/0,1"], "more than one stationary distribution"),
+    (["--obs-loss", "1"], "obs_loss must be in [0, 1), got 1.0"),
+    (["--action-loss", "-0.5"], "action_loss must be in [0, 1), got -0.5"),
+    (["--algo", "dcac", "--delay", "uniform:1:2", "--obs-loss", "0.1"],
+     "--obs-loss 0.1 does not apply to dcac: with packet loss the held observation can be older"),
     (["--delay", "bursty_link", "--obs-delay-switch", "1000:gamma"],
      "--obs-delay-switch switches between independent delays; 'bursty_link' is a Markov channel"),
     (["--steps", "0"], "total_steps"),
@@ -89,6 +93,27 @@ def test_resume_refuses_other_config(tiny_run, tmp_path, capsys):
 def test_cli_bad_values_exit_2_with_message(args, message, capsys):
     from experiments import run
     assert message in cli_refusal(run.main, ["--env", "pendulum", *args, "--no-progress"], capsys)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env", ["pendulum", "gym:Pendulum-v1"])
+def test_a_lossy_link_trains_from_the_command_line_on_both_env_paths(env, tmp_path):
+    """Packet loss on both streams through the trainer: the run trains and
+    evaluates, its config keeps the losses, and the loaded policy's env
+    loses packets as the run's did."""
+    import dadac_jax
+
+    out = tmp_path / "run"
+    flags = [f if f != "pendulum" else env for f in TINY_FLAGS]
+    assert main(*flags, "--obs-loss", "0.2", "--action-loss", "0.1", "--steps", 200,
+                "--out", out) == 0
+    rows = train_rows(out)
+    assert [r["step"] for r in rows if r["kind"] == "eval"] == [0, 200]
+    assert np.isfinite([r["critic_loss"] for r in rows if r.get("critic_loss")]).all()
+    saved = json.loads((out / "config.json").read_text())
+    assert (saved["obs_loss"], saved["action_loss"]) == (0.2, 0.1)
+    made = dadac_jax.load_policy(out).make_env()
+    assert (made.obs_loss, made.action_loss) == (0.2, 0.1)
 
 
 def test_cli_bad_value_in_subprocess_has_no_traceback():
