@@ -55,31 +55,14 @@ distributions before the switch; :meth:`DelayWrapper.obs_delay_at` and
 :meth:`DelayWrapper.total_delay_at` give those in force at an env step.
 (The int32 clock wraps after 2**31 steps of one env.)
 
-Markov channels (:class:`dadac_jax.core.delays.MarkovDelay`, either stream):
-the queues hold the channel's link state (``act_link``, ``obs_link``). The
-packet of step ``t`` draws its delay from the PMF of the state the link is in
-(the same single uniform and inverse CDF), then the link takes its step from
-one more uniform (``fold_in`` of the step's draw key, so the delays of
-independent channels are drawn exactly as without a Markov one). The link
-starts in a state drawn from the chain's stationary distribution at the
-explicit :meth:`DelayWrapper.reset` and runs on across auto-resets (a link
-does not reset with an episode). A Markov observation channel takes no
-``obs_delay_switch``.
-
-Loss (``obs_loss``, ``action_loss``: probabilities in [0, 1)): each packet
-of the stream is lost independently with that probability (one more uniform
-per stream and step, from ``fold_in`` of the step's draw key): it is stored
-with an arrival step that never comes (:data:`dadac_envs.delay_queues.LOST`),
-so it is never delivered nor counted in the arrivals. The agent keeps the
-newest packet that did arrive, the simulator the last action that did. A
-lost packet is reported (``info["obs_lost"]``, ``info["action_lost"]``) when
-its ring slot comes round again, ``K + 1`` steps after it was sent: by then a
-packet that has not arrived never will. Rewards are still conserved: a lost
-packet's reward reaches the agent with the next packet delivered (the
-observation ring keeps the rewards of lost packets whose slots were reused
-in ``obs_carry``). With loss the held observation can be older than ``K_o``
-steps. A frozen simulator's copies of its final packet are each lost or not,
-so the episode's end gets through with probability 1.
+Markov channels (:class:`dadac_jax.core.delays.MarkovDelay`) and loss
+(``obs_loss``, ``action_loss``), docs/design.md sections 2.1 and 3.2.1: the
+queues hold each Markov channel's link state (drawn from the stationary
+distribution at the explicit reset, running on across auto-resets) and, with
+observation loss, the rewards of lost packets (``obs_carry``); a lost packet
+arrives at :data:`dadac_envs.delay_queues.LOST`, never. Their uniforms come
+from ``fold_in`` of the step's draw key, so a run without them draws what it
+drew before they existed.
 
 Simulator resets on auto-reset (``sim_reset``): ``"fresh"`` calls the inner
 env's ``reset`` with a new key (every step, selected under ``where``, which is
@@ -107,7 +90,7 @@ from dadac_jax.core.validation import check_int, check_loss
 from .canonical import canonicalize
 from .delay_info import STEP_INFO_KEYS, held_packet_ages, step_info
 from .delay_queues import (PAYLOAD_FIELDS, DelayQueues, arrivals, deliver, draw_delay, empty_queues,
-                           expired_lost, first_link, next_link, send_action,
+                           draw_losses, expired_lost, first_links, next_links, send_action,
                            send_observation, where_tree)
 
 __all__ = ["DelayWrapper", "DelayState", "DelayQueues", "canonicalize", "SIM_RESET_MODES",
@@ -117,10 +100,6 @@ SIM_RESET_MODES = ("fresh", "cached")
 
 _F32 = jnp.float32
 _I32 = jnp.int32
-#: ``fold_in`` data of the link states' uniforms (apart from the delays').
-_LINK_STREAM = 0x11A6
-#: ``fold_in`` data of the loss draws' uniforms.
-_LOSS_STREAM = 0x1055
 
 
 @struct.dataclass
@@ -203,7 +182,6 @@ class DelayWrapper(Env):
         self._total_delay = delays_lib.convolve(self._obs_delay, self._action_delay)
         self._obs_switch = resolve_switch(obs_delay_switch)
         self._channels = (self._action_delay, self._obs_delay)
-        self._markov = any(isinstance(d, delays_lib.MarkovDelay) for d in self._channels)
         if self._obs_switch is not None and (
                 isinstance(self._obs_delay, delays_lib.MarkovDelay)
                 or isinstance(self._obs_switch[1], delays_lib.MarkovDelay)):
@@ -349,7 +327,9 @@ class DelayWrapper(Env):
                 f"action_delay={self._action_delay.name}, episode_length={self.episode_length}, "
                 f"action_history={self._history}, auto_reset={self.auto_reset}, "
                 f"sim_reset={self.sim_reset!r}{switch}"
-                f"{', packet_ages=True' if self.packet_ages else ''})")
+                f"{', packet_ages=True' if self.packet_ages else ''}"
+                f"{f', obs_loss={self.obs_loss}' if self.obs_loss else ''}"
+                f"{f', action_loss={self.action_loss}' if self.action_loss else ''})")
 
     # ------------------------------------------------------------ internals
     @staticmethod
@@ -370,16 +350,6 @@ class DelayWrapper(Env):
                             switch_at=None if self._obs_switch is None else self._obs_switch[0],
                             packet_ages=self.packet_ages, links=links,
                             obs_loss=self.obs_loss > 0)
-
-    def _first_links(self, key):
-        """The link states of the Markov channels (action, observation) at an
-        explicit reset, drawn from their stationary distributions; None for
-        a channel that is not one."""
-        if not self._markov:
-            return None, None
-        u = jax.random.uniform(jax.random.fold_in(key, _LINK_STREAM), (2,), _F32)
-        return tuple(first_link(d, u[i]) if isinstance(d, delays_lib.MarkovDelay) else None
-                     for i, d in enumerate(self._channels))
 
     @staticmethod
     def _sim_state(pipeline_state, q: DelayQueues) -> State:
@@ -402,22 +372,7 @@ class DelayWrapper(Env):
         d_o = draw_delay(self._obs_delay, u[1], q.obs_link)
         if self._obs_switch is not None:  # drift: same uniform, the distribution of the clock
             d_o = jnp.where(q.clock >= q.obs_switch_at, draw_delay(self._obs_switch[1], u[1]), d_o)
-        links = (q.act_link, q.obs_link)
-        if self._markov:
-            u_link = jax.random.uniform(jax.random.fold_in(key, _LINK_STREAM), (2,), _F32)
-            links = tuple(None if s is None else next_link(d, s, u_link[i])
-                          for i, (d, s) in enumerate(zip(self._channels, links)))
-        return d_a, d_o, links
-
-    def _draw_losses(self, key):
-        """``(lost_a, lost_o)``: whether this step's action and observation
-        packets are lost, from one uniform each of a stream of their own
-        (None for a stream without loss)."""
-        if not (self.obs_loss or self.action_loss):
-            return None, None
-        u = jax.random.uniform(jax.random.fold_in(key, _LOSS_STREAM), (2,), _F32)
-        return tuple(None if p == 0 else u[i] < p
-                     for i, p in enumerate((self.action_loss, self.obs_loss)))
+        return d_a, d_o, next_links(self._channels, (q.act_link, q.obs_link), key)
 
     def _physics(self, pipeline_state, q: DelayQueues, applied):
         """Step 3: the simulator applies ``applied``, frozen once it is done.
@@ -462,7 +417,7 @@ class DelayWrapper(Env):
         sim_key, delay_key = jax.random.split(rng)
         sim = self._sim_reset(sim_key)
         cache = self.auto_reset and self.sim_reset == "cached"
-        q = self._init_queues(sim, delay_key, sim if cache else None, self._first_links(delay_key))
+        q = self._init_queues(sim, delay_key, sim if cache else None, first_links(self._channels, delay_key))
         zero = jnp.zeros((), _F32)
         no_delay = jnp.zeros((), _I32)
         info = self._info(q, env_reward=zero, env_flags=(zero, zero, zero),
@@ -485,7 +440,7 @@ class DelayWrapper(Env):
         keys = jax.random.split(q.key, 3 if fresh else 2)
         key, k_draw = keys[0], keys[1]
         d_a, d_o, links = self._draw_delays(q, k_draw)
-        lost_a, lost_o = self._draw_losses(k_draw)
+        lost_a, lost_o = draw_losses((self.action_loss, self.obs_loss), k_draw)
         a = jnp.reshape(jnp.asarray(action, _F32), (self.action_size,))
 
         # 1-2. action packet in, newest arrived action applied.

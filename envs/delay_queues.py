@@ -33,7 +33,8 @@ from flax import struct
 from dadac_jax.core import delays as delays_lib
 
 __all__ = ["DelayQueues", "PAYLOAD_FIELDS", "ActionStream", "ObsStream", "Held", "where_tree",
-           "draw_delay", "next_link", "first_link", "expired_lost", "LOST", "inverse_cdf_table", "newest_arrived", "arrivals", "empty_queues", "send_action",
+           "draw_delay", "next_link", "first_link", "first_links", "next_links", "draw_losses",
+           "expired_lost", "LOST", "inverse_cdf_table", "newest_arrived", "arrivals", "empty_queues", "send_action",
            "send_observation", "deliver"]
 
 #: Queue fields holding packet contents. On an episode reset they are not
@@ -44,6 +45,9 @@ _F32 = jnp.float32
 _I32 = jnp.int32
 #: The arrival step of a lost packet: never reached, so it never arrives.
 LOST = int(np.iinfo(np.int32).max)
+#: ``fold_in`` data of the link states' and of the losses' uniforms (apart
+#: from the delays', so a run without them draws the same delays).
+LINK_STREAM, LOSS_STREAM = 0x11A6, 0x1055
 
 
 @struct.dataclass
@@ -161,6 +165,42 @@ def next_link(dist: delays_lib.MarkovDelay, link, u: jax.Array) -> jax.Array:
 def first_link(dist: delays_lib.MarkovDelay, u: jax.Array) -> jax.Array:
     """A link state drawn from the stationary distribution, from one uniform."""
     return jnp.sum(u >= jnp.asarray(inverse_cdf_table(dist.stationary))).astype(_I32)
+
+
+def _markov(channels) -> bool:
+    return any(isinstance(d, delays_lib.MarkovDelay) for d in channels)
+
+
+def first_links(channels, key) -> tuple:
+    """The link states of the Markov channels among ``channels`` (action,
+    observation) at an explicit reset, drawn from their stationary
+    distributions with uniforms of their own stream of ``key``; None for a
+    channel that is not one."""
+    if not _markov(channels):
+        return None, None
+    u = jax.random.uniform(jax.random.fold_in(key, LINK_STREAM), (2,), _F32)
+    return tuple(first_link(d, u[i]) if isinstance(d, delays_lib.MarkovDelay) else None
+                 for i, d in enumerate(channels))
+
+
+def next_links(channels, links, key) -> tuple:
+    """The Markov channels' link states after ``links`` (one uniform each,
+    of their own stream of the step's draw key ``key``)."""
+    if not _markov(channels):
+        return tuple(links)
+    u = jax.random.uniform(jax.random.fold_in(key, LINK_STREAM), (2,), _F32)
+    return tuple(None if s is None else next_link(d, s, u[i])
+                 for i, (d, s) in enumerate(zip(channels, links)))
+
+
+def draw_losses(probabilities, key) -> tuple:
+    """Whether this step's packets (action, observation) are lost, given the
+    streams' loss ``probabilities``: one uniform each of their own stream of
+    the step's draw key ``key``; None for a stream without loss."""
+    if not any(probabilities):
+        return None, None
+    u = jax.random.uniform(jax.random.fold_in(key, LOSS_STREAM), (2,), _F32)
+    return tuple(None if p == 0 else u[i] < p for i, p in enumerate(probabilities))
 
 
 def arrivals(sent, arrive, t):

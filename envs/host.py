@@ -174,8 +174,8 @@ def delayed_env(make: Callable, obs_delay=None, action_delay=None, *, action_his
 def _channel(dist: delays_lib.DelayDistribution):
     """What :class:`~dadac_envs.gymnasium_delay.DelayedEnv` takes of ``dist``,
     in numpy (an async vector env pickles it into processes without JAX):
-    its PMF, or a Markov channel's :class:`~dadac_envs.gymnasium_delay.MarkovChannel`."""
-    from .gymnasium_delay import MarkovChannel
+    its PMF, or a Markov channel's :class:`~dadac_envs.host_channels.MarkovChannel`."""
+    from .host_channels import MarkovChannel
 
     if isinstance(dist, delays_lib.MarkovDelay):
         return MarkovChannel(*(np.asarray(x, np.float64) for x in (
