@@ -284,6 +284,9 @@ def main(argv=None) -> int:
     title = f"{first.env}, obs delay {first.delays.obs.name}"
     if first.action_delay is not None:
         title += f", action delay {first.delays.action.name}"
+    for stream in ("obs", "action"):
+        if getattr(first, f"{stream}_loss"):
+            title += f", {stream} loss {getattr(first, f'{stream}_loss'):g}"
     title += f": {first.seeds} seeds, {first.total_steps} steps"
     for label, dirname, *_, config in runs:  # before anything trains
         problem = _saved_run_mismatch(out / dirname, config)
