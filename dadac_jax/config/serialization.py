@@ -108,7 +108,7 @@ ADDED_FIELDS = {"learner.matmul_dtype": "float32", "learner.log_std_min": -20.0,
 #: Fields added after format 2, with the value a file without them means.
 ADDED_AFTER_FORMAT_2 = {"vectorization": "sync"}
 #: Fields added after format 3 (packet loss), with the value a file without them means.
-ADDED_AFTER_FORMAT_3 = {"obs_loss": 0.0, "action_loss": 0.0}
+ADDED_AFTER_FORMAT_3 = {"obs_loss": 0.0, "action_loss": 0.0, "control_period_ms": None}
 
 def _flatten(d: dict, prefix: str = "") -> dict:
     out = {}

@@ -91,6 +91,9 @@ class TrainConfig:
     obs_delay: Any = config_field("double_gaussian", "observation delay: "
                              + ", ".join(delays_lib.names()), kind="delay")
     action_delay: Any = config_field(None, "action delay, the same forms", kind="delay", none_means="none")
+    control_period_ms: Optional[float] = config_field(
+        None, "milliseconds per agent step: the period of every delay given in milliseconds "
+        "(ms:DELAY) that does not give its own (ms:DELAY@PERIOD)", none_means="no delay in ms")
     obs_loss: float = config_field(0.0, "the probability, in [0, 1), that an observation packet "
                                    "is lost (never arrives), on top of its delay")
     action_loss: float = config_field(0.0, "the probability, in [0, 1), that an action packet is "
@@ -138,10 +141,12 @@ class TrainConfig:
         import dadac_envs as envs_lib  # the registry's names (the env itself is built by make_env)
 
         object.__setattr__(self, "env", envs_lib.canonical_name(self.env))  # or a ValueError naming it
+        check_number("control_period_ms", self.control_period_ms, low=0.0, allow_none=True)
         for name in ("obs_delay", "action_delay", "assumed_delay"):
             value = getattr(self, name)
             if isinstance(value, list):
                 object.__setattr__(self, name, tuple(value))
+            object.__setattr__(self, name, self._with_period(name, getattr(self, name)))
             delays_lib.resolve(getattr(self, name))  # raises on a bad name or PMF
         for name in ("num_envs", "total_steps", "replay_size", "chunk_steps", "seeds",
                      "eval_episodes"):
@@ -171,6 +176,27 @@ class TrainConfig:
         if self.replay_per_env < 2:
             raise ValueError(f"replay_size {self.replay_size} leaves under 2 transitions per env "
                              f"with num_envs={self.num_envs}")
+
+    def _with_period(self, name: str, spec):
+        """A delay in milliseconds given without its period (``ms:DELAY``)
+        with ``control_period_ms``'s (``ms:DELAY@PERIOD``), so the saved
+        config says it whole; a spec whose own period differs is refused."""
+        if self.control_period_ms is None or not isinstance(spec, str) \
+                or not spec.strip().lower().startswith("ms:"):
+            return spec
+        head, at, period = spec.strip().rpartition("@")
+        if not at:
+            return f"{spec.strip()}@{self.control_period_ms:g}"
+        try:
+            same = float(period) == float(self.control_period_ms)
+        except ValueError:
+            return spec  # resolve() names the bad period
+        if not same:
+            given = str(self.control_period_ms)
+            raise ConfigError(f"{option(name, repr(spec), spec)} is given at {period} ms per step, "
+                              f"but {option('control_period_ms', given, given)} says another "
+                              "period")
+        return spec
 
     def _check_vectorization(self) -> None:
         from dadac_envs import host

@@ -43,10 +43,11 @@ def test_format_2_reads_the_fields_added_after_it_as_what_they_meant():
     assert not checkpoint.config_differences(d, saved())
 
 
-def test_format_3_reads_the_packet_loss_added_after_it_as_none():
+def test_format_3_reads_the_packet_loss_and_control_period_added_after_it_as_none():
     d = saved(format=3)
-    del d["obs_loss"], d["action_loss"]
-    assert serialization.ADDED_AFTER_FORMAT_3 == {"obs_loss": 0.0, "action_loss": 0.0}
+    del d["obs_loss"], d["action_loss"], d["control_period_ms"]
+    assert serialization.ADDED_AFTER_FORMAT_3 == {"obs_loss": 0.0, "action_loss": 0.0,
+                                                  "control_period_ms": None}
     assert serialization.config_from_dict(d) == serialization.config_from_dict(saved())
     assert not checkpoint.config_differences(d, saved())
     assert checkpoint.config_differences(d, saved(obs_loss=0.05)) == [("obs_loss", 0.0, 0.05)]

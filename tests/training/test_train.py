@@ -97,23 +97,29 @@ def test_cli_bad_values_exit_2_with_message(args, message, capsys):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("env", ["pendulum", "gym:Pendulum-v1"])
-def test_a_lossy_link_trains_from_the_command_line_on_both_env_paths(env, tmp_path):
-    """Packet loss on both streams through the trainer: the run trains and
-    evaluates, its config keeps the losses, and the loaded policy's env
-    loses packets as the run's did."""
+def test_a_lossy_link_in_milliseconds_trains_from_the_command_line_on_both_env_paths(env,
+                                                                                    tmp_path):
+    """Packet loss on both streams and an observation delay in milliseconds
+    through the trainer: the run trains and evaluates, its config keeps the
+    losses and the delay whole (with its period), and the loaded policy's env
+    loses packets and delays them as the run's did."""
     import dadac_jax
+    from dadac_jax.core import delays
 
     out = tmp_path / "run"
     flags = [f if f != "pendulum" else env for f in TINY_FLAGS]
     assert main(*flags, "--obs-loss", "0.2", "--action-loss", "0.1", "--steps", 200,
-                "--out", out) == 0
+                "--delay", "ms:uniform:10:50", "--control-period-ms", "20", "--out", out) == 0
     rows = train_rows(out)
     assert [r["step"] for r in rows if r["kind"] == "eval"] == [0, 200]
     assert np.isfinite([r["critic_loss"] for r in rows if r.get("critic_loss")]).all()
     saved = json.loads((out / "config.json").read_text())
     assert (saved["obs_loss"], saved["action_loss"]) == (0.2, 0.1)
+    assert saved["obs_delay"]["name"] == "ms:uniform:10:50@20"
     made = dadac_jax.load_policy(out).make_env()
     assert (made.obs_loss, made.action_loss) == (0.2, 0.1)
+    pmf = made.obs_delay_pmf if env.startswith("gym:") else made.obs_delay.pmf
+    np.testing.assert_allclose(pmf, delays.get("ms:uniform:10:50@20").pmf, atol=1e-6)
 
 
 def test_cli_bad_value_in_subprocess_has_no_traceback():
