@@ -20,6 +20,11 @@ packet is sent (a Gilbert-Elliott channel with two states). Its ``pmf`` is
 the stationary marginal, so everything that reads a delay's PMF (the value
 correction, the ring sizes, ``convolve``) sees the marginal; the envs draw
 from the chain. Presets: ``good_link``, ``congested_link``, ``bursty_link``.
+
+``ms:DELAY@PERIOD`` is a delay given in milliseconds at ``PERIOD`` ms per
+agent step (:mod:`dadac_jax.core.delays.milliseconds`). The distributions
+themselves are in :mod:`dadac_jax.core.delays.distributions`; this module
+names them and parses their specs.
 """
 
 from __future__ import annotations
@@ -30,9 +35,9 @@ import numpy as np
 
 from dadac_jax.core.errors import ConfigError, option
 
-from .milliseconds import from_milliseconds
 from .distributions import (MAX_DELAY, SUM_TOLERANCE, DelayDistribution, MarkovDelay, convolve,
                             fixed, from_pmf, markov_of, stochastic_matrix, uniform)
+from .milliseconds import from_milliseconds
 
 __all__ = [
     "DelayDistribution",
@@ -45,6 +50,7 @@ __all__ = [
     "uniform",
     "from_pmf",
     "convolve",
+    "from_milliseconds",
     "PRESETS",
     "FORMS",
     "MAX_DELAY",
