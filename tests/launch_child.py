@@ -6,6 +6,7 @@ Arguments: what the launcher passes (``... --process-id I``), after
 Each process prints ``process I got SIGNAME`` and exits 128 + the signal.
 """
 
+import os
 import signal
 import sys
 import time
@@ -17,13 +18,20 @@ if fail is not None and int(fail.split(":")[0]) == me:
     sys.exit(int(fail.split(":")[1]))
 
 
+def say(line: str) -> None:
+    """One line in one write: a pipe's write of under PIPE_BUF bytes is atomic,
+    so the two processes' lines never interleave (an unbuffered ``print``
+    writes the text and its newline apart)."""
+    os.write(sys.stdout.fileno(), (line + "\n").encode())
+
+
 def report(signum, frame):
-    print(f"process {me} got {signal.Signals(signum).name}", flush=True)
+    say(f"process {me} got {signal.Signals(signum).name}")
     sys.exit(128 + signum)
 
 
 signal.signal(signal.SIGINT, report)
 signal.signal(signal.SIGTERM, report)
-print(f"process {me} ready", flush=True)
+say(f"process {me} ready")
 while True:
     time.sleep(0.05)
