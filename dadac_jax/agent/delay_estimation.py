@@ -33,6 +33,11 @@ The learner needs the *total* delay (observation delay + action delay):
 channels, the same assumption the env makes) and truncates the sum at
 ``K``, folding the mass of every total above ``K`` into offset ``K``.
 
+Loss: a packet that never arrives is counted, when the env reports it lost
+(``info["obs_lost"]``, ``info["action_lost"]``), in the last bin, "K or
+later" (:func:`with_lost`): the agent then acts on an older packet, as after
+a delay past the window.
+
 Censoring: packets in flight when an episode resets are lost (the env
 resets its queues), and those are the long delays more often than the
 short ones; over episodes of length ``T`` a delay ``d`` loses about
@@ -51,7 +56,7 @@ import numpy as np
 from dadac_jax.core.validation import check_int, check_number
 
 __all__ = ["EstimatorState", "ChannelEstimates", "init", "update", "pmf", "fold", "total_pmf",
-           "init_channels", "update_channels", "mean_delay", "total_variation", "check_forgetting",
+           "init_channels", "update_channels", "with_lost", "mean_delay", "total_variation", "check_forgetting",
            "check_prior"]
 
 
@@ -123,6 +128,21 @@ def update(state: EstimatorState, arrivals: jax.Array, forgetting=1.0) -> Estima
     k = state.counts.shape[-1] - 1
     new = fold(jnp.asarray(arrivals, jnp.float32), k)
     return state._replace(counts=jnp.asarray(forgetting, jnp.float32) * state.counts + new)
+
+
+def with_lost(arrivals, lost, max_delay: int):
+    """A step's ``arrivals`` (counts by delay, ``[..., n]``) and ``lost``
+    (the packets found lost, ``[...]``; None: a channel without loss) as one
+    count vector whose last entry, past ``max_delay``, holds the lost ones:
+    :func:`update` folds it into the last bin, "K or later", where a packet
+    that never arrives belongs (as ``dadac_jax.core.delays.with_loss``)."""
+    if lost is None:
+        return arrivals
+    arrivals = jnp.asarray(arrivals)
+    n = max(arrivals.shape[-1], int(max_delay) + 1)
+    pad = [(0, 0)] * (arrivals.ndim - 1) + [(0, n - arrivals.shape[-1])]
+    return jnp.concatenate([jnp.pad(arrivals, pad),
+                            jnp.asarray(lost, arrivals.dtype)[..., None]], axis=-1)
 
 
 def pmf(state: EstimatorState) -> jax.Array:

@@ -361,7 +361,15 @@ class TrainConfig:
         """The observation, action and total delay distributions, resolved
         once (the config's fields keep the names or PMFs given)."""
         obs, action = delays_lib.resolve(self.obs_delay), delays_lib.resolve(self.action_delay)
-        return Delays(obs, action, delays_lib.convolve(obs, action))
+        # the learner's total delay: a pair with a lost packet counts as the largest or later
+        total = delays_lib.with_loss(delays_lib.convolve(obs, action), self.pair_loss)
+        return Delays(obs, action, total)
+
+    @property
+    def pair_loss(self) -> float:
+        """The probability that an observation-action pair has a lost packet:
+        ``1 - (1 - obs_loss)(1 - action_loss)``."""
+        return 1.0 - (1.0 - self.obs_loss) * (1.0 - self.action_loss)
 
     def total_delay(self) -> delays_lib.DelayDistribution:
         """``convolve(obs delay, action delay)``: the env's total delay."""

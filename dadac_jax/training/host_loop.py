@@ -44,9 +44,9 @@ from dadac_jax.training.compiling import Programs
 from dadac_jax.training.layout import make_mesh
 from dadac_jax.training.memory import check_memory
 from dadac_jax.training.programs import (ChunkMetrics, ChunkPlan, Components, TrainState, build,
-                                         chunk_plan, estimated_pmfs, init_state, measure_delays,
-                                         transition_from_step, update_steps, updates_when,
-                                         zero_metric_sum)
+                                         channel_counts, chunk_plan, estimated_pmfs, init_state,
+                                         measure_delays, transition_from_step, update_steps,
+                                         updates_when, zero_metric_sum)
 
 __all__ = ["EnvView", "HostStep", "HostPrograms", "Described", "describe", "evaluate_on_host",
            "episode_seeds", "act_deterministic", "compile_host_programs", "is_host_env",
@@ -237,8 +237,8 @@ def absorb_step(p: ChunkPlan, keys: _StateKeys, state: TrainState, action, step:
         transition = transition_from_step(learner, HostStep(view.obs, None, None, view.info), a, st)
         rs = replay.add(rs, transition)
         if config.learner.estimated_delay:  # one vector step's arrivals, as the compiled path's
-            estimate, ls = measure_delays(p, estimate, ls, (st.info["obs_arrivals"][None],
-                                                            st.info["action_arrivals"][None]))
+            counts = channel_counts(st.info, config.learner.max_delay)
+            estimate, ls = measure_delays(p, estimate, ls, tuple(c[None] for c in counts))
         ls, msum = updates_when(do_updates, learn_now, ls, rs, k_upd, updates, msum)
         new_view = EnvView(st.obs, {k: st.info[k] for k in keys.keys})
         next_action = _act(p, ls, new_view, k_act, next_learning)

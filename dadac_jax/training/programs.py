@@ -237,6 +237,13 @@ def init_state(p: ChunkPlan, keys=None, env_state=None) -> TrainState:
                       step=jnp.int32(0), updates=jnp.int32(0), delay_estimate=estimate)
 
 
+def channel_counts(info: dict, max_delay: int) -> tuple:
+    """``(obs, action)``: a step's arrivals by delay, with the packets found
+    lost past the estimator's window (:func:`delay_estimation.with_lost`)."""
+    return tuple(delay_estimation.with_lost(info[f"{ch}_arrivals"], info.get(f"{ch}_lost"),
+                                            max_delay) for ch in ("obs", "action"))
+
+
 def measure_delays(p: ChunkPlan, estimate, learner_state, arrivals):
     """``(estimate, learner_state)`` after an iteration's vector steps
     (``arrivals``: ``(obs, action)`` counts ``[env_repeats, n, K + 1]``,
@@ -300,7 +307,7 @@ def env_step(p: ChunkPlan, carry, key, params, learning):
              length_sum + jnp.sum(jnp.where(done, ep_length, 0)))
     ep_return = jnp.where(done, 0.0, ep_return)
     ep_length = jnp.where(done, 0, ep_length)
-    arrivals = ((next_state.info["obs_arrivals"], next_state.info["action_arrivals"])
+    arrivals = (channel_counts(next_state.info, p.c.config.learner.max_delay)
                 if p.c.config.learner.estimated_delay else None)
     return (next_state, replay_state, ep_return, ep_length, stats), arrivals
 

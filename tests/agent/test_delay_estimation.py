@@ -214,13 +214,32 @@ def tiny(**changes):
     return dataclasses.replace(base, **changes)
 
 
+def test_a_lost_packet_counts_past_the_window():
+    arrivals, lost = jnp.array([[0, 2, 1], [1, 0, 0]]), jnp.array([1, 0])
+    got = est.with_lost(arrivals, lost, 4)  # padded to K + 1 = 5 bins, then the lost
+    np.testing.assert_array_equal(got, [[0, 2, 1, 0, 0, 1], [1, 0, 0, 0, 0, 0]])
+    s = est.update(est.init(4), got[0])
+    np.testing.assert_array_equal(s.counts, [0, 2, 1, 0, 1])  # in the last bin, "K or later"
+    assert est.with_lost(arrivals, None, 4) is arrivals
+    # the known model's total: a pair with a lost packet counts as the largest delay
+    config = train.TrainConfig(
+        env="pendulum", obs_delay="gamma", action_delay="fixed:1", obs_loss=0.2, action_loss=0.1)
+    q = 1 - 0.8 * 0.9
+    expect = (1 - q) * np.convolve(delays.get("gamma").pmf, [0, 1])
+    expect[-1] += q
+    np.testing.assert_allclose(config.learner_delay().pmf, expect, atol=1e-6)
+    assert config.learner_delay().max_delay == 7 and config.delays.obs == delays.get("gamma")
+
+
 @pytest.mark.slow
-def test_trainer_estimates_inside_the_chunk_and_feeds_the_learner():
-    config = tiny()
+@pytest.mark.parametrize("loss", [0.0, 0.2])
+def test_trainer_estimates_inside_the_chunk_and_feeds_the_learner(loss):
+    config = tiny(obs_loss=loss)
     init_fn, chunk_fn = train.make_train(config)
     run_chunk = jax.jit(chunk_fn)
     state = jax.jit(init_fn)()
-    truth = folded(delays.get("gamma"), 8)
+    truth = folded(delays.get("gamma"), 8) * (1 - loss)
+    truth[-1] += loss  # a lost packet: "K or later"
     tvs = []
     for _ in range(6):
         state, m = run_chunk(state)

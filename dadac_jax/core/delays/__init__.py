@@ -36,7 +36,7 @@ import numpy as np
 from dadac_jax.core.errors import ConfigError, option
 
 from .distributions import (MAX_DELAY, SUM_TOLERANCE, DelayDistribution, MarkovDelay, convolve,
-                            fixed, from_pmf, markov_of, stochastic_matrix, uniform)
+                            fixed, from_pmf, markov_of, stochastic_matrix, uniform, with_loss)
 from .milliseconds import from_milliseconds
 
 __all__ = [
@@ -51,6 +51,7 @@ __all__ = [
     "from_pmf",
     "convolve",
     "from_milliseconds",
+    "with_loss",
     "PRESETS",
     "FORMS",
     "MAX_DELAY",

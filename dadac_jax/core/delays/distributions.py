@@ -184,6 +184,20 @@ def convolve(a: DelayDistribution, b: DelayDistribution) -> DelayDistribution:
     return from_pmf(p, name=f"{a.name}+{b.name}")
 
 
+def with_loss(dist: DelayDistribution, loss: float) -> DelayDistribution:
+    """The total delay a learner is told when a packet of the pair is lost
+    with probability ``loss`` (``1 - (1 - obs_loss)(1 - action_loss)``): a
+    loss counts as a delay of ``K`` or later (``K = dist.max_delay``, the
+    window's last offset, where the value correction and the estimator put
+    every delay past it), so ``p'(k) = (1 - loss) p(k) + loss [k = K]``.
+    ``loss = 0`` returns ``dist``."""
+    if not loss:
+        return dist
+    p = (1.0 - float(loss)) * np.asarray(dist.pmf, np.float64)
+    p[-1] += float(loss)
+    return from_pmf(p, name=f"{dist.name}+loss:{float(loss):g}")
+
+
 @jax.tree_util.register_pytree_node_class
 @dataclasses.dataclass(frozen=True, eq=False)
 class MarkovDelay(DelayDistribution):
