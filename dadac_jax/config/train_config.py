@@ -184,7 +184,7 @@ class TrainConfig:
         if self.control_period_ms is None or not isinstance(spec, str) \
                 or not spec.strip().lower().startswith("ms:"):
             return spec
-        head, at, period = spec.strip().rpartition("@")
+        _, at, period = spec.strip().rpartition("@")
         if not at:
             return f"{spec.strip()}@{self.control_period_ms:g}"
         try:
