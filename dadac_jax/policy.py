@@ -105,7 +105,7 @@ def make_env(config, learner, obs_delay=AS_TRAINED, action_delay=AS_TRAINED, **k
     :meth:`Policy.act`) a run of ``config`` trained on, under
     other delays when given (anything ``dadac_jax.core.delays.resolve`` accepts;
     None = no delay). The episode length, the env options and the action
-    history ``learner`` acts on stay the trained ones (a State Augmentation
+    history ``learner`` acts on, the sensor groups' delays, stay the trained ones (a State Augmentation
     policy keeps reading its K actions under a longer delay), and so does an
     observation-delay switch under the trained observation delay (start the
     env's clock at a training step with ``env.with_clock``); ``kwargs``
@@ -119,7 +119,8 @@ def make_env(config, learner, obs_delay=AS_TRAINED, action_delay=AS_TRAINED, **k
                                 else obs_delay, config.action_delay if action_delay is AS_TRAINED
                                 else action_delay, action_history=learner.action_history,
                                 packet_ages=learner.packet_ages, obs_loss=config.obs_loss,
-                                action_loss=config.action_loss)
+                                action_loss=config.action_loss,
+                                sensor_delays=config.sensor_delays)
     args = dict(config.env_kwargs)
     args.update(episode_length=config.episode_length, action_history=learner.action_history)
     if learner.packet_ages:
@@ -127,6 +128,8 @@ def make_env(config, learner, obs_delay=AS_TRAINED, action_delay=AS_TRAINED, **k
     for name in ("obs_loss", "action_loss"):  # the link's losses, as trained
         if getattr(config, name):
             args[name] = getattr(config, name)
+    if config.sensor_delays:  # the sensors' delays, as trained
+        args["sensor_delays"] = config.sensor_delays
     if obs_delay is AS_TRAINED and config.obs_switch is not None:  # the drift it trained under
         args["obs_delay_switch"] = config.env_delay_switch()
     args.update(kwargs)

@@ -20,7 +20,7 @@ __all__ = ["make", "make_simulator", "names", "canonical_name", "describe", "Env
            "STEP_INFO_KEYS", "BRAX_ENVS", "BRAX_SIZES", "DEFAULT_EPISODE_LENGTH"]
 
 _SUBMODULES = ("registry", "delay", "delay_info", "delay_queues", "canonical", "pendulum", "point",
-               "playground", "gymnasium_delay")
+               "playground", "gymnasium_delay", "sensor_queues")
 
 
 def __getattr__(name: str):

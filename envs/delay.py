@@ -64,6 +64,15 @@ arrives at :data:`dadac_envs.delay_queues.LOST`, never. Their uniforms come
 from ``fold_in`` of the step's draw key, so a run without them draws what it
 drew before they existed.
 
+Sensor groups (``sensor_delays``, docs/design.md section 3.2.2): ranges of
+observation components, each behind a delay of its own
+(:mod:`dadac_envs.sensor_queues`). The delivered observation is the
+observation channel's with each group's components its newest arrived
+packet's; the reward and the episode flags travel with the observation
+channel, whose delay (``obs_delay``) is that of the components in no group.
+``info["sensor_ages"]`` holds each group's age. Groups do not combine with
+observation loss or an observation-delay switch (refused).
+
 Simulator resets on auto-reset (``sim_reset``): ``"fresh"`` calls the inner
 env's ``reset`` with a new key (every step, selected under ``where``, which is
 cheap for pure-JAX envs like pendulum); ``"cached"`` restores the simulator
@@ -92,6 +101,7 @@ from .delay_info import STEP_INFO_KEYS, held_packet_ages, step_info
 from .delay_queues import (PAYLOAD_FIELDS, DelayQueues, arrivals, deliver, draw_delay, empty_queues,
                            draw_losses, expired_lost, first_links, next_links, send_action,
                            send_observation, where_tree)
+from .sensor_queues import empty_sensors, keep_links, step_sensors, stitch
 
 __all__ = ["DelayWrapper", "DelayState", "DelayQueues", "canonicalize", "SIM_RESET_MODES",
            "PAYLOAD_FIELDS", "STEP_INFO_KEYS", "resolve_switch"]
@@ -161,6 +171,10 @@ class DelayWrapper(Env):
       obs_loss, action_loss: the probability, in [0, 1), that a packet of the
         stream is lost (never arrives), independently per packet, on top of
         its delay (the module docstring, "Loss").
+      sensor_delays: sensor groups, each a
+        :class:`dadac_jax.core.delays.SensorGroup` or what
+        :func:`dadac_jax.core.delays.parse_sensor_group` takes
+        (``"camera=0:3=fixed:4"``); the module docstring, "Sensor groups".
 
     ``reset(rng)`` takes a raw ``uint32[2]`` key (a typed key is converted);
     ``reset``/``step`` are unbatched: ``jax.vmap`` them for many envs.
@@ -170,7 +184,7 @@ class DelayWrapper(Env):
                  action_history: int = 0, auto_reset: bool = True,
                  sim_reset: str = "fresh", record_delays: bool = False,
                  obs_delay_switch=None, packet_ages: bool = False, obs_loss: float = 0.0,
-                 action_loss: float = 0.0):
+                 action_loss: float = 0.0, sensor_delays=()):
         action_history = check_int("action_history", action_history, minimum=0)
         self.obs_loss = check_loss("obs_loss", obs_loss)
         self.action_loss = check_loss("action_loss", action_loss)
@@ -202,12 +216,21 @@ class DelayWrapper(Env):
         self.record_delays = bool(record_delays)
         self.packet_ages = bool(packet_ages)
         self._obs_size = None
+        self._sensors = delays_lib.sensor_groups(sensor_delays)
+        if self._sensors:
+            for name, value in (("obs_loss", self.obs_loss), ("obs_delay_switch", self._obs_switch)):
+                if value:
+                    raise ValueError(f"sensor groups ({', '.join(g.spec for g in self._sensors)}) "
+                                     f"do not combine with {name}={value!r}: the groups' packets "
+                                     "are neither lost nor switched")
         # The simulator's reset/step behind jit: jit caches their traces, so
         # an MJX model's Python is traced once per input signature however
         # often this wrapper is traced (shape queries, init, the train step);
         # inside an outer jit they are inlined, so nothing else changes.
         self._sim_reset_fn = jax.jit(lambda key: canonicalize(self.env.reset(key)))
         self._sim_step_fn = jax.jit(lambda s, a: canonicalize(self.env.step(s, a)))
+        if self._sensors:  # a range past the observation, refused before anything compiles
+            delays_lib.sensors.check_sensor_range(self._sensors, self.observation_size)
 
     # ------------------------------------------------------------------ API
     # ------------------------------------------------------------------ API
@@ -262,6 +285,12 @@ class DelayWrapper(Env):
     def max_total_delay(self) -> int:
         """The largest total delay (observation + action) either phase reaches."""
         return max(self._total_delay.max_delay, self._total_after.max_delay)
+
+    @property
+    def sensor_groups(self) -> tuple:
+        """The sensor groups (:class:`dadac_jax.core.delays.SensorGroup`),
+        ordered by their first component: the order of ``info["sensor_ages"]``."""
+        return self._sensors
 
     @property
     def loss_keys(self) -> tuple:
@@ -329,7 +358,8 @@ class DelayWrapper(Env):
                 f"sim_reset={self.sim_reset!r}{switch}"
                 f"{', packet_ages=True' if self.packet_ages else ''}"
                 f"{f', obs_loss={self.obs_loss}' if self.obs_loss else ''}"
-                f"{f', action_loss={self.action_loss}' if self.action_loss else ''})")
+                f"{f', action_loss={self.action_loss}' if self.action_loss else ''}"
+                f"{''.join(f', sensor {g.spec}' for g in self._sensors)})")
 
     # ------------------------------------------------------------ internals
     @staticmethod
@@ -342,14 +372,20 @@ class DelayWrapper(Env):
     def _sim_reset(self, key) -> State:
         return self._sim_reset_fn(key)
 
-    def _init_queues(self, sim: State, key, sim_init, links=(None, None)) -> DelayQueues:
-        """Queues of a new episode whose simulator state is ``sim``."""
-        return empty_queues(sim, key, sim_init, action_slots=self._action_delay.max_delay + 1,
-                            obs_slots=self._obs_slots, action_size=self.action_size,
-                            history=self._history,
-                            switch_at=None if self._obs_switch is None else self._obs_switch[0],
-                            packet_ages=self.packet_ages, links=links,
-                            obs_loss=self.obs_loss > 0)
+    def _init_queues(self, sim: State, key, sim_init, links=(None, None),
+                     sensor_key=None) -> DelayQueues:
+        """Queues of a new episode whose simulator state is ``sim``
+        (``sensor_key``: at an explicit reset, the key the Markov sensor
+        groups' first link states are drawn with)."""
+        q = empty_queues(sim, key, sim_init, action_slots=self._action_delay.max_delay + 1,
+                         obs_slots=self._obs_slots, action_size=self.action_size,
+                         history=self._history,
+                         switch_at=None if self._obs_switch is None else self._obs_switch[0],
+                         packet_ages=self.packet_ages, links=links,
+                         obs_loss=self.obs_loss > 0)
+        if not self._sensors:
+            return q
+        return q.replace(sensors=empty_sensors(q.held_obs, self._sensors, sensor_key))
 
     @staticmethod
     def _sim_state(pipeline_state, q: DelayQueues) -> State:
@@ -394,6 +430,8 @@ class DelayWrapper(Env):
         simulator's pipeline state."""
         new_sim = self._sim_reset(keys[2]) if self.sim_reset == "fresh" else q.sim_init
         rq = self._init_queues(new_sim, nq.key, None)  # the key runs on across episodes
+        if self._sensors:  # a Markov group's link runs on too
+            rq = rq.replace(sensors=keep_links(rq.sensors, nq.sensors))
         pipeline_state = where_tree(done, new_sim.pipeline_state, pipeline_state)
         # Queues are reset by marking every slot empty (sent = -1). Payload
         # rows of empty slots are unreachable (every read is masked by the
@@ -417,7 +455,8 @@ class DelayWrapper(Env):
         sim_key, delay_key = jax.random.split(rng)
         sim = self._sim_reset(sim_key)
         cache = self.auto_reset and self.sim_reset == "cached"
-        q = self._init_queues(sim, delay_key, sim if cache else None, first_links(self._channels, delay_key))
+        q = self._init_queues(sim, delay_key, sim if cache else None,
+                              first_links(self._channels, delay_key), delay_key)
         zero = jnp.zeros((), _F32)
         no_delay = jnp.zeros((), _I32)
         info = self._info(q, env_reward=zero, env_flags=(zero, zero, zero),
@@ -426,7 +465,8 @@ class DelayWrapper(Env):
                           d_o=no_delay, d_a=no_delay, next_ages=held_packet_ages(q, q.t - 1),
                           obs_arrivals=jnp.zeros((self._obs_slots,), _I32),
                           action_arrivals=jnp.zeros((self.action_arrivals_size,), _I32),
-                          losses={k: jnp.zeros((), _I32) for k in self._loss_info_keys})
+                          losses={k: jnp.zeros((), _I32) for k in self._loss_info_keys},
+                          d_sensors=jnp.zeros((len(self._sensors),), _I32))
         return DelayState(pipeline_state=sim.pipeline_state, obs=q.held_obs, reward=zero,
                           done=zero, metrics=sim.metrics, info=info, delay=q)
 
@@ -466,6 +506,10 @@ class DelayWrapper(Env):
         # 5. the agent takes the newest arrived packet.
         held, reward, carry = deliver(q, obs, t)
         obs = obs._replace(obs_carry=carry)
+        sensors, d_sensors = q.sensors, None
+        if self._sensors:  # each group's packet out, its newest arrived one held
+            sensors, d_sensors = step_sensors(q.sensors, self._sensors, t, sim.obs, k_draw)
+            held = held._replace(held_obs=stitch(held.held_obs, sensors, self._sensors))
         done = held.held_term | held.held_trunc
 
         # Arrival counts per delay, from this step's metadata (before any reset).
@@ -484,7 +528,7 @@ class DelayWrapper(Env):
             clock=None if q.clock is None else q.clock + 1,
             obs_switch_at=q.obs_switch_at,
             sim_act_sent=sim_act_sent,
-            act_link=links[0], obs_link=links[1],
+            act_link=links[0], obs_link=links[1], sensors=sensors,
         )
         next_ages = held_packet_ages(nq, t)  # before any reset
         pipeline_state = sim.pipeline_state
@@ -497,6 +541,6 @@ class DelayWrapper(Env):
                           terminated=held.held_term, truncated=held.held_trunc,
                           next_obs=held.held_obs, next_true_obs=sim.obs, next_history=history,
                           d_o=d_o, d_a=d_a, next_ages=next_ages, obs_arrivals=obs_arrivals,
-                          action_arrivals=action_arrivals, losses=losses)
+                          action_arrivals=action_arrivals, losses=losses, d_sensors=d_sensors)
         return DelayState(pipeline_state=pipeline_state, obs=nq.held_obs, reward=reward,
                           done=done.astype(_F32), metrics=sim.metrics, info=info, delay=nq)

@@ -36,6 +36,11 @@ Keys (all present at reset and after every step, fixed dtypes):
   ``obs_loss_sample``, ``action_loss_sample`` int32, 1 when this step's
                    packet of the stream is lost, only with ``record_delays=True``
                    and loss on the stream
+  ``sensor_ages``  int32    [G] with sensor groups: per group (in the order
+                   of ``DelayWrapper.sensor_groups``), steps since its held
+                   packet was created (its ``obs_age``)
+  ``sensor_delay_samples`` int32 [G] the groups' delays drawn this step, only
+                   with ``record_delays=True`` and sensor groups
   ``obs_arrivals`` int32    [K_o + 1] entry ``d``: how many observation packets
                    reached the agent this step (arrival step ``t``) with delay
                    ``d`` (arrival minus creation step); zeros at reset
@@ -75,6 +80,7 @@ import jax.numpy as jnp
 from dadac_jax.core import env_info
 
 from .delay_queues import DelayQueues
+from .sensor_queues import sensor_ages
 
 __all__ = ["STEP_INFO_KEYS", "held_packet_ages", "step_info"]
 
@@ -99,7 +105,7 @@ def held_packet_ages(q: DelayQueues, t_now):
 def step_info(q: DelayQueues, *, history: int, record_delays: bool, packet_ages: bool,
               env_reward, env_flags, terminated, truncated, next_obs, next_true_obs,
               next_history, d_o, d_a, next_ages, obs_arrivals, action_arrivals,
-              losses=None) -> dict:
+              losses=None, d_sensors=None) -> dict:
     """The ``info`` of the state whose queues are ``q`` (after any auto-reset).
 
     ``history``: H (the ``*action_history`` keys only when H > 0);
@@ -109,7 +115,8 @@ def step_info(q: DelayQueues, *, history: int, record_delays: bool, packet_ages:
     ``next_ages`` (:func:`held_packet_ages` before any reset), the ``next_*`` ages;
     ``env_flags``: the simulator's (terminated, truncated, stepped);
     ``losses``: the lost-packet counts (``obs_lost``, ``action_lost``) of
-    the streams that lose packets."""
+    the streams that lose packets; ``d_sensors``: the sensor groups' delays
+    drawn (with ``record_delays``)."""
     t_now = q.t - 1  # index of the step just taken (-1 at reset)
     info = dict(
         obs_age=(t_now - q.held_sent).astype(_I32),
@@ -127,6 +134,10 @@ def step_info(q: DelayQueues, *, history: int, record_delays: bool, packet_ages:
         action_arrivals=jnp.asarray(action_arrivals, _I32),
     )
     info.update(losses or {})
+    if q.sensors is not None:
+        info["sensor_ages"] = sensor_ages(q.sensors, t_now)
+        if record_delays:
+            info["sensor_delay_samples"] = jnp.asarray(d_sensors, _I32)
     if history:
         info["action_history"] = q.history
         info["next_action_history"] = next_history

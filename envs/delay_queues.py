@@ -92,6 +92,9 @@ class DelayQueues:
     # packets created after the held one whose slots were reused since; the
     # next delivery adds them to the agent's reward
     obs_carry: Optional[jax.Array] = None      # f32
+    # only with sensor groups (None otherwise): each group's ring and held
+    # packet (:mod:`dadac_envs.sensor_queues`)
+    sensors: Optional[tuple] = None
 
 
 class ActionStream(NamedTuple):

@@ -71,6 +71,15 @@ nor counts as an arrival; it is reported lost (``info[...]_lost`` = 1) when
 its ring slot comes round again, ``K + 1`` steps after it was sent; its
 reward reaches the agent with the next packet delivered. As in the JAX transform.
 
+Sensor groups (``sensor_groups``): ranges of observation components, each
+behind a delay of its own, as in the JAX transform
+(:mod:`dadac_envs.sensor_queues`). After the losses, each group draws its
+packet's delay (one ``random()`` each, in the groups' order; none for a
+fixed delay), then each Markov group's link moves. Per group the agent
+holds the newest arrived packet; the delivered observation is the
+observation channel's with each group's components its held packet's;
+``info["sensor_ages"]`` holds the groups' ages.
+
 Delayed by nature: an env that is itself delayed (a real device behind a
 network) reports its own transport in the ``info`` of ``reset`` and of every
 ``step``: ``obs_arrivals`` and ``action_arrivals``, per delay in steps the
@@ -153,6 +162,9 @@ class DelayedEnv(gym.Wrapper):
         ``next_*`` ages (not for an env delayed by nature).
       obs_loss, action_loss: the probability in [0, 1) that a packet of the
         stream is lost (module docstring, "Loss").
+      sensor_groups: ``(name, start, stop, delay)`` per group, ``delay`` as
+        ``obs_delay`` takes it (module docstring, "Sensor groups"); checked
+        by :func:`dadac_jax.core.delays.sensor_groups` where JAX is there.
     """
 
     def __init__(self, env: gym.Env, obs_delay=None, action_delay=None, *,
@@ -160,13 +172,25 @@ class DelayedEnv(gym.Wrapper):
                  delay_source: Optional[Callable[[], Tuple[int, int]]] = None,
                  action_history: int = 0, record_delays: bool = False,
                  reported_max_delay: Optional[int] = None, packet_ages: bool = False,
-                 obs_loss: float = 0.0, action_loss: float = 0.0):
+                 obs_loss: float = 0.0, action_loss: float = 0.0, sensor_groups=()):
         super().__init__(env)
         self.packet_ages = bool(packet_ages)
         self.obs_loss = check_loss("obs_loss", obs_loss)
         self.action_loss = check_loss("action_loss", action_loss)
         self._obs = Stream(obs_delay)
         self._act = Stream(action_delay)
+        self._groups = [(str(name), int(start), int(stop), Stream(delay))
+                        for name, start, stop, delay in sensor_groups]
+        size = int(np.prod(env.observation_space.shape))
+        for name, start, stop, _ in self._groups:
+            if not 0 <= start < stop <= size:
+                raise ValueError(f"sensor group {name!r} ({start}:{stop}) is out of range: the "
+                                 f"observation has {size} components (0:{size})")
+        if self._groups and (self.obs_loss or delay_source is not None or
+                             reported_max_delay is not None):
+            raise ValueError("sensor groups delay parts of the observation this wrapper "
+                             "simulates: they do not combine with obs_loss, a delay_source or "
+                             "an env delayed by nature")
         if reported_max_delay is not None:
             if isinstance(reported_max_delay, bool) or not isinstance(
                     reported_max_delay, (int, np.integer)) or reported_max_delay < 0:
@@ -276,6 +300,11 @@ class DelayedEnv(gym.Wrapper):
         self._held_act_sent = -1
         self._carry = 0.0  # rewards of lost packets newer than the held one, out of the ring
         self._sim_act_sent = -1
+        # per sensor group: its ring (sent, arrive, components) and held packet
+        self._sensor_rings = [dict(buf=[None] * g[3].size, sent=[-1] * g[3].size,
+                                   arrive=[0] * g[3].size, held=obs[g[1]:g[2]].copy(),
+                                   held_sent=-1) for g in self._groups]
+        self._sensor_drawn = [0] * len(self._groups)
         # simulator
         self._sim_obs = obs
         self._sim_term = False
@@ -292,6 +321,8 @@ class DelayedEnv(gym.Wrapper):
         self._rng = _delay_rng(seed)
         self._act.start(self._rng)
         self._obs.start(self._rng)
+        for *_, stream in self._groups:
+            stream.start(self._rng)
 
     # ---------------------------------------------------------------- step
     def _draw(self) -> Tuple[int, int]:
@@ -382,6 +413,8 @@ class DelayedEnv(gym.Wrapper):
                 if old < s <= best:
                     reward += self._obs_reward[j]
             reward, self._carry = reward + self._carry, 0.0
+        if self._groups:
+            self._step_sensors(t)
         if self.action_history:
             self._history = np.concatenate([self._history[1:], a[None]], axis=0)
         self._t = t + 1
@@ -389,6 +422,22 @@ class DelayedEnv(gym.Wrapper):
                           self._arrivals(self._obs_sent, self._obs_arrive, t),
                           self._arrivals(self._act_sent, self._act_arrive, t), found_lost)
         return self._held_obs, reward, self._held_term, self._held_trunc, info
+
+    def _step_sensors(self, t: int) -> None:
+        """Each group's packet of step ``t`` out, its newest arrived one held
+        (the observation stream's rules), the held observation stitched."""
+        drawn = [stream.draw(self._rng) for *_, stream in self._groups]
+        for *_, stream in self._groups:
+            stream.move(self._rng)
+        held = np.array(self._held_obs, copy=True)
+        for (_, start, stop, stream), ring, d in zip(self._groups, self._sensor_rings, drawn):
+            i = t % stream.size
+            ring["buf"][i], ring["sent"][i], ring["arrive"][i] = self._sim_obs[start:stop], t, t + d
+            for j, s in enumerate(ring["sent"]):
+                if s > ring["held_sent"] and ring["arrive"][j] <= t:
+                    ring["held"], ring["held_sent"] = ring["buf"][j], s
+            held[start:stop] = ring["held"]
+        self._held_obs, self._sensor_drawn = held, drawn
 
     def _info(self, env_reward: float, stepped: bool, d_o: int, d_a: int, obs_arrivals,
               action_arrivals, found_lost=None) -> dict:
@@ -406,6 +455,11 @@ class DelayedEnv(gym.Wrapper):
                 if self.record_delays:
                     drawn = key.replace("_lost", "_loss_sample")
                     info[drawn] = (found_lost or {}).get(drawn, 0)
+        if self._groups:
+            info["sensor_ages"] = np.array([t_now - r["held_sent"] for r in self._sensor_rings],
+                                           np.int32)
+            if self.record_delays:
+                info["sensor_delay_samples"] = np.array(self._sensor_drawn, np.int32)
         if self.reported_max_delay is not None:
             self._reported(info, stepped)
         if self.action_history:

@@ -143,9 +143,10 @@ def time_limit(env) -> Optional[int]:
 
 def _delayed(make: Callable, obs_delay, action_delay, action_history: int, record_delays: bool,
              reported_max_delay: Optional[int] = None, packet_ages: bool = False,
-             losses=(0.0, 0.0)):
+             losses=(0.0, 0.0), sensors=()):
     """One delayed env of ``make()`` (actions rescaled to [-1, 1]); ``losses``:
-    ``(obs_loss, action_loss)``."""
+    ``(obs_loss, action_loss)``; ``sensors``: the sensor groups as
+    :class:`~dadac_envs.gymnasium_delay.DelayedEnv` takes them."""
     from gymnasium.wrappers import RescaleAction
 
     from .gymnasium_delay import DelayedEnv
@@ -154,21 +155,29 @@ def _delayed(make: Callable, obs_delay, action_delay, action_history: int, recor
     return DelayedEnv(env, obs_delay=obs_delay, action_delay=action_delay,
                       action_history=action_history, record_delays=record_delays,
                       reported_max_delay=reported_max_delay, packet_ages=packet_ages,
-                      obs_loss=losses[0], action_loss=losses[1])
+                      obs_loss=losses[0], action_loss=losses[1], sensor_groups=sensors)
+
+
+def _sensors(groups) -> tuple:
+    """The sensor groups (:class:`dadac_jax.core.delays.SensorGroup`) as the
+    host wrapper takes them, in numpy: ``(name, start, stop, channel)``."""
+    return tuple((g.name, g.start, g.stop, _channel(g.delay)) for g in groups)
 
 
 def delayed_env(make: Callable, obs_delay=None, action_delay=None, *, action_history: int = 0,
                 record_delays: bool = False, reported_max_delay: Optional[int] = None,
-                packet_ages: bool = False, obs_loss: float = 0.0, action_loss: float = 0.0):
+                packet_ages: bool = False, obs_loss: float = 0.0, action_loss: float = 0.0,
+                sensor_delays=()):
     """One delayed Gymnasium env of ``make()``, as :class:`HostEnvs` builds each of its
     envs (actions rescaled to [-1, 1]; delays in any form
     :func:`dadac_jax.core.delays.resolve` takes; ``reported_max_delay`` for
-    an env delayed by nature, and packet loss,
+    an env delayed by nature, packet loss and sensor groups,
     :class:`dadac_envs.gymnasium_delay.DelayedEnv`)."""
     obs_d, act_d = delays_lib.resolve(obs_delay), delays_lib.resolve(action_delay)
     losses = check_loss("obs_loss", obs_loss), check_loss("action_loss", action_loss)
     return _delayed(make, _channel(obs_d), _channel(act_d), action_history, record_delays,
-                    reported_max_delay, packet_ages, losses)
+                    reported_max_delay, packet_ages, losses,
+                    _sensors(delays_lib.sensor_groups(sensor_delays)))
 
 
 def _channel(dist: delays_lib.DelayDistribution):
@@ -187,9 +196,9 @@ class _Maker:
     """A picklable ``() -> delayed env`` (async vector envs build each env in its process)."""
 
     def __init__(self, make, obs_pmf, action_pmf, action_history, record_delays,
-                 reported_max_delay, packet_ages, losses):
+                 reported_max_delay, packet_ages, losses, sensors=()):
         self.args = (make, obs_pmf, action_pmf, action_history, record_delays, reported_max_delay,
-                     packet_ages, losses)
+                     packet_ages, losses, sensors)
 
     def __call__(self):
         return _delayed(*self.args)
@@ -214,6 +223,9 @@ class HostEnvs:
         ``next_*`` ages; DCAC reads them).
       obs_loss, action_loss: the probability in [0, 1) that a packet of the
         stream is lost.
+      sensor_delays: sensor groups (what
+        :func:`dadac_jax.core.delays.sensor_groups` takes), each range of
+        observation components behind a delay of its own.
 
     The attributes the learner is built from are the JAX transform's:
     ``observation_size``, ``action_size``, ``obs_delay``, ``action_delay``,
@@ -226,7 +238,8 @@ class HostEnvs:
     def __init__(self, make: Callable, count: int, obs_delay=None, action_delay=None, *,
                  name: str = "gym env", action_history: int = 0, record_delays: bool = False,
                  vectorization: str = "sync", reported_max_delay: Optional[int] = None,
-                 packet_ages: bool = False, obs_loss: float = 0.0, action_loss: float = 0.0):
+                 packet_ages: bool = False, obs_loss: float = 0.0, action_loss: float = 0.0,
+                 sensor_delays=()):
         gym = require()
         from .gymnasium_delay import reports_delays as in_info
 
@@ -239,6 +252,7 @@ class HostEnvs:
         self.packet_ages = bool(packet_ages)
         self.obs_loss, self.action_loss = (check_loss("obs_loss", obs_loss),
                                            check_loss("action_loss", action_loss))
+        self.sensor_groups = delays_lib.sensor_groups(sensor_delays)
         probe = make()
         try:
             self.observation_size, self.action_size = check_spaces(probe, name)
@@ -249,13 +263,17 @@ class HostEnvs:
                 raise ConfigError(f"env {name!r}: {e}") from None
         finally:
             probe.close()
+        try:
+            delays_lib.sensors.check_sensor_range(self.sensor_groups, self.observation_size)
+        except ValueError as e:
+            raise ConfigError(f"env {name!r}: {e}") from None
         if self.reports_delays:
             _check_delayed_by_nature(name, self.total_delay, reported_max_delay)
         else:
             reported_max_delay = None
         maker = _Maker(make, _channel(self.obs_delay), _channel(self.action_delay),
                        self.action_history, record_delays, reported_max_delay, self.packet_ages,
-                       (self.obs_loss, self.action_loss))
+                       (self.obs_loss, self.action_loss), _sensors(self.sensor_groups))
         vector = gym.vector.SyncVectorEnv if vectorization == "sync" else gym.vector.AsyncVectorEnv
         # a process with JAX's threads must not fork: the workers start from a fresh server
         options = {} if vectorization == "sync" else {"context": "forkserver"}
@@ -324,7 +342,8 @@ def _check_delayed_by_nature(name: str, added, reported_max_delay) -> None:
 
 _INT_KEYS = frozenset({"obs_age", "action_age", "obs_arrivals", "action_arrivals",
                        "obs_delay_sample", "action_delay_sample", "obs_action_age",
-                       "next_obs_age", "next_obs_action_age"})
+                       "next_obs_age", "next_obs_action_age", "sensor_ages",
+                       "sensor_delay_samples"})
 
 
 def _f32(x) -> np.ndarray:

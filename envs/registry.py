@@ -170,7 +170,8 @@ def describe(name: str, build: bool = False) -> EnvInfo:
 def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[int] = None,
          action_history: int = 0, auto_reset: bool = True, sim_reset: Optional[str] = None,
          record_delays: bool = False, obs_delay_switch=None, packet_ages: bool = False,
-         obs_loss: float = 0.0, action_loss: float = 0.0, **kwargs) -> DelayWrapper:
+         obs_loss: float = 0.0, action_loss: float = 0.0, sensor_delays=(),
+         **kwargs) -> DelayWrapper:
     """A delayed env (unbatched; ``jax.vmap`` its ``reset``/``step``).
 
     Args:
@@ -194,6 +195,9 @@ def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[
         action that produced it; ``info`` reports the ages (DCAC reads them).
       obs_loss, action_loss: the probability in [0, 1) that a packet of the
         stream is lost (:class:`envs.delay.DelayWrapper`, "Loss").
+      sensor_delays: sensor groups, ranges of observation components each
+        behind a delay of its own (``"camera=0:3=fixed:4"``;
+        :class:`envs.delay.DelayWrapper`, "Sensor groups").
       **kwargs: passed to the env constructor.
     """
     key = canonical_name(name)
@@ -209,8 +213,9 @@ def make(name: str, obs_delay=None, action_delay=None, episode_length: Optional[
     obs_d, act_d = delays.resolve(obs_delay), delays.resolve(action_delay)
     switch = resolve_switch(obs_delay_switch)
     obs_loss, action_loss = check_loss("obs_loss", obs_loss), check_loss("action_loss", action_loss)
+    sensors = delays.sensor_groups(sensor_delays)
     sim, default_reset = make_simulator(key, episode_length, **kwargs)
     return DelayWrapper(sim, obs_d, act_d, action_history=action_history, auto_reset=auto_reset,
                         sim_reset=sim_reset or default_reset, record_delays=record_delays,
                         obs_delay_switch=switch, packet_ages=packet_ages, obs_loss=obs_loss,
-                        action_loss=action_loss)
+                        action_loss=action_loss, sensor_delays=sensors)

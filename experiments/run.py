@@ -295,6 +295,8 @@ def _value_type(option):
     """argparse's ``type`` and ``action`` for a config field's type."""
     import typing
 
+    if option.kind == "sensors":  # one group per flag, the flag repeated
+        return str, "append"
     t = option.type
     if typing.get_origin(t) is typing.Union:  # Optional[X]: None is "unset" on the command line
         t = next(a for a in typing.get_args(t) if a is not type(None))
@@ -308,7 +310,7 @@ def _value_type(option):
 
 
 def _shown(value, none_means) -> str:
-    if value is None:
+    if value is None or (isinstance(value, (list, tuple)) and not value):
         return none_means or "none"
     if isinstance(value, bool):
         return "on" if value else "off"
@@ -376,10 +378,10 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
         extra = {"choices": option.choices} if option.choices else {}
         if action is not None:
             extra["action"] = action
-        else:
+        if action is None or action == "append":
             extra["type"] = kind
         p.add_argument(f"--{option.name}", default=None, dest=option.path.replace(".", "__"),
-                       metavar=None if option.choices or action else
+                       metavar=None if option.choices or action not in (None, "append") else
                        option.name.replace("-", "_").upper(),
                        help=f"{option.help} {preset_defaults(option.path, option.none_means)}",
                        **extra)
@@ -539,7 +541,8 @@ def main(argv=None) -> int:
 
 #: The flag of each option the library's messages name (others: ``--<name>``).
 OPTION_FLAGS = {"total_steps": "--steps", "warmup_steps": "--warmup", "learner.batch_size":
-                "--batch-size", "learner.hidden_sizes": "--hidden"}
+                "--batch-size", "learner.hidden_sizes": "--hidden",
+                "sensor_delays": "--sensor-delay"}
 
 
 def flag_name(name: str, api_value: str = "", cli_value: str = "") -> str:

@@ -22,10 +22,11 @@ from dadac_jax.core import delays as delays_lib
 from dadac_jax.core.errors import ConfigError
 
 __all__ = ["FORMAT_VERSION", "FORMATS", "check_format", "config_from_dict", "ADDED_FIELDS",
-           "ADDED_AFTER_FORMAT_2", "ADDED_AFTER_FORMAT_3", "RESUMABLE_FIELDS", "config_differences"]
+           "ADDED_AFTER_FORMAT_2", "ADDED_AFTER_FORMAT_3",
+           "ADDED_AFTER_FORMAT_4", "RESUMABLE_FIELDS", "config_differences"]
 
 #: The formats this version reads.
-FORMATS = (1, 2, 3, FORMAT_VERSION)
+FORMATS = (1, 2, 3, 4, FORMAT_VERSION)
 
 
 def check_format(d: dict, what: str = "the saved config") -> int:
@@ -61,7 +62,8 @@ def config_from_dict(d: dict) -> TrainConfig:
     # written before a field existed: it means the behaviour trained with
     absent = {**(ADDED_FIELDS if version == 1 else {}),
               **(ADDED_AFTER_FORMAT_2 if version <= 2 else {}),
-              **(ADDED_AFTER_FORMAT_3 if version <= 3 else {})}
+              **(ADDED_AFTER_FORMAT_3 if version <= 3 else {}),
+              **(ADDED_AFTER_FORMAT_4 if version <= 4 else {})}
     for key, old in absent.items():
         part, _, name = key.rpartition(".")
         (learner if part == "learner" else d).setdefault(name, old)
@@ -109,6 +111,8 @@ ADDED_FIELDS = {"learner.matmul_dtype": "float32", "learner.log_std_min": -20.0,
 ADDED_AFTER_FORMAT_2 = {"vectorization": "sync"}
 #: Fields added after format 3 (packet loss), with the value a file without them means.
 ADDED_AFTER_FORMAT_3 = {"obs_loss": 0.0, "action_loss": 0.0, "control_period_ms": None}
+#: Fields added after format 4 (sensor groups), with the value a file without them means.
+ADDED_AFTER_FORMAT_4 = {"sensor_delays": ()}
 
 def _flatten(d: dict, prefix: str = "") -> dict:
     out = {}
@@ -130,7 +134,8 @@ def config_differences(saved: dict, current: dict) -> list[tuple[str, Any, Any]]
     check_format(saved)
     normal = lambda d: json.loads(json.dumps(d, default=str))  # noqa: E731  (tuples -> lists)
     a, b = _flatten(normal(saved)), _flatten(normal(current))
-    absent = {**ADDED_FIELDS, **ADDED_AFTER_FORMAT_2, **ADDED_AFTER_FORMAT_3}
+    absent = normal({**ADDED_FIELDS, **ADDED_AFTER_FORMAT_2, **ADDED_AFTER_FORMAT_3,
+                     **ADDED_AFTER_FORMAT_4})
     a, b = {**absent, **a}, {**absent, **b}
     a.pop("format", None), b.pop("format", None)  # each was read (check_format) as what it means
     return [(key, a.get(key, "<missing>"), b.get(key, "<missing>"))

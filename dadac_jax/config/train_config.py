@@ -19,7 +19,7 @@ __all__ = ["TrainConfig", "Delays", "WARMUP_ACTIONS", "LAYOUTS", "VECTORIZATIONS
 #: The format of a saved config (``config.json``, the checkpoint record) that
 #: :meth:`TrainConfig.to_dict` writes, under ``"format"``
 #: (:mod:`dadac_jax.config.serialization` reads it back).
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
 
 #: The largest value the trainer's int32 step and update counters hold.
 INT32_MAX = 2**31 - 1
@@ -98,6 +98,11 @@ class TrainConfig:
                                    "is lost (never arrives), on top of its delay")
     action_loss: float = config_field(0.0, "the probability, in [0, 1), that an action packet is "
                                       "lost")
+    sensor_delays: tuple = config_field(
+        (), "NAME=START:STOP=DELAY: observation components START..STOP-1 behind a delay of "
+        "their own (any delay spec; repeat the flag for each group); the observation delay is "
+        "that of the other components, the reward and the episode flags",
+        cli_name="sensor-delay", kind="sensors", none_means="none")
     episode_length: Optional[int] = config_field(None, "time limit in env steps",
                                            none_means="the env's own")
     num_envs: int = config_field(1, "envs stepped together")
@@ -158,6 +163,7 @@ class TrainConfig:
         check_number("utd", self.utd, low=0.0)
         for name in ("obs_loss", "action_loss"):
             check_loss(name, getattr(self, name))
+        self._check_sensor_delays()
         self._check_iteration()
         self._check_counters()
         try:
@@ -197,6 +203,38 @@ class TrainConfig:
                               f"but {option('control_period_ms', given, given)} says another "
                               "period")
         return spec
+
+    def _check_sensor_delays(self) -> None:
+        """The sensor groups as strings (a millisecond delay with the control
+        period), each parsed and the set checked (names, overlaps); what they
+        do not combine with, refused."""
+        specs = self.sensor_delays
+        if isinstance(specs, str) or not isinstance(specs, (tuple, list)):
+            raise ValueError(f"sensor_delays must be a sequence of NAME=START:STOP=DELAY specs, "
+                             f"got {specs!r}")
+        fixed = []
+        for spec in specs:
+            if not isinstance(spec, str):
+                raise ValueError(f"sensor_delays: each group is a string NAME=START:STOP=DELAY, "
+                                 f"got {spec!r}")
+            parts = spec.strip().split("=", 2)
+            if len(parts) == 3:
+                parts[2] = self._with_period("sensor_delays", parts[2].strip())
+            fixed.append("=".join(parts))
+        object.__setattr__(self, "sensor_delays", tuple(fixed))
+        groups = delays_lib.sensor_groups(self.sensor_delays)  # a ValueError names a bad one
+        if not groups:
+            return
+        flag = option("sensor_delays", repr(self.sensor_delays[0]), self.sensor_delays[0])
+        for name in ("obs_loss", "obs_delay_switch"):
+            if getattr(self, name):
+                value = str(getattr(self, name))
+                raise ConfigError(f"{flag} does not combine with {option(name, value, value)}: "
+                                  "the sensor groups' packets are neither lost nor switched")
+        if self.learner.packet_ages:
+            raise ConfigError(f"{flag} does not apply to dcac: its augmented state is built "
+                              "from the observation channel's packet ages, which the sensor "
+                              "groups' components do not share")
 
     def _check_vectorization(self) -> None:
         from dadac_envs import host
@@ -353,6 +391,13 @@ class TrainConfig:
                 kwargs.setdefault(name, getattr(self, name))
         if self.obs_switch is not None:
             kwargs.setdefault("obs_delay_switch", self.env_delay_switch())
+        if self.sensor_delays:
+            kwargs.setdefault("sensor_delays", self.sensor_delays)
+            groups = delays_lib.sensor_groups(self.sensor_delays)
+            try:  # the env's size from the registry (nothing is built)
+                delays_lib.sensors.check_sensor_range(groups, envs_lib.describe(self.env).obs_size)
+            except ValueError as e:
+                raise ConfigError(f"env {self.env!r}: {e}") from None
         return envs_lib.make(self.env, obs_delay=self.obs_delay, action_delay=self.action_delay,
                              episode_length=self.episode_length, **kwargs)
 

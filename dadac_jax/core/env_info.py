@@ -90,6 +90,10 @@ FIELDS = (
           doc="1 when this step's observation packet is lost (record_delays=True, with loss)"),
     Field("action_loss_sample", "step", optional=True,
           doc="1 when this step's action packet is lost (record_delays=True, with loss)"),
+    Field("sensor_ages", "state", optional=True,
+          doc="with sensor groups: per group, steps since its held packet was created [G]"),
+    Field("sensor_delay_samples", "step", optional=True,
+          doc="with sensor groups: the groups' delays drawn this step [G] (record_delays=True)"),
     Field("obs_link", "state", optional=True,
           doc="a Markov observation channel's link state, the one its next packet is sent in "
               "(record_delays=True)"),

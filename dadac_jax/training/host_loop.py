@@ -143,7 +143,8 @@ def host_envs(config: TrainConfig, make: Callable, count: int, history: int, obs
     return host.HostEnvs(make, count, obs_delay, action_delay, name=config.env,
                          action_history=history, vectorization=vectorization,
                          reported_max_delay=reported, packet_ages=config.learner.packet_ages,
-                         obs_loss=config.obs_loss, action_loss=config.action_loss)
+                         obs_loss=config.obs_loss, action_loss=config.action_loss,
+                         sensor_delays=config.sensor_delays)
 
 
 def check_host_config(config: TrainConfig) -> None:

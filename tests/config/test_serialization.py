@@ -19,9 +19,11 @@ def saved(**changes) -> dict:
 
 def test_a_config_round_trips_with_its_format():
     config = dataclasses.replace(presets.make("fast", env="pendulum", algo="sac_vc"),
-                                 obs_delay="gamma", action_delay=(0.5, 0.5))
+                                 obs_delay="gamma", action_delay=(0.5, 0.5),
+                                 sensor_delays=("speed=2:3=uniform:1:3",))
     d = json.loads(json.dumps(config.to_dict()))
-    assert d["format"] == FORMAT_VERSION == 4
+    assert d["format"] == FORMAT_VERSION == 5
+    assert d["sensor_delays"] == ["speed=2:3=uniform:1:3"]
     assert serialization.config_from_dict(d) == dataclasses.replace(
         config, replay_capacity=config.replay_per_env)
 
@@ -53,7 +55,17 @@ def test_format_3_reads_the_packet_loss_and_control_period_added_after_it_as_non
     assert checkpoint.config_differences(d, saved(obs_loss=0.05)) == [("obs_loss", 0.0, 0.05)]
 
 
-@pytest.mark.parametrize("version", [2, 3, 4])
+def test_format_4_reads_the_sensor_groups_added_after_it_as_none():
+    d = saved(format=4)
+    del d["sensor_delays"]
+    assert serialization.ADDED_AFTER_FORMAT_4 == {"sensor_delays": ()}
+    assert serialization.config_from_dict(d) == serialization.config_from_dict(saved())
+    assert not checkpoint.config_differences(d, saved())
+    assert checkpoint.config_differences(d, saved(sensor_delays=["a=0:1=fixed:2"])) == [
+        ("sensor_delays", [], ["a=0:1=fixed:2"])]
+
+
+@pytest.mark.parametrize("version", [2, 3, 4, 5])
 def test_formats_2_and_on_must_hold_every_field(version):
     d = saved(format=version)
     del d["learner"]["discount_mode"], d["seeds"]
@@ -62,10 +74,10 @@ def test_formats_2_and_on_must_hold_every_field(version):
         serialization.config_from_dict(d)
 
 
-@pytest.mark.parametrize("version", [5, 0, "2", True, None])
+@pytest.mark.parametrize("version", [6, 0, "2", True, None])
 def test_an_unknown_format_is_refused_naming_it(version):
     with pytest.raises(ConfigError, match=rf"has format {version!r}, which this version of "
-                                          r"dadac-jax does not read \(it reads formats 1 to 4\)"):
+                                          r"dadac-jax does not read \(it reads formats 1 to 5\)"):
         serialization.config_from_dict(saved(format=version))
 
 

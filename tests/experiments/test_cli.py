@@ -253,7 +253,7 @@ NEEDS = {"target_policy_tau": ["--target-policy"],
          "delay_prior": ["--delay-model", "estimated", "--max-delay", "12"],
          "vectorization": ["--env", "gym:Pendulum-v1"]}
 #: Sample values of string fields with a format of their own.
-SAMPLES = {"obs_delay_switch": "500:fixed:2"}
+SAMPLES = {"obs_delay_switch": "500:fixed:2", "sensor_delays": ("speed=2:3=fixed:2",)}
 
 
 def test_every_config_field_has_a_flag_that_sets_it():

@@ -69,6 +69,13 @@ def test_resume_refuses_other_config(tiny_run, tmp_path, capsys):
      "bad delay spec 'pmf:0.5,0.6': delay PMF must sum to 1, sums to 1.1"),
     (["--delay", "markov:fixed:1/fixed:3@1,0/0,1"], "more than one stationary distribution"),
     (["--obs-loss", "1"], "obs_loss must be in [0, 1), got 1.0"),
+    (["--sensor-delay", "a=0:2=fixed:1", "--sensor-delay", "b=1:3=fixed:2"],
+     "sensor groups 'a' (0:2) and 'b' (1:3) overlap"),
+    (["--sensor-delay", "a=0:2=pmf:0.5,0.6"], "sensor group 'a': bad delay spec 'pmf:0.5,0.6'"),
+    (["--sensor-delay", "a=0:1=fixed:1", "--obs-loss", "0.1"],
+     "--sensor-delay a=0:1=fixed:1 does not combine with --obs-loss 0.1"),
+    (["--algo", "dcac", "--delay", "fixed:1", "--sensor-delay", "a=0:1=fixed:1"],
+     "--sensor-delay a=0:1=fixed:1 does not apply to dcac"),
     (["--action-loss", "-0.5"], "action_loss must be in [0, 1), got -0.5"),
     (["--algo", "dcac", "--delay", "uniform:1:2", "--obs-loss", "0.1"],
      "--obs-loss 0.1 does not apply to dcac: with packet loss the held observation can be older"),
@@ -120,6 +127,44 @@ def test_a_lossy_link_in_milliseconds_trains_from_the_command_line_on_both_env_p
     assert (made.obs_loss, made.action_loss) == (0.2, 0.1)
     pmf = made.obs_delay_pmf if env.startswith("gym:") else made.obs_delay.pmf
     np.testing.assert_allclose(pmf, delays.get("ms:uniform:10:50@20").pmf, atol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env", ["pendulum", "gym:Pendulum-v1"])
+def test_sensor_groups_train_from_the_command_line_on_both_env_paths(env, tmp_path):
+    """A sensor group with its delay in milliseconds through the trainer:
+    the run trains, its config keeps the group whole (with the period), and
+    the loaded policy's env delays the group as the run's did."""
+    import dadac_jax
+
+    out = tmp_path / "run"
+    flags = [f if f != "pendulum" else env for f in TINY_FLAGS]
+    assert main(*flags, "--steps", 200, "--sensor-delay", "speed=2:3=ms:uniform:30:90",
+                "--control-period-ms", "20", "--out", out) == 0
+    rows = train_rows(out)
+    assert [r["step"] for r in rows if r["kind"] == "eval"] == [0, 200]
+    assert np.isfinite([r["critic_loss"] for r in rows if r.get("critic_loss")]).all()
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["sensor_delays"] == ["speed=2:3=ms:uniform:30:90@20"]
+    made = dadac_jax.load_policy(out).make_env()
+    if env.startswith("gym:"):
+        obs, info = made.reset(seed=0)
+        ages = [made.step(np.zeros(1, np.float32))[4]["sensor_ages"][0] for _ in range(30)]
+    else:
+        state = made.reset(jax.random.PRNGKey(0))
+        ages = []
+        for _ in range(30):
+            state = made.step(state, np.zeros(1, np.float32))
+            ages.append(int(state.info["sensor_ages"][0]))
+    assert set(ages[5:]) <= {2, 3, 4, 5} and len(set(ages[5:])) > 1, ages  # 30..90 ms at 20: 2..5
+
+
+@pytest.mark.parametrize("env", ["pendulum", "gym:Pendulum-v1"])
+def test_a_sensor_group_out_of_range_exits_2_naming_it_on_both_env_paths(env, tmp_path, capsys):
+    assert main("--env", env, "--sensor-delay", "tail=2:4=fixed:1", "--no-progress",
+                "--out", tmp_path / "run") == 2
+    assert (f"env {env!r}: sensor group 'tail' (2:4) is out of range: the observation has 3 "
+            "components (0:3)") in capsys.readouterr().err
 
 
 def test_cli_bad_value_in_subprocess_has_no_traceback():
