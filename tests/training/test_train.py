@@ -131,26 +131,32 @@ def test_a_lossy_link_in_milliseconds_trains_from_the_command_line_on_both_env_p
 
 @pytest.mark.slow
 @pytest.mark.parametrize("env", ["pendulum", "gym:Pendulum-v1"])
-def test_sensor_groups_train_from_the_command_line_on_both_env_paths(env, tmp_path):
-    """A sensor group with its delay in milliseconds through the trainer:
-    the run trains, its config keeps the group whole (with the period), and
-    the loaded policy's env delays the group as the run's did."""
+def test_sensor_groups_and_a_markov_channel_train_from_the_command_line_on_both_env_paths(
+        env, tmp_path):
+    """A sensor group with its delay in milliseconds, and a Markov action
+    channel, through the trainer: the run trains, its config keeps the group
+    whole (with the period) and the channel, and the loaded policy's env
+    delays the group and the actions as the run's did."""
     import dadac_jax
+    from dadac_jax.core import delays
 
     out = tmp_path / "run"
     flags = [f if f != "pendulum" else env for f in TINY_FLAGS]
     assert main(*flags, "--steps", 200, "--sensor-delay", "speed=2:3=ms:uniform:30:90",
-                "--control-period-ms", "20", "--out", out) == 0
+                "--control-period-ms", "20", "--action-delay", "bursty_link", "--out", out) == 0
     rows = train_rows(out)
     assert [r["step"] for r in rows if r["kind"] == "eval"] == [0, 200]
     assert np.isfinite([r["critic_loss"] for r in rows if r.get("critic_loss")]).all()
     saved = json.loads((out / "config.json").read_text())
     assert saved["sensor_delays"] == ["speed=2:3=ms:uniform:30:90@20"]
+    assert saved["action_delay"]["name"] == "bursty_link"
     made = dadac_jax.load_policy(out).make_env()
     if env.startswith("gym:"):
+        assert made.action_link is not None  # a Markov channel, its link state running
         obs, info = made.reset(seed=0)
         ages = [made.step(np.zeros(1, np.float32))[4]["sensor_ages"][0] for _ in range(30)]
     else:
+        assert made.action_delay == delays.get("bursty_link")
         state = made.reset(jax.random.PRNGKey(0))
         ages = []
         for _ in range(30):
