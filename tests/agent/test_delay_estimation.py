@@ -20,7 +20,7 @@ from dadac_jax.config import LearnerConfig
 from dadac_jax.core.errors import ConfigError
 from tests.agent.test_learner_by_hand import ACT, DELAY, OBS, PMF, make_batch
 from tests.support.runs import (TINY_FLAGS, assert_trees_equal, cli_refusal, finish, load_state,
-                                run_cli, start_cli, train_rows)
+                                main, start_cli, train_rows)
 
 pytestmark = pytest.mark.xdist_group("test_delay_estimation")  # one xdist worker computes its module fixtures
 
@@ -266,11 +266,12 @@ def drifting_runs(tmp_path_factory):
     straight, split = root / "straight", root / "split"
     flags = [*TINY_FLAGS, *ESTIMATED, "--delay-forgetting", "0.999",
              "--obs-delay-switch", "300:fixed:3"]
-    run_cli(*flags, "--steps", "200", "--out", split)  # compiles the programs the others read
-    started = (start_cli(*flags, "--steps", "400", "--out", straight),
-               start_cli("--resume", str(split), "--steps", "400", "--no-progress"))
-    for proc in started:  # both at once
-        finish(proc)
+    # The first 200 steps and the straight run go through the command line's
+    # main in this process (two process starts fewer); the resume is a fresh process.
+    assert main(*flags, "--steps", "200", "--out", split) == 0  # compiles what the others read
+    resumed = start_cli("--resume", str(split), "--steps", "400", "--no-progress")
+    assert main(*flags, "--steps", "400", "--out", straight) == 0  # meanwhile
+    finish(resumed)
     return straight, split
 
 

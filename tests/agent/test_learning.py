@@ -266,7 +266,8 @@ def test_test_env_conserves_reward_and_ends_episodes():
 ])
 def test_variant_learns(algo, matmul_dtype):
     learner, replay = make_setup(algo, matmul_dtype=matmul_dtype)
-    init_ls, ls, metrics = train(learner, replay, jax.random.key(0))
+    # 200 iterations: every variant is near -2.3 or better (random and frozen below -19)
+    init_ls, ls, metrics = train(learner, replay, jax.random.key(0), iterations=200)
     for name, v in metrics.items():
         assert np.all(np.isfinite(np.asarray(v))), name
 

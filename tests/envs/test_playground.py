@@ -15,7 +15,11 @@ import pytest
 import dadac_envs as envs
 from dadac_envs import playground
 from dadac_jax.runfiles import checkpoint
-from tests.support.runs import TINY_FLAGS, cli_refusal, flags_config, run_cli, train_rows
+from tests.support.runs import TINY_FLAGS, cli_refusal, flags_config, main, run_cli, train_rows
+
+#: Importing ``mujoco_playground`` takes seconds: one xdist worker runs the
+#: file's tests, so one process pays it (the training run's subprocess aside).
+pytestmark = pytest.mark.xdist_group("test_playground")
 
 #: The suite's cheapest task to compile (a cart and a pole).
 TASK = "playground:CartpoleBalance"
@@ -113,13 +117,16 @@ def test_a_delayed_playground_task_shifts_observations_and_resets_at_its_time_li
 
 
 @pytest.mark.slow
-def test_a_playground_task_trains_checkpoints_and_evaluates(tmp_path):
+def test_a_playground_task_trains_checkpoints_and_evaluates(tmp_path, capsys):
     pytest.importorskip("mujoco_playground")
     out = tmp_path / "run"
-    # episodes of 50 steps: the evaluations step MJX on the CPU, slowly
-    proc = run_cli(*TINY_FLAGS, "--env", TASK, "--episode-length", "50", "--steps", "200",
-                   "--out", out)
-    assert "backend: cpu" in proc.stderr
+    # episodes of 50 steps: the evaluations step MJX on the CPU, slowly. The command
+    # line's main in this process, where Playground is imported already.
+    code = main(*TINY_FLAGS, "--env", TASK, "--episode-length", "50", "--steps", "200",
+                "--out", out)
+    err = capsys.readouterr().err
+    assert code == 0, err[-3000:]
+    assert "backend: cpu" in err
     rows = train_rows(out)
     evals = [r for r in rows if r["kind"] == "eval"]
     assert [r["step"] for r in evals] == [0, 200] and all(np.isfinite(r["return_mean"]) for r in evals)

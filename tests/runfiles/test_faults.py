@@ -38,7 +38,7 @@ NO_SAVES[NO_SAVES.index("--checkpoint-every") + 1] = "0"
 def finished(tmp_path_factory) -> Path:
     """An uninterrupted run of STEPS steps, checkpoints every 100 (the last two kept)."""
     out = tmp_path_factory.mktemp("finished") / "run"
-    run_cli(*FLAGS, "--steps", str(STEPS), "--out", str(out))
+    assert main(*FLAGS, "--steps", STEPS, "--out", out) == 0  # in this process: one start fewer
     assert checkpoint.list_steps(out / "checkpoints") == [STEPS - 100, STEPS]
     return out
 
@@ -56,7 +56,7 @@ def test_kill_9_at_a_random_chunk_then_resume_equals_uninterrupted(finished, tmp
     assert proc.returncode == -signal.SIGKILL, f"the run ended before chunk {chunk}"
     saved = checkpoint.latest(out / "checkpoints")
     assert saved is not None and 0 < saved < STEPS, (chunk, saved)
-    run_cli("--resume", str(out), "--no-progress")
+    assert main("--resume", out, "--no-progress") == 0  # the resume: the command line's main here
     s1, a = final_state(finished)
     s2, b = final_state(out)
     assert s1 == s2 == STEPS

@@ -19,7 +19,7 @@ import pytest
 
 from dadac_jax.runfiles import checkpoint
 from tests.support.disks import small_disk  # noqa: F401  (a fixture)
-from tests.support.runs import ROOT, TINY_FLAGS, run_cli, start_cli
+from tests.support.runs import ROOT, TINY_FLAGS, main, run_cli, start_cli
 
 pytestmark = pytest.mark.slow
 
@@ -88,7 +88,7 @@ def test_a_full_disk_stops_in_one_line_and_the_run_resumes_once_space_is_back(sm
     assert_one_clear_line(again, "free")
     assert {p: p.read_bytes() for p in (out / "checkpoints").rglob("*") if p.is_file()} == before
     disk.remount("size=8m")
-    run_cli("--resume", out, "--no-progress")
+    assert main("--resume", out, "--no-progress") == 0  # the command line's main, in this process
     assert checkpoint.list_steps(out / "checkpoints")[-1] == STEPS
     assert checkpoint.verify(out / "checkpoints", STEPS)["step"] == STEPS
 
@@ -123,7 +123,7 @@ def test_a_disk_turned_read_only_mid_run(small_disk):
     assert_nothing_lost(out, line)
     disk.make_writable()
     end = checkpoint.list_steps(out / "checkpoints")[-1] + 100  # resumed past its newest save
-    run_cli("--resume", out, "--steps", end, "--no-progress")
+    assert main("--resume", out, "--steps", end, "--no-progress") == 0  # in this process
     assert checkpoint.verify(out / "checkpoints", end)["step"] == end
 
 
@@ -141,13 +141,13 @@ def test_the_run_directory_deleted_mid_run(small_disk):
 def test_the_checkpoint_folder_deleted_mid_run_is_written_anew(small_disk):
     disk = small_disk(8192)
     out = disk.path / "run"
-    proc = start_cli(*TINY_FLAGS, "--steps", 1500, "--out", out)
+    proc = start_cli(*TINY_FLAGS, "--steps", 1000, "--out", out)  # 800 steps on after the wait
     wait_for(out / "checkpoints" / "step_200.json", proc)
     shutil.rmtree(out / "checkpoints")
     finish(proc)
     assert proc.returncode == 0, proc.stderr_text[-3000:]
     assert "checkpoint folder" in proc.stderr_text and "is gone" in proc.stderr_text
-    assert checkpoint.verify(out / "checkpoints", 1500)["step"] == 1500
+    assert checkpoint.verify(out / "checkpoints", 1000)["step"] == 1000
 
 
 def test_the_final_save_that_does_not_fit_is_not_exit_0(small_disk):

@@ -157,11 +157,20 @@ def env_runs(tmp_path_factory, tiny_run) -> dict:
 @pytest.fixture(scope="module")
 def seed_runs(tmp_path_factory) -> dict:
     """The seed layout, uninterrupted, as :func:`env_runs` (its own one-device run)."""
+    import contextlib
+    import io
+
+    from experiments import run
+
     root = tmp_path_factory.mktemp("seed_layout")
     started = (start_launch_run(*SEED_FLAGS, "--out", root / "two_processes"),
-               start_cli(*SEED_FLAGS, "--out", root / "one_process", env=TWO_DEVICES),
-               start_cli(*SEED_FLAGS, "--out", root / "one_device"))
-    two, one, single = map(finish, started)  # all three at once
+               start_cli(*SEED_FLAGS, "--out", root / "one_process", env=TWO_DEVICES))
+    # meanwhile the one-device run: the command line's main in this process (one device)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        assert run.main([*SEED_FLAGS, "--out", str(root / "one_device")]) == 0, err.getvalue()
+    single = subprocess.CompletedProcess([], 0, "", err.getvalue())
+    two, one = map(finish, started)  # all three at once
     return {"two_processes": root / "two_processes", "one_process": root / "one_process",
             "one_device": root / "one_device",
             "backend": {"two_processes": backend(two), "one_process": backend(one),
