@@ -212,9 +212,13 @@ def main(argv=None) -> int:
             under = (f"{env.obs_delay_at(clock).name} (the delay at step {run.step} of "
                      f"{config.obs_delay_switch!r})", under[1])
         run_them = lambda: _compiled_returns(env, learner, chosen, keys, episodes, record, clock)  # noqa: E731
+    # the link's losses and sensor groups stay the trained ones under any delay
+    link = "".join([f", obs loss {config.obs_loss:g}" if config.obs_loss else "",
+                    f", action loss {config.action_loss:g}" if config.action_loss else "",
+                    *(f", sensor group {spec}" for spec in config.sensor_delays)])
     print(f"{config.learner.algo} on {config.env} trained under obs delay {trained[0]}, action "
           f"delay {trained[1]}; checkpoint step {run.step}; {episodes} deterministic episode(s) "
-          f"per seed under obs delay {under[0]}, action delay {under[1]}", file=sys.stderr)
+          f"per seed under obs delay {under[0]}, action delay {under[1]}{link}", file=sys.stderr)
     recording = None
     if record and on_host:  # the first episode again, on an env that draws its frames
         try:
