@@ -182,6 +182,7 @@ class DelayedEnv(gym.Wrapper):
         self._groups = [(str(name), int(start), int(stop), Stream(delay))
                         for name, start, stop, delay in sensor_groups]
         size = int(np.prod(env.observation_space.shape))
+        # the range check of dadac_jax.core.delays.sensors.check_sensor_range, without JAX
         for name, start, stop, _ in self._groups:
             if not 0 <= start < stop <= size:
                 raise ValueError(f"sensor group {name!r} ({start}:{stop}) is out of range: the "

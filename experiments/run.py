@@ -539,16 +539,20 @@ def main(argv=None) -> int:
     return 0
 
 
-#: The flag of each option the library's messages name (others: ``--<name>``).
-OPTION_FLAGS = {"total_steps": "--steps", "warmup_steps": "--warmup", "learner.batch_size":
-                "--batch-size", "learner.hidden_sizes": "--hidden",
-                "sensor_delays": "--sensor-delay"}
+@functools.lru_cache(maxsize=None)
+def _config_flags() -> dict:
+    """``field path -> its flag`` for every config field a flag sets (the
+    field's own ``cli_name``: ``total_steps`` is ``--steps``)."""
+    from dadac_jax import config as config_lib
+
+    return {o.path: f"--{o.name}" for o in config_lib.cli_options()}
 
 
 def flag_name(name: str, api_value: str = "", cli_value: str = "") -> str:
     """How the command line names an option of a library message (``--steps``,
-    ``--resume DIR``): see :func:`dadac_jax.core.errors.option`."""
-    flag = OPTION_FLAGS.get(name, "--" + name.rpartition(".")[2].replace("_", "-"))
+    ``--resume DIR``): a config field by its flag, any other option as
+    ``--<name>``; see :func:`dadac_jax.core.errors.option`."""
+    flag = _config_flags().get(name) or "--" + name.rpartition(".")[2].replace("_", "-")
     return f"{flag} {cli_value}" if cli_value else flag
 
 

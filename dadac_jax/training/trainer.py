@@ -33,7 +33,6 @@ import numpy as np
 from dadac_jax.training import distributed, evaluation, host_loop
 from dadac_jax.training.compiling import Programs, compile_programs
 from dadac_jax.config import INT32_MAX, WARMUP_ACTIONS, TrainConfig
-from dadac_jax.core import delays as delays_lib
 from dadac_jax.core.errors import CheckpointError, ConfigError, NonFiniteError, TrainingInterrupted, option
 from dadac_jax.training.layout import make_mesh, shardings
 from dadac_jax.training.memory import check_memory, memory_estimate, total_memory_bytes
@@ -472,19 +471,16 @@ def _delay_truth(env, config: TrainConfig):
     if not config.learner.estimated_delay or not hasattr(env, "total_delay") \
             or getattr(env, "reports_delays", False):
         return None
-    k = config.learner.max_delay
+    k, q = config.learner.max_delay, config.pair_loss
 
-    def total(obs):  # a pair with a lost packet counts in the window's last offset, K or later
-        t = delays_lib.convolve(obs, env.action_delay)
-        t = np.asarray(delay_estimation.fold(np.asarray(t.pmf, np.float64), k))
-        t = (1.0 - config.pair_loss) * t
-        t[-1] += config.pair_loss
-        return t
+    def folded(total):  # a pair with a lost packet counts past the window, as the estimator counts it
+        pmf = (1.0 - q) * np.asarray(total.pmf, np.float64)
+        return np.asarray(delay_estimation.fold(delay_estimation.with_lost(pmf, q or None, k), k))
 
     if getattr(env, "obs_delay_switch", None) is None:
-        truth = total(env.obs_delay)
+        truth = folded(env.total_delay)
         return lambda step: truth
-    return lambda step: total(env.obs_delay_at(config.env_clock(step)))
+    return lambda step: folded(env.total_delay_at(config.env_clock(step)))
 
 
 def _delay_row(estimates: np.ndarray, truth, step: int) -> dict:
