@@ -7,7 +7,9 @@
   (percentile method; runs resampled with replacement within each task);
 * the probability of improvement ``P(X > Y)``: the chance that a run of X
   scores above a run of Y (ties count one half), the Mann-Whitney U
-  statistic over the runs, with its own bootstrap interval.
+  statistic over the runs, with its own bootstrap interval;
+* the spread ratio ``std(X) / std(Y)`` of two entries' runs (the standard
+  deviation over runs), with the same stratified-bootstrap interval.
 
 Scores are ``[runs]`` (one task) or ``[runs, tasks]``. Needs the ``results``
 extra (``pip install -e ".[results]"``); :func:`require` says so by name.
@@ -19,7 +21,7 @@ import contextlib
 
 import numpy as np
 
-__all__ = ["require", "Estimate", "iqm", "probability_of_improvement", "iqm_curve"]
+__all__ = ["require", "Estimate", "iqm", "probability_of_improvement", "spread_ratio", "iqm_curve"]
 
 #: Bootstrap resamples per interval; seeded, so a table is reproducible.
 REPS = 2000
@@ -94,18 +96,36 @@ def iqm(scores: dict, reps: int = REPS, seed: int = SEED) -> dict:
     return {k: Estimate(points[k][0], intervals[k][0, 0], intervals[k][1, 0]) for k in data}
 
 
-def probability_of_improvement(scores: dict, x: str, reps: int = REPS,
-                               seed: int = SEED) -> dict:
-    """``{y: Estimate}``: ``P(x > y)`` for every other entry ``y`` of ``scores``."""
-    _, metrics = require()
+def _pairwise(scores: dict, x: str, func, reps: int, seed: int) -> dict:
+    """``{y: Estimate}`` of ``func(runs of x, runs of y)`` for every other entry ``y``."""
     if x not in scores:
         raise KeyError(f"{x!r} is not among the scores ({', '.join(scores)})")
     pairs = {y: (_runs_by_tasks(scores[x]), _runs_by_tasks(scores[y])) for y in scores if y != x}
     if not pairs:
         return {}
-    points, intervals = _interval_estimates(pairs, metrics.probability_of_improvement, reps, seed)
+    points, intervals = _interval_estimates(pairs, func, reps, seed)
     return {y: Estimate(np.ravel(points[y])[0], np.ravel(intervals[y][0])[0],
                         np.ravel(intervals[y][1])[0]) for y in pairs}
+
+
+def probability_of_improvement(scores: dict, x: str, reps: int = REPS,
+                               seed: int = SEED) -> dict:
+    """``{y: Estimate}``: ``P(x > y)`` for every other entry ``y`` of ``scores``."""
+    _, metrics = require()
+    return _pairwise(scores, x, metrics.probability_of_improvement, reps, seed)
+
+
+def _std_ratio(x: np.ndarray, y: np.ndarray) -> float:
+    """``std(x) / std(y)`` over runs (every task pooled); a resample whose
+    runs of ``y`` are all one run has no spread: its ratio is capped at 1e6."""
+    sx, sy = float(np.std(x)), float(np.std(y))
+    return min(sx / sy, 1e6) if sy > 0 else (1.0 if sx == 0 else 1e6)
+
+
+def spread_ratio(scores: dict, x: str, reps: int = REPS, seed: int = SEED) -> dict:
+    """``{y: Estimate}``: ``std(x) / std(y)`` over runs for every other entry
+    ``y`` of ``scores``: below 1 when x's runs spread less."""
+    return _pairwise(scores, x, _std_ratio, reps, seed)
 
 
 def iqm_curve(returns, reps: int = CURVE_REPS, seed: int = SEED) -> tuple:
