@@ -59,6 +59,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from experiments import statistics
 from experiments.summaries import curve, per_seed, summarize
 from experiments import run as run_cli
 
@@ -79,8 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--improvement-of", default=None, metavar="RUN",
                    help="the run whose probability of improvement over each other run is "
                         "reported [dadac when it runs, else the first]")
-    p.add_argument("--bootstrap-reps", type=int, default=None,
-                   help="bootstrap resamples per interval [2000]")
+    statistics.add_reps_argument(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -150,8 +150,6 @@ def statistics_columns(results: list[dict], reference: str, reps: int) -> None:
     """Adds to each result the interquartile means of its final returns and
     areas with their intervals (``final_iqm``, ``auc_iqm``) and, beside the
     reference, ``p_improvement``: P(a run of the reference ends above one of it)."""
-    from experiments import statistics
-
     for what in ("final", "auc"):
         est = statistics.iqm({r["label"]: r[f"{what}_per_seed"] for r in results}, reps)
         for r in results:
@@ -164,7 +162,7 @@ def statistics_columns(results: list[dict], reference: str, reps: int) -> None:
 
 def write_results(out: Path, results: list[dict], curves: dict, title: str, command: str,
                   reference: str, reps: int) -> None:
-    from experiments import machine, statistics
+    from experiments import machine
     from experiments.summaries import format_mean_std
     from dadac_jax.runfiles.run_log import plot_curves
 
@@ -234,15 +232,11 @@ def main(argv=None) -> int:
                      f"{', '.join(presets.algos())}")
     if len(set(algos)) != len(algos):
         parser.error(f"--algos lists an algorithm twice: {args.algos!r}")
-    if args.bootstrap_reps is not None and args.bootstrap_reps < 100:
-        parser.error(f"--bootstrap-reps {args.bootstrap_reps}: give at least 100")
-    from experiments import statistics
-    try:
-        statistics.require()
-    except ImportError as e:
-        print(f"error: {e}", file=sys.stderr)
+    reps = statistics.reps_from(args, parser)
+    problem = statistics.unavailable()
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
         return 2
-    reps = args.bootstrap_reps or statistics.REPS
     variants = parse_variants(args.variant, parser)
     base_argv = list(argv if argv is not None else sys.argv[1:])
     runs = []  # (label, directory name, algo, variant, flags, config)

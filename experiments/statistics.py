@@ -21,7 +21,7 @@ import contextlib
 
 import numpy as np
 
-__all__ = ["require", "Estimate", "iqm", "probability_of_improvement", "spread_ratio", "iqm_curve"]
+__all__ = ["require", "unavailable", "add_reps_argument", "reps_from", "Estimate", "iqm", "probability_of_improvement", "spread_ratio", "iqm_curve"]
 
 #: Bootstrap resamples per interval; seeded, so a table is reproducible.
 REPS = 2000
@@ -55,6 +55,28 @@ def require():
         raise ImportError(f"the comparison's statistics need rliable ({e}); install the results "
                           "extra: pip install -e '.[results]'") from None
     return library, metrics
+
+
+def unavailable():
+    """Why these statistics cannot run here (:func:`require`'s message), or None."""
+    try:
+        require()
+    except ImportError as e:
+        return str(e)
+    return None
+
+
+def add_reps_argument(parser, what: str = "per interval") -> None:
+    """The ``--bootstrap-reps`` flag of a command that prints these statistics."""
+    parser.add_argument("--bootstrap-reps", type=int, default=None,
+                        help=f"bootstrap resamples {what} [{REPS}]")
+
+
+def reps_from(args, parser) -> int:
+    """``--bootstrap-reps`` (at least 100, else the parser's error) or :data:`REPS`."""
+    if args.bootstrap_reps is not None and args.bootstrap_reps < 100:
+        parser.error(f"--bootstrap-reps {args.bootstrap_reps}: give at least 100")
+    return args.bootstrap_reps or REPS
 
 
 def _runs_by_tasks(scores) -> np.ndarray:

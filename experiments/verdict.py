@@ -42,6 +42,8 @@ import sys
 from pathlib import Path
 from typing import NamedTuple
 
+from experiments import statistics
+
 __all__ = ["Claim", "CLAIMS", "DISCOUNT_CLAIMS", "CLAIM_SETS", "judge", "main"]
 
 
@@ -95,8 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--claims", default="paper", choices=sorted(CLAIM_SETS),
                    help="the paper's claims, or the discount decision's [paper]")
     p.add_argument("--out", default=None, help="write the table to this file too")
-    p.add_argument("--bootstrap-reps", type=int, default=None,
-                   help="bootstrap resamples per interval [2000]")
+    statistics.add_reps_argument(p)
     return p
 
 
@@ -131,8 +132,6 @@ def judge_pair(estimate, measure: str) -> str:
 
 def judge(claim: Claim, scores: dict, unfinished: dict, reps: int) -> tuple[str, str]:
     """``(verdict, figures)`` of ``claim`` in one experiment."""
-    from experiments import statistics
-
     missing = [unfinished.get(a, f"no {a} run") for pair in claim.pairs for a in pair
                if a not in scores]
     if missing:
@@ -158,7 +157,7 @@ def judge(claim: Claim, scores: dict, unfinished: dict, reps: int) -> tuple[str,
 
 def table(claims, experiments: list, reps: int) -> str:
     """The markdown verdict table of ``claims`` in ``experiments`` ``[(label, scores, unfinished)]``."""
-    head = ["claim (paper)", "measure", *(label for label, *_ in experiments), "experiments"]
+    head = ["claim (source)", "measure", *(label for label, *_ in experiments), "experiments"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for claim in claims:
         cells, counts = [], dict.fromkeys(VERDICTS, 0)
@@ -175,14 +174,10 @@ def table(claims, experiments: list, reps: int) -> str:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.bootstrap_reps is not None and args.bootstrap_reps < 100:
-        parser.error(f"--bootstrap-reps {args.bootstrap_reps}: give at least 100")
-    from experiments import statistics
-
-    try:
-        statistics.require()
-    except ImportError as e:
-        print(f"error: {e}", file=sys.stderr)
+    reps = statistics.reps_from(args, parser)
+    problem = statistics.unavailable()
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
         return 2
     experiments = []
     for folder in map(Path, args.folders):
@@ -194,7 +189,7 @@ def main(argv=None) -> int:
         except ValueError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-    text = table(CLAIM_SETS[args.claims], experiments, args.bootstrap_reps or statistics.REPS)
+    text = table(CLAIM_SETS[args.claims], experiments, reps)
     print(text, end="")
     if args.out:
         tmp = f"{args.out}.tmp"

@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments import statistics
+
 RELEASES = {"dadac": "dadac_main.py", "d2ac": "d2ac_main.py"}
 TAG = "Evaluation/3. TAR-Collected samples"
 
@@ -64,8 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="the folder of this comparison's seeds")
     p.add_argument("--plot", nargs="+", metavar="OURS", default=None,
                    help="draw the finished seeds beside these run directories of ours")
-    p.add_argument("--bootstrap-reps", type=int, default=None,
-                   help="bootstrap resamples per interval of the plot's table [2000]")
+    statistics.add_reps_argument(p, "per interval of the plot's table")
     return p
 
 
@@ -157,9 +158,8 @@ def authors_curve(out) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(steps, float), np.asarray([[s[t] for s in seeds] for t in steps])
 
 
-def plot(args) -> int:
+def plot(args, reps: int) -> int:
     from dadac_jax.runfiles.run_log import plot_curves, read_rows
-    from experiments import statistics
     from experiments.summaries import curve, per_seed
 
     curves = {f"the authors' code ({args.release})": authors_curve(args.out)}
@@ -169,7 +169,6 @@ def plot(args) -> int:
             print(f"error: {run} holds no evaluation", file=sys.stderr)
             return 2
         curves[f"ours: {Path(run).name}"] = (steps, returns)
-    reps = args.bootstrap_reps or statistics.REPS
     finals = {k: per_seed(*c)[0] for k, c in curves.items()}
     iqm = statistics.iqm(finals, reps)
     lines = [f"# The authors' code beside ours: {args.env_id}, obs delay {args.delay}", "",
@@ -186,8 +185,9 @@ def plot(args) -> int:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    return plot(args) if args.plot else run_seed(args)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    return plot(args, statistics.reps_from(args, parser)) if args.plot else run_seed(args)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """experiments.verdict: the paper's claims judged from comparison folders."""
 
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -140,3 +141,15 @@ def test_spread_ratio_is_the_ratio_of_standard_deviations():
     assert est.point == pytest.approx(np.std(x) / np.std(y))
     assert est.low <= est.point <= est.high < 1
     assert statistics.spread_ratio({"y": y, "x": x}, "y", reps=300)["x"].low > 1
+
+
+def test_without_rliable_or_with_too_few_resamples_it_exits_2_naming_why(tmp_path, capsys,
+                                                                         monkeypatch):
+    write_run(tmp_path / "x", "dadac", "dadac", np.arange(8.0))
+    with pytest.raises(SystemExit) as e:
+        verdict.main([str(tmp_path / "x"), "--bootstrap-reps", "10"])
+    assert e.value.code == 2 and "--bootstrap-reps 10: give at least 100" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "rliable", None)  # as if not installed
+    assert verdict.main([str(tmp_path / "x"), "--out", str(tmp_path / "v.md")]) == 2
+    assert "pip install -e '.[results]'" in capsys.readouterr().err
+    assert not (tmp_path / "v.md").exists()
