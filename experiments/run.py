@@ -365,7 +365,8 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
                         f"gives their means) [{default_delay}]")
     p.add_argument("--preset", default="paper", choices=sorted(presets.PRESETS),
                    help="defaults for every flag left unset: paper (the paper's table), "
-                        "official (the authors' code: 20 envs, 1 update per 20 env steps for 1e6 "
+                        "official (the authors' code, both releases, bc645c5 and AAMAS 2026, which "
+                        "agree on all of these: 20 envs, 1 update per 20 env steps for 1e6 "
                         "updates, discount one, alpha0 = e, log-std <= 0.5, target policy, exact "
                         "GELU, warm-up under the initial policy, eval every 100000 env steps; "
                         "its critic stays DSAC-T's) or fast (small nets and budget: "

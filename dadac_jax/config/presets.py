@@ -3,7 +3,9 @@
 * ``paper``: the paper's hyperparameter table (1 update per env step for
   1e6 env steps, uniform-random warm-up, alpha0 = 0.2, ...).
 * ``official``: the choices of the authors' PyTorch code that made the
-  paper's curves, where the text leaves them open: 20 envs stepped together
+  paper's curves, where the text leaves them open (both public releases,
+  bc645c5's ``dadac.py`` and the AAMAS 2026 ``d2ac.py``, make every one of
+  them alike, the ``one`` discount included): 20 envs stepped together
   and one update per iteration (1 update per 20 env steps) for 1e6 updates,
   the ``one`` discount, alpha0 = e, actor log-std <= 0.5, a Polyak-averaged
   target policy, the exact GELU, warm-up under the initial policy,
