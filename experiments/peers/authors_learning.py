@@ -21,10 +21,13 @@ against the env steps collected), go to ``OUT/seed-S/eval.csv``; a seed
 that has one is finished and is not run again; one without it (a failed or
 interrupted try) runs again from the start, as their code cannot resume.
 
-``--plot OURS [OURS ...]`` draws instead one figure, ``OUT/curves.png``:
+``--plot RUN [RUN ...]`` draws instead one figure, ``OUT/curves.png``:
 every finished seed of ``OUT`` (IQM with its 95% interval over seeds)
-beside each of our run directories ``OURS`` (its evaluations, the same
-way), and writes ``OUT/results.md`` with the table of both. Running their
+beside each of our run directories ``RUN`` (its evaluations, the same
+way; a ``RUN`` that holds ``seed-*/eval.csv`` is another release's seeds,
+drawn the same way and labelled by the release its commands ran), and writes ``OUT/results.md`` with the table of both: final return,
+area from the end of the warm-up on (where their evaluations start), and the
+probability that a seed of ours scores above a seed of theirs. Running their
 code needs the ``peers`` extra and the packages it imports (``tensorboard``,
 ``pandas``); the plot needs the ``results`` extra.
 """
@@ -64,8 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads (their best setting: 1)")
     p.add_argument("--out", required=True, help="the folder of this comparison's seeds")
-    p.add_argument("--plot", nargs="+", metavar="OURS", default=None,
-                   help="draw the finished seeds beside these run directories of ours")
+    p.add_argument("--plot", nargs="+", metavar="RUN", default=None,
+                   help="draw the finished seeds beside these run directories of ours (or "
+                        "folders of another release's seeds, as --out holds them)")
     statistics.add_reps_argument(p, "per interval of the plot's table")
     return p
 
@@ -158,23 +162,68 @@ def authors_curve(out) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(steps, float), np.asarray([[s[t] for s in seeds] for t in steps])
 
 
-def plot(args, reps: int) -> int:
+def release_of(out) -> str:
+    """Which release ran the seeds under ``out``, read from their ``command.txt``."""
+    for path in sorted(Path(out).glob("seed-*/command.txt")):
+        words = path.read_text().split()
+        for release, script in RELEASES.items():
+            if any(os.path.basename(w) == script for w in words):
+                return release
+    raise FileNotFoundError(f"{out}: no seed-*/command.txt names {' or '.join(RELEASES.values())}")
+
+
+def learning_phase(steps: np.ndarray, returns: np.ndarray, warmup: int) -> tuple:
+    """The evaluations from the end of the warm-up on: the part of a curve
+    where both codes learn (theirs starts there; ours evaluates from step 0)."""
+    keep = steps >= warmup
+    return steps[keep], returns[keep]
+
+
+def plot(args, reps: int, command_line: str) -> int:
     from dadac_jax.runfiles.run_log import plot_curves, read_rows
     from experiments.summaries import curve, per_seed
 
-    curves = {f"the authors' code ({args.release})": authors_curve(args.out)}
+    try:
+        theirs = f"the authors' code ({release_of(args.out)})"
+        curves = {theirs: authors_curve(args.out)}
+        for run in args.plot:
+            if any(Path(run).glob("seed-*/eval.csv")):  # another release's seeds
+                curves[f"the authors' code ({release_of(run)})"] = authors_curve(run)
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     for run in args.plot:
+        if any(Path(run).glob("seed-*/eval.csv")):
+            continue
         steps, returns = curve(read_rows(Path(run)))
         if len(steps) == 0:
             print(f"error: {run} holds no evaluation", file=sys.stderr)
             return 2
-        curves[f"ours: {Path(run).name}"] = (steps, returns)
-    finals = {k: per_seed(*c)[0] for k, c in curves.items()}
-    iqm = statistics.iqm(finals, reps)
+        curves[f"ours: {Path(run).parent.name}/{Path(run).name}"] = (steps, returns)
+    scores = {k: per_seed(*learning_phase(*c, args.warmup)) for k, c in curves.items()}
+    finals = {k: s[0] for k, s in scores.items()}
+    areas = {k: s[1] for k, s in scores.items()}
+    iqm_final, iqm_area = statistics.iqm(finals, reps), statistics.iqm(areas, reps)
+    better = {k: (statistics.probability_of_improvement({k: finals[k], theirs: finals[theirs]},
+                                                        k, reps)[theirs],
+                  statistics.probability_of_improvement({k: areas[k], theirs: areas[theirs]},
+                                                        k, reps)[theirs])
+              for k in curves if k != theirs}
     lines = [f"# The authors' code beside ours: {args.env_id}, obs delay {args.delay}", "",
-             "| run | seeds | last evaluation at | final return, IQM [95% CI] |", "|---|---|---|---|"]
+             f"Command: `{command_line}`", "",
+             "| run | seeds | last evaluation at | final return, IQM [95% CI] "
+             f"| area from step {args.warmup}, IQM [95% CI] | P(run > theirs), final "
+             "| P(run > theirs), area |", "|---|---|---|---|---|---|---|"]
     for k, (steps, returns) in curves.items():
-        lines.append(f"| {k} | {returns.shape[1]} | {int(steps[-1])} | {iqm[k].format()} |")
+        p_final, p_area = (e.format(2) for e in better[k]) if k in better else ("-", "-")
+        lines.append(f"| {k} | {returns.shape[1]} | {int(steps[-1])} | {iqm_final[k].format()} "
+                     f"| {iqm_area[k].format()} | {p_final} | {p_area} |")
+    lines += ["", f"Final return: each seed's last evaluation. Area: the mean evaluation return "
+              f"from step {args.warmup} (the end of the warm-up, where their evaluations start) "
+              "to the last (trapezoid over env steps / steps spanned). IQM over seeds with its "
+              "stratified-bootstrap 95% interval; P(run > theirs): the probability that a seed of "
+              f"the run scores above a seed of theirs (rliable, {reps} resamples). Their commands: "
+              "`seed-*/command.txt`; ours: each run's `config.json`."]
     out = Path(args.out)
     (out / "results.md").write_text("\n".join(lines) + "\n")
     plot_curves(curves, out / "curves.png", title=f"{args.env_id}, obs delay {args.delay}",
@@ -187,7 +236,11 @@ def plot(args, reps: int) -> int:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    return plot(args, statistics.reps_from(args, parser)) if args.plot else run_seed(args)
+    if not args.plot:
+        return run_seed(args)
+    words = sys.argv[1:] if argv is None else argv
+    return plot(args, statistics.reps_from(args, parser),
+                " ".join(["python -m experiments.peers.authors_learning", *words]))
 
 
 if __name__ == "__main__":

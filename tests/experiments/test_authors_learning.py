@@ -104,7 +104,7 @@ def test_a_pmf_other_than_ours_is_refused(tmp_path, capsys):
     assert "is not our double_gaussian" in capsys.readouterr().err
 
 
-def test_the_figure_sets_their_seeds_beside_a_run_of_ours(code, tmp_path):
+def test_the_figure_sets_their_seeds_beside_a_run_of_ours(code, tmp_path, capsys):
     out = tmp_path / "authors"
     base = ["--authors-code", code, "--delay", "double_gaussian", "--steps", "200",
             "--warmup", "50", "--eval-every", "100", "--out", str(out)]
@@ -114,11 +114,34 @@ def test_the_figure_sets_their_seeds_beside_a_run_of_ours(code, tmp_path):
     ours.mkdir()
     evals = [{"kind": "eval", "step": t, "returns": [t / 2, t / 2 + 1]} for t in (0, 100, 200)]
     (ours / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in evals))
-    assert authors_learning.main([*base, "--plot", str(ours), "--bootstrap-reps", "100"]) == 0
+    # The other release's seeds, as its runner leaves them: one seed, ending at 2.0.
+    other = tmp_path / "d2ac" / "seed-0"
+    other.mkdir(parents=True)
+    (other / "command.txt").write_text("python -m experiments.peers.authors_compat "
+                                       "/code/d2ac_main.py --seed 0\n")
+    (other / "eval.csv").write_text("step,return\n51,1.0\n151,2.0\n")
+    assert authors_learning.main([*base, "--plot", str(ours), str(other.parent),
+                                  "--bootstrap-reps", "100"]) == 0
     md = (out / "results.md").read_text()
-    assert "| the authors' code (dadac) | 3 | 151 | 115.1 [" in md  # the mean of 15.1, 115.1, 215.1
-    assert "| ours: ours | 2 | 200 | 100.5 [" in md
+    assert f"Command: `python -m experiments.peers.authors_learning {' '.join(base)} --plot" in md
+    # Theirs: finals 15.1, 115.1, 215.1; areas from step 50 (their first evaluation, 51, on):
+    # 10.1, 110.1, 210.1. Ours from step 50 on (100 and 200): finals 100 and 101, areas 75
+    # and 76 (from step 0 they would be 50 and 51). Each of ours beats one of their three.
+    rows = {line.split(" | ")[0]: line.split(" | ")[1:] for line in md.splitlines()
+            if line.startswith("| ")}
+    theirs, ours_row = rows["| the authors' code (dadac)"], rows[f"| ours: {tmp_path.name}/ours"]
+    assert theirs[:2] == ["3", "151"] and theirs[-2:] == ["-", "- |"]
+    assert theirs[2].startswith("115.1 [") and theirs[3].startswith("110.1 [")
+    assert ours_row[:2] == ["2", "200"]
+    assert ours_row[2].startswith("100.5 [") and ours_row[3].startswith("75.5 [")
+    assert ours_row[4].startswith("0.33 [") and ours_row[5].startswith("0.33 [")
+    d2ac = rows["| the authors' code (d2ac)"]
+    assert d2ac[:3] == ["1", "151", "2.0 [2.0, 2.0]"] and d2ac[4].startswith("0.00 [")
     assert (out / "curves.png").stat().st_size > 1000
+    # A folder of seeds whose commands name no release of theirs: refused by name.
+    (other / "command.txt").write_text("python train.py\n")
+    assert authors_learning.main([*base, "--plot", str(other.parent)]) == 2
+    assert "no seed-*/command.txt names dadac_main.py or d2ac_main.py" in capsys.readouterr().err
 
 
 def test_the_d2ac_release_gets_its_own_delay_names(tmp_path, code, capsys):
