@@ -35,8 +35,11 @@ command's own configuration. For example, the discount ablation:
       --variant default= --variant one="--discount-mode one"
 
 Resumable: run the same command again and finished algorithms are read
-back, an interrupted one continues from its newest checkpoint, the rest
-start. Exit code 2 means a bad flag or value.
+back (from their logs, so also in a clone of committed results, which
+keeps no checkpoints), an interrupted one continues from its newest
+checkpoint, the rest start. One whose logs go past a checkpoint it no
+longer has is refused, not started again over them. Exit code 2 means a
+bad flag or value.
 
 The ``compare-*`` comparisons committed under ``experiments/results/`` were
 written there by an older default ``--out``, so the commands in their
@@ -122,6 +125,36 @@ def choices(config) -> str:
     return (f"discount `{lr.discount_mode}`, a' from the {next_actor}, alpha0 {lr.init_alpha:.3g}, "
             f"log-std <= {lr.log_std_max:g}, {lr.activation}, warm-up {config.warmup_steps} steps "
             f"({config.warmup_actions}), utd {config.utd:g} with {config.num_envs} env(s)")
+
+
+def _logged_to_the_end(run_dir: Path, config) -> bool:
+    """Whether the logs in ``run_dir`` reach ``config``'s budget: its last
+    evaluation (at ``total_steps``, logged before the last save) or, without
+    evaluations, its last chunk. Committed results keep their logs but not
+    their checkpoints: such a run is finished, not one to train again."""
+    from dadac_jax.runfiles.run_log import read_rows
+
+    kind = "eval" if config.eval_every else "train"
+    return any(r["kind"] == kind and r["step"] >= config.total_steps for r in read_rows(run_dir))
+
+
+def _lost_checkpoints(run_dir: Path, config) -> str | None:
+    """Why the unfinished run in ``run_dir`` can be neither continued nor
+    started again (None if it can): its logs go past a checkpoint it no longer
+    has (a copy without its checkpoints, or one deleted), so continuing is
+    impossible and starting again would overwrite the logs."""
+    from dadac_jax.runfiles import checkpoint
+    from dadac_jax.runfiles.run_log import read_rows
+
+    if checkpoint.latest(run_dir / "checkpoints") is not None or _logged_to_the_end(run_dir, config):
+        return None
+    every = config.checkpoint_every
+    logged = max((r["step"] for r in read_rows(run_dir) if r["kind"] == "train"), default=0)
+    if every and logged > every:
+        return (f"{run_dir} holds logs up to env step {logged} but no checkpoint (one is written "
+                f"every {every} steps): it cannot continue, and starting again would overwrite "
+                "them; move the directory away or choose another --out")
+    return None
 
 
 def _saved_run_mismatch(run_dir: Path, config) -> str | None:
@@ -283,7 +316,8 @@ def main(argv=None) -> int:
             title += f", {stream} loss {getattr(first, f'{stream}_loss'):g}"
     title += f": {first.seeds} seeds, {first.total_steps} steps"
     for label, dirname, *_, config in runs:  # before anything trains
-        problem = _saved_run_mismatch(out / dirname, config)
+        problem = _saved_run_mismatch(out / dirname, config) or _lost_checkpoints(out / dirname,
+                                                                                  config)
         if problem:
             print(f"error: {label}: {problem}", file=sys.stderr)
             return 2
@@ -292,14 +326,15 @@ def main(argv=None) -> int:
         run_dir = out / dirname
         saved = checkpoint.latest(run_dir / "checkpoints")  # newest complete checkpoint
         resume = saved is not None
-        if resume and saved >= config.total_steps:
+        if (resume and saved >= config.total_steps) or _logged_to_the_end(run_dir, config):
             print(f"[{i + 1}/{len(runs)}] {label}: finished, read from {run_dir}", file=sys.stderr)
             rows = read_rows(run_dir)
         else:
             print(f"[{i + 1}/{len(runs)}] {label}: {'resuming' if resume else 'training'} in "
                   f"{run_dir}", file=sys.stderr)
             # A run directory without a checkpoint holds only the logs of a
-            # start that was stopped before its first save: start it again.
+            # start that was stopped before its first save (_lost_checkpoints
+            # refused the others): start it again.
             rows, code = run_cli.train_or_exit_code(
                 config, what=f"{label}: ", after_interrupt="; run the same command to continue",
                 out=str(run_dir), resume=resume, overwrite=not resume, progress=not args.no_progress)

@@ -59,6 +59,24 @@ def test_compare_writes_table_csv_figure_and_resumes(tmp_path, capsys):
     assert "| bpql |" in md and "Command:" in md and "Machine:" in md
     assert "P(sac > run), final [95% CI]" in md and "IQM [95% CI]" in md
     assert (out / "curves.png").stat().st_size > 1000
+    # The comparison as a clone holds it (committed logs, no checkpoints): read back, untouched.
+    import shutil
+    clone = tmp_path / "clone"
+    shutil.copytree(out, clone, ignore=shutil.ignore_patterns("checkpoints", ".lock"))
+    bpql_metrics = (out / "bpql" / "metrics.jsonl").read_text()
+    assert compare.main([*FLAGS, "--algos", "sac,bpql", "--out", str(clone)]) == 0
+    assert capsys.readouterr().err.count("finished, read from") == 2
+    assert (clone / "sac" / "metrics.jsonl").read_text() == sac_metrics
+    assert (clone / "bpql" / "metrics.jsonl").read_text() == bpql_metrics
+    # An unfinished one whose logs pass a checkpoint it no longer has: refused, logs kept.
+    partial = "".join(line + "\n" for line in bpql_metrics.splitlines()
+                      if json.loads(line)["step"] <= 300)
+    (clone / "bpql" / "metrics.jsonl").write_text(partial)
+    assert compare.main([*FLAGS, "--algos", "sac,bpql", "--checkpoint-every", "100",
+                         "--out", str(clone)]) == 2
+    assert ("bpql: " + str(clone / "bpql") + " holds logs up to env step 300 but no checkpoint"
+            in capsys.readouterr().err)
+    assert (clone / "bpql" / "metrics.jsonl").read_text() == partial
 
 
 def test_summarize_matches_a_hand_computation():
