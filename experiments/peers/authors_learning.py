@@ -25,9 +25,10 @@ interrupted try) runs again from the start, as their code cannot resume.
 every finished seed of ``OUT`` (IQM with its 95% interval over seeds)
 beside each of our run directories ``RUN`` (its evaluations, the same
 way; a ``RUN`` that holds ``seed-*/eval.csv`` is another release's seeds,
-drawn the same way and labelled by the release its commands ran), and writes ``OUT/results.md`` with the table of both: final return,
-area from the end of the warm-up on (where their evaluations start), and the
-probability that a seed of ours scores above a seed of theirs. Running their
+drawn the same way and labelled by the release its commands ran), and
+writes ``OUT/results.md`` with the table of all: final return, area from
+the end of the warm-up on (where their evaluations start), and the
+probability that a seed of the run scores above a seed of ``OUT``'s. Running their
 code needs the ``peers`` extra and the packages it imports (``tensorboard``,
 ``pandas``); the plot needs the ``results`` extra.
 """
@@ -37,6 +38,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -183,23 +185,24 @@ def plot(args, reps: int, command_line: str) -> int:
     from dadac_jax.runfiles.run_log import plot_curves, read_rows
     from experiments.summaries import curve, per_seed
 
+    def authors(folder):
+        return f"the authors' code ({release_of(folder)})", authors_curve(folder)
+
     try:
-        theirs = f"the authors' code ({release_of(args.out)})"
-        curves = {theirs: authors_curve(args.out)}
+        theirs, first = authors(args.out)
+        curves = {theirs: first}
         for run in args.plot:
             if any(Path(run).glob("seed-*/eval.csv")):  # another release's seeds
-                curves[f"the authors' code ({release_of(run)})"] = authors_curve(run)
+                name, runs = authors(run)
+            else:
+                name, runs = f"ours: {Path(run).parent.name}/{Path(run).name}", curve(
+                    read_rows(Path(run)))
+                if len(runs[0]) == 0:
+                    raise FileNotFoundError(f"{run} holds no evaluation")
+            curves[name if name not in curves else f"{name}, {run}"] = runs
     except FileNotFoundError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    for run in args.plot:
-        if any(Path(run).glob("seed-*/eval.csv")):
-            continue
-        steps, returns = curve(read_rows(Path(run)))
-        if len(steps) == 0:
-            print(f"error: {run} holds no evaluation", file=sys.stderr)
-            return 2
-        curves[f"ours: {Path(run).parent.name}/{Path(run).name}"] = (steps, returns)
     scores = {k: per_seed(*learning_phase(*c, args.warmup)) for k, c in curves.items()}
     finals = {k: s[0] for k, s in scores.items()}
     areas = {k: s[1] for k, s in scores.items()}
@@ -240,7 +243,7 @@ def main(argv=None) -> int:
         return run_seed(args)
     words = sys.argv[1:] if argv is None else argv
     return plot(args, statistics.reps_from(args, parser),
-                " ".join(["python -m experiments.peers.authors_learning", *words]))
+                "python -m experiments.peers.authors_learning " + shlex.join(words))
 
 
 if __name__ == "__main__":
